@@ -1,0 +1,344 @@
+"""The actuator model of the paper: a DC motor driving a screw, with Stribeck friction.
+
+State ``x = [x1, x2, x3] = [position (m), speed (m/s), current (A)]`` (eq. 6), input the
+terminal voltage ``u`` (V). Continuous dynamics (eq. 1-5)::
+
+    M x2' = kf x3 - Ffric(x2) - F_load            (1), (2)
+    Ffric(v) = (Fc + (Fm - Fc) exp(-alpha |v|)) sign(v) + beta v      (3)
+    L x3' = u - R x3 - ke x2                       (4)
+
+One model, many users: the simulated drive, the drive emulator, the estimators' process
+models, validation and identification all call these functions.
+
+Integration between control instants
+------------------------------------
+The linear part ``(A1, B)`` is discretised exactly (zero-order hold, ``expm`` of the augmented
+matrix), so the 0.25 ms electrical time constant is resolved at any step size. The Coulomb /
+Stribeck part is a force held constant over a step; it varies with ``exp(-alpha |v|)`` and so
+changes by less than ``alpha (Fm - Fc) |dv|`` over a step, which is negligible.
+
+``sign(v)`` at ``v = 0`` is handled by a Karnopp stick/slip switch: while ``|v| <= v_stick``
+and the driving force is no larger than the breakaway force ``Fm``, the mass is *stuck*
+(speed exactly 0, friction balances the drive force) and only the current evolves. A step in
+which speed would cross zero ends the crossing at ``v = 0`` and lets the switch decide the
+next sub-step. Steps that touch a non-smooth event (sticking, a zero crossing, an end stop,
+the slip clutch) are redone in ``substeps`` sub-steps, so the event is located to within
+``dt / substeps``. There is no chattering and no step-size collapse: the cost is at most
+``substeps`` matrix-vector products per control period.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import scipy.linalg
+
+#: Speed below which the Karnopp switch may stick the mass (m/s).
+V_STICK = 1e-7
+
+
+@dataclass(frozen=True, slots=True)
+class PlantParams:
+    """Physical parameters of the actuator, named as in the paper (Table 1), SI units.
+
+    Attributes
+    ----------
+    M : moving mass (kg).
+    kf : force constant, F = kf i (N/A), eq. (2).
+    ke : back-EMF constant (V s/m), eq. (4).
+    R : winding resistance (ohm).
+    L : winding inductance (H).
+    beta : viscous friction coefficient (N s/m), eq. (3).
+    Fc : Coulomb friction force (N).
+    Fm : maximum static (breakaway) friction force (N).
+    alpha : Stribeck decay rate (s/m).
+    """
+
+    M: float = 0.25
+    kf: float = 0.02
+    ke: float = 0.75
+    R: float = 9.75
+    L: float = 2.4e-3
+    beta: float = 1.4
+    Fc: float = 0.005
+    Fm: float = 0.01
+    alpha: float = 2.0
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def screw_efficiency(self) -> float:
+        """Mechanical power out over electrical power converted, ``kf / ke``.
+
+        For an ideal motor and screw ``kf = ke``; Table 1 gives 0.02 / 0.75, about 2.7 %.
+        """
+        return self.kf / self.ke
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """The physical envelope of the actuator and its drive, SI units.
+
+    Attributes
+    ----------
+    stroke_min, stroke_max : end stops (m); the model stops dead at them.
+    supply_voltage : the drive saturates the terminal voltage to +-this (V).
+    clutch_current : the slip clutch transmits at most ``kf * clutch_current`` (A).
+    """
+
+    stroke_min: float = -0.01
+    stroke_max: float = 0.15
+    supply_voltage: float = 24.0
+    clutch_current: float = 10.0
+
+
+def stribeck_force(p: PlantParams, v: float) -> float:
+    """Coulomb plus Stribeck friction magnitude ``Fcm(v) = Fc + (Fm - Fc) exp(-alpha |v|)`` (N)."""
+    return p.Fc + (p.Fm - p.Fc) * math.exp(-p.alpha * abs(v))
+
+
+def friction_force(p: PlantParams, v: float) -> float:
+    """Friction force of eq. (3), ``Fcm(v) sign(v) + beta v`` (N); 0 at ``v = 0``."""
+    return (stribeck_force(p, v) * math.copysign(1.0, v) if v != 0.0 else 0.0) + p.beta * v
+
+
+def derivatives(p: PlantParams, x: np.ndarray, u: float, load_force: float = 0.0) -> np.ndarray:
+    """Right-hand side of eq. (5), with an external load force (N) opposing motion in +x."""
+    v, i = x[1], x[2]
+    dv = (p.kf * i - friction_force(p, v) - load_force) / p.M
+    di = (u - p.R * i - p.ke * v) / p.L
+    return np.array([v, dv, di])
+
+
+def linear_matrices(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
+    """``A1`` and ``B`` of the SDC split (11): the linear part of eq. (5).
+
+    Returns
+    -------
+    A1 : (3, 3) array.
+    B : (3, 1) array.
+    """
+    A1 = np.array([[0.0, 1.0, 0.0], [0.0, -p.beta / p.M, p.kf / p.M], [0.0, -p.ke / p.L, -p.R / p.L]])
+    B = np.array([[0.0], [0.0], [1.0 / p.L]])
+    return A1, B
+
+
+def friction_sdc(p: PlantParams, x: np.ndarray, v_min: float = 1e-3) -> np.ndarray:
+    """``A2(x)`` of the SDC split (11): the Stribeck term written as ``A2(x) x``.
+
+    The only entry is ``A2[1, 1] = -Fcm(v) sign(v) / (M v) = -Fcm(v) / (M |v|)``, which is
+    unbounded as ``v -> 0``. It is evaluated at ``max(|v|, v_min)``: the SDC form then
+    reproduces the friction force exactly for ``|v| >= v_min`` and under-states it below, where
+    the Karnopp switch of the plant (not the controller's model) governs sticking.
+
+    Parameters
+    ----------
+    p : plant parameters.
+    x : state ``[x, v, i]``.
+    v_min : speed (m/s) below which the entry is held at its value for ``v_min``.
+    """
+    v = abs(float(x[1]))
+    A2 = np.zeros((3, 3))
+    A2[1, 1] = -stribeck_force(p, v) / (p.M * max(v, v_min))
+    return A2
+
+
+def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of the linear part over a step ``h`` (s).
+
+    Returns ``(Ad, Bd, Ed)`` with ``x+ = Ad x + Bd u + Ed a`` for a voltage ``u`` and an
+    acceleration ``a`` (m/s^2) held constant over the step.
+    """
+    A1, B = linear_matrices(p)
+    aug = np.zeros((5, 5))
+    aug[:3, :3] = A1
+    aug[:3, 3:4] = B
+    aug[1, 4] = 1.0
+    E = scipy.linalg.expm(aug * h)
+    return E[:3, :3], E[:3, 3], E[:3, 4]
+
+
+class _Step:
+    """One precomputed ZOH step as plain floats: a 3x3 product in Python beats numpy here."""
+
+    __slots__ = ("A", "Bu", "Ea", "decay", "gain", "h")
+
+    def __init__(self, p: PlantParams, h: float) -> None:
+        self.h = h
+        Ad, Bd, Ed = zoh_matrices(p, h)
+        self.A = tuple(tuple(float(a) for a in row) for row in Ad)
+        self.Bu = tuple(float(b) for b in Bd)
+        self.Ea = tuple(float(e) for e in Ed)
+        # Stuck mass (v = 0): the current alone, L i' = u - R i.
+        self.decay = math.exp(-p.R * h / p.L)
+        self.gain = (1.0 - self.decay) / p.R
+
+
+class PlantIntegrator:
+    """Integrates the actuator over fixed control periods with stick-slip, end stops and clutch.
+
+    Parameters
+    ----------
+    params : plant parameters.
+    limits : end stops and clutch (the supply limit is the drive's, applied by the caller).
+    dt : control period (s) for which the exact step is precomputed.
+    substeps : sub-steps per period used around non-smooth events.
+    """
+
+    def __init__(self, params: PlantParams, limits: Limits, dt: float, substeps: int = 20) -> None:
+        self.p = params
+        self.limits = limits
+        self.dt = dt
+        self.substeps = substeps
+        self._full = _Step(params, dt)
+        self._sub = _Step(params, dt / substeps)
+
+    def step(
+        self,
+        x: tuple[float, float, float],
+        u: float,
+        *,
+        load_force: float = 0.0,
+        braked: bool = False,
+    ) -> tuple[float, float, float]:
+        """Advance the state ``(x, v, i)`` by one period ``dt`` under voltage ``u`` (V).
+
+        ``braked`` holds the mass where it is (the self-locking brake of a disabled drive).
+        """
+        trial = (
+            self._stuck_step(self._full, x, u, load_force, braked)
+            if braked or abs(x[1]) <= V_STICK
+            else self._smooth_step(self._full, x, u, load_force)
+        )
+        if trial is not None:
+            return trial
+        for _ in range(self.substeps):
+            x = self._event_step(self._sub, x, u, load_force, braked)
+        return x
+
+    def _stuck_step(
+        self, s: _Step, x: tuple[float, float, float], u: float, load_force: float, braked: bool
+    ) -> tuple[float, float, float] | None:
+        """A full step if the mass stays stuck (or braked) throughout, else ``None``.
+
+        While stuck the current relaxes monotonically towards ``u / R``, so the drive force
+        stays within the breakaway force for the whole step if it does at both ends.
+        """
+        pos, _, i = x
+        i_next = s.decay * i + s.gain * u
+        if braked:
+            return (pos, 0.0, i_next)
+        p, lim = self.p, self.limits
+        for current in (i, i_next):
+            force = p.kf * min(max(current, -lim.clutch_current), lim.clutch_current) - load_force
+            held_by_stop = (pos <= lim.stroke_min and force <= 0.0) or (
+                pos >= lim.stroke_max and force >= 0.0
+            )
+            if abs(force) > p.Fm and not held_by_stop:
+                return None
+        return (pos, 0.0, i_next)
+
+    def _smooth_step(
+        self, s: _Step, x: tuple[float, float, float], u: float, load_force: float
+    ) -> tuple[float, float, float] | None:
+        """A full step if it touches no event, else ``None``."""
+        _pos, v, i = x
+        if abs(v) <= V_STICK or abs(i) > self.limits.clutch_current:
+            return None
+        accel = -(stribeck_force(self.p, v) * math.copysign(1.0, v) + load_force) / self.p.M
+        nxt = self._propagate(s, x, u, accel)
+        if (
+            nxt[1] * v <= 0.0
+            or abs(nxt[2]) > self.limits.clutch_current
+            or not self.limits.stroke_min < nxt[0] < self.limits.stroke_max
+        ):
+            return None
+        return nxt
+
+    def _event_step(
+        self,
+        s: _Step,
+        x: tuple[float, float, float],
+        u: float,
+        load_force: float,
+        braked: bool,
+        breakaway: float = 0.0,
+    ) -> tuple[float, float, float]:
+        """One sub-step through the events; ``breakaway`` (+-1) starts it sliding that way."""
+        p, lim = self.p, self.limits
+        pos, v, i = x
+        i_tx = min(max(i, -lim.clutch_current), lim.clutch_current)
+        drive_force = p.kf * i_tx - load_force
+        at_min = pos <= lim.stroke_min and drive_force <= 0.0
+        at_max = pos >= lim.stroke_max and drive_force >= 0.0
+        if braked or at_min or at_max:
+            # The brake or the end stop takes the drive force.
+            return (pos, 0.0, s.decay * i + s.gain * u)
+        if not breakaway and abs(v) <= V_STICK and abs(drive_force) <= p.Fm:
+            # Stuck: static friction balances the drive force until it exceeds Fm.
+            tau = self._breakaway_time(i, u, load_force, s.h)
+            if tau is None:
+                return (pos, 0.0, s.decay * i + s.gain * u)
+            # Break away inside the sub-step: stuck until tau (current in closed form),
+            # sliding for the rest. Rare (once per stick-slip transition), so the fractional
+            # step's matrices are computed on demand.
+            a = u / p.R
+            i_tau = a + (i - a) * math.exp(-p.R * tau / p.L)
+            heading = math.copysign(1.0, (a - i) * p.kf)  # the way the drive force grows
+            return self._event_step(_Step(p, s.h - tau), (pos, 0.0, i_tau), u, load_force, False, heading)
+        if breakaway:
+            direction, v = breakaway, 0.0
+        elif abs(v) <= V_STICK:
+            direction = math.copysign(1.0, drive_force)
+            v = 0.0
+        else:
+            direction = math.copysign(1.0, v)
+        clutch_slip = p.kf * (i - i_tx)  # force the clutch does not transmit (N)
+        accel = -(stribeck_force(p, v) * direction + load_force + clutch_slip) / p.M
+        pos_n, v_n, i_n = self._propagate(s, (pos, v, i), u, accel)
+        if v_n * direction < 0.0:
+            # Friction cannot reverse the motion: stop at the zero crossing (located by linear
+            # interpolation of v) and let the switch decide the rest of the sub-step.
+            theta = v / (v - v_n) if v else 1.0
+            if theta >= 1.0 or s.h * (1.0 - theta) < 1e-9:
+                v_n = 0.0
+            else:
+                pos_c, _, i_c = self._propagate(_Step(p, theta * s.h), (pos, v, i), u, accel)
+                return self._event_step(_Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked)
+        if pos_n <= lim.stroke_min:
+            pos_n, v_n = lim.stroke_min, max(v_n, 0.0)
+        elif pos_n >= lim.stroke_max:
+            pos_n, v_n = lim.stroke_max, min(v_n, 0.0)
+        return (pos_n, v_n, i_n)
+
+    def _breakaway_time(self, i0: float, u: float, load_force: float, h: float) -> float | None:
+        """When, within ``h``, the stuck current ``i(t) = u/R + (i0 - u/R) exp(-R t / L)``
+        makes ``|kf i - F_load|`` reach ``Fm``; ``None`` if it does not (clutch included)."""
+        p, lim = self.p, self.limits
+        a = u / p.R
+        best = None
+        for sign in (1.0, -1.0):
+            i_star = (load_force + sign * p.Fm) / p.kf if p.kf else math.inf
+            if abs(i_star) > lim.clutch_current or i0 == a:
+                continue
+            ratio = (i_star - a) / (i0 - a)
+            if 0.0 < ratio <= 1.0:
+                t = -p.L / p.R * math.log(ratio)
+                if t <= h and (best is None or t < best):
+                    best = t
+        return best
+
+    @staticmethod
+    def _propagate(
+        s: _Step, x: tuple[float, float, float], u: float, accel: float
+    ) -> tuple[float, float, float]:
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = s.A
+        x0, x1, x2 = x
+        return (
+            a00 * x0 + a01 * x1 + a02 * x2 + s.Bu[0] * u + s.Ea[0] * accel,
+            a10 * x0 + a11 * x1 + a12 * x2 + s.Bu[1] * u + s.Ea[1] * accel,
+            a20 * x0 + a21 * x1 + a22 * x2 + s.Bu[2] * u + s.Ea[2] * accel,
+        )

@@ -1,0 +1,156 @@
+"""The simulated drive: the paper's actuator model integrated between commands."""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import Fault, Measurement, TimeSource
+from drivers.plant import Limits, PlantIntegrator, PlantParams
+
+
+@dataclass(frozen=True, slots=True)
+class SensorConfig:
+    """The position sensor (and current sense) of the simulated drive.
+
+    Attributes
+    ----------
+    noise_std : white position noise, standard deviation (m).
+    resolution : position quantisation step (m); 0 for none.
+    latency : age of a sample when it is read (s).
+    current_noise_std : current-sense noise (A); ``measure_current = false`` reports none.
+    measure_current : whether the drive reports its current.
+    seed : random seed, so simulated runs repeat exactly.
+    """
+
+    noise_std: float = 10e-6
+    resolution: float = 1e-6
+    latency: float = 0.0
+    current_noise_std: float = 0.01
+    measure_current: bool = True
+    seed: int = 1
+
+
+class SimulatedDrive:
+    """A drive whose actuator is :class:`~drivers.plant.PlantIntegrator`.
+
+    The plant advances in whole control periods to the time source's ``now`` whenever the
+    drive is read or commanded, so the same drive serves virtual time (the loop's clock
+    jumps) and real time (the plant follows the wall clock).
+
+    Parameters
+    ----------
+    params, limits : the plant and its envelope; the drive saturates ``u`` to
+        ``+-limits.supply_voltage``.
+    sensor : noise, quantisation, latency and current sensing.
+    dt : integration period (s), normally the loop period.
+    now : the clock's time source (s).
+    x0 : initial true state ``(x, v, i)``.
+    substeps : sub-steps around non-smooth events.
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        params: PlantParams,
+        limits: Limits,
+        sensor: SensorConfig,
+        dt: float,
+        now: TimeSource,
+        x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        substeps: int = 20,
+    ) -> None:
+        self.params = params
+        self.limits = limits
+        self.sensor = sensor
+        self.dt = dt
+        self._now = now
+        self._plant = PlantIntegrator(params, limits, dt, substeps)
+        self._x = x0
+        self._k = 0  # periods integrated; the plant's time is k dt
+        self._u = 0.0
+        self._enabled = False
+        self._rng = np.random.default_rng(sensor.seed)
+        self._noise: list[float] = []
+        self.load_force = 0.0
+        # Samples (t, x, i) kept for the sensor's latency.
+        depth = max(2, math.ceil(sensor.latency / dt) + 2)
+        self._history: collections.deque[tuple[float, float, float]] = collections.deque(
+            [(0.0, x0[0], x0[2])], maxlen=depth
+        )
+
+    # Drive protocol --------------------------------------------------------------------
+    def open(self) -> None:
+        self._k = round(self._now() / self.dt)
+
+    def close(self) -> None:
+        self.disable()
+
+    def enable(self) -> None:
+        self._advance()
+        self._enabled = True
+
+    def disable(self) -> None:
+        self._advance()
+        self._u = 0.0
+        self._enabled = False
+
+    def command(self, voltage: float) -> None:
+        self._advance()
+        v_max = self.limits.supply_voltage
+        self._u = min(max(voltage, -v_max), v_max) if self._enabled else 0.0
+
+    def read(self) -> Measurement:
+        self._advance()
+        t_now = self._k * self.dt
+        t_sample = t_now - self.sensor.latency
+        sample = self._history[0]
+        for entry in reversed(self._history):
+            if entry[0] <= t_sample + 1e-12:
+                sample = entry
+                break
+        if not self._noise:
+            # Drawn in blocks: one numpy call per 1000 reads instead of two per read.
+            self._noise = self._rng.standard_normal(2000).tolist()
+        position = sample[1]
+        s = self.sensor
+        if s.noise_std:
+            position += s.noise_std * self._noise.pop()
+        if s.resolution:
+            position = round(position / s.resolution) * s.resolution
+        current = None
+        if s.measure_current:
+            current = sample[2] + s.current_noise_std * self._noise.pop()
+        return Measurement(
+            t=sample[0], position=position, current=current, faults=self.faults(), age=t_now - sample[0]
+        )
+
+    # Simulation extras -----------------------------------------------------------------
+    def true_state(self) -> tuple[float, float, float]:
+        self._advance()
+        return self._x
+
+    @property
+    def applied_voltage(self) -> float:
+        return self._u
+
+    def faults(self) -> Fault:
+        x, _, i = self._x
+        f = Fault.NONE
+        if abs(i) > self.limits.clutch_current:
+            f |= Fault.OVERCURRENT
+        if x <= self.limits.stroke_min or x >= self.limits.stroke_max:
+            f |= Fault.END_STOP
+        return f
+
+    def _advance(self) -> None:
+        now = self._now()
+        # Whole periods only: the plant is integrated on the loop's grid.
+        while (self._k + 0.5) * self.dt <= now:
+            self._x = self._plant.step(self._x, self._u, load_force=self.load_force, braked=not self._enabled)
+            self._k += 1
+            self._history.append((self._k * self.dt, self._x[0], self._x[2]))

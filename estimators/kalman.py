@@ -1,0 +1,124 @@
+"""Kalman filters (filterpy) that estimate speed and current from position.
+
+Our code builds the filters' matrices from the plant model; filterpy does the filtering.
+
+- ``kf``: linear Kalman filter on the exact ZOH discretisation of ``(A1, B)``. It omits the
+  Coulomb/Stribeck force (at most ``Fm`` = 0.01 N here, 0.2 % of the force at 2.5 A), which
+  it absorbs as process noise on the speed.
+- ``ukf``: unscented Kalman filter whose process model is the full nonlinear plant
+  (:class:`drivers.plant.PlantIntegrator`, stick-slip included).
+- ``none``: the true state of a simulated drive (simulation only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from drivers.base import TrueStateSource
+from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
+
+
+def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
+    """Discrete process noise ``diag(q) dt`` from continuous intensities ``q`` (per second)."""
+    return np.diag(np.asarray(intensity, dtype=float) * dt)
+
+
+class LinearKF:
+    """Linear Kalman filter on the exact discretisation of the paper's linear part."""
+
+    name = "kf"
+
+    def __init__(
+        self,
+        params: PlantParams,
+        dt: float,
+        x0: np.ndarray,
+        P0: tuple[float, float, float],
+        q: tuple[float, float, float],
+        r: float,
+    ) -> None:
+        Ad, Bd, _ = zoh_matrices(params, dt)
+        kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=1)
+        kf.x = np.asarray(x0, dtype=float).reshape(3, 1)
+        kf.F = Ad
+        kf.B = Bd.reshape(3, 1)
+        kf.H = np.array([[1.0, 0.0, 0.0]])
+        kf.P = np.diag(P0)
+        kf.Q = process_noise(q, dt)
+        kf.R = np.array([[r]])
+        self.filter = kf
+        self._u = np.zeros((1, 1))
+
+    def predict(self, u: float) -> None:
+        self._u[0, 0] = u
+        self.filter.predict(u=self._u)
+
+    def update(self, z: float) -> None:
+        self.filter.update(z)
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.filter.x[:, 0]
+
+
+class NonlinearUKF:
+    """Unscented Kalman filter with the full plant (stick-slip friction) as process model."""
+
+    name = "ukf"
+
+    def __init__(
+        self,
+        params: PlantParams,
+        limits: Limits,
+        dt: float,
+        x0: np.ndarray,
+        P0: tuple[float, float, float],
+        q: tuple[float, float, float],
+        r: float,
+        substeps: int = 20,
+    ) -> None:
+        self._plant = PlantIntegrator(params, limits, dt, substeps)
+        points = MerweScaledSigmaPoints(3, alpha=0.1, beta=2.0, kappa=0.0)
+        ukf = UnscentedKalmanFilter(dim_x=3, dim_z=1, dt=dt, hx=self._hx, fx=self._fx, points=points)
+        ukf.x = np.asarray(x0, dtype=float).copy()
+        ukf.P = np.diag(P0)
+        ukf.Q = process_noise(q, dt)
+        ukf.R = np.array([[r]])
+        self.filter = ukf
+
+    def _fx(self, x: np.ndarray, dt: float, u: float = 0.0) -> np.ndarray:
+        return np.array(self._plant.step((float(x[0]), float(x[1]), float(x[2])), u))
+
+    @staticmethod
+    def _hx(x: np.ndarray) -> np.ndarray:
+        return x[:1]
+
+    def predict(self, u: float) -> None:
+        self.filter.predict(u=u)
+
+    def update(self, z: float) -> None:
+        self.filter.update(np.array([z]))
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.filter.x
+
+
+class TrueState:
+    """No estimator: the simulated drive's true state (``--estimator none``)."""
+
+    name = "none"
+
+    def __init__(self, source: TrueStateSource) -> None:
+        self._source = source
+
+    def predict(self, u: float) -> None:
+        pass
+
+    def update(self, z: float) -> None:
+        pass
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array(self._source.true_state())

@@ -1,0 +1,70 @@
+"""Clocks behind the loop: the loop asks for the next tick and never reads wall time itself."""
+
+from __future__ import annotations
+
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    """Ticks every ``dt`` seconds. ``now()`` is seconds since :meth:`start`."""
+
+    dt: float
+    realtime: bool
+
+    def start(self) -> None: ...
+
+    def now(self) -> float: ...
+
+    def wait_tick(self, k: int) -> float:
+        """Block until tick ``k`` (time ``k dt``); return the lateness (s) with which it came."""
+
+
+class VirtualClock:
+    """Deterministic simulated time: tick ``k`` is at exactly ``k dt``, reached at once."""
+
+    realtime = False
+
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
+        self._k = 0
+
+    def start(self) -> None:
+        self._k = 0
+
+    def now(self) -> float:
+        return self._k * self.dt
+
+    def wait_tick(self, k: int) -> float:
+        self._k = k
+        return 0.0
+
+
+class RealTimeClock:
+    """Wall-clock ticks on ``time.monotonic_ns``: sleep, then spin for the last ``spin_s``.
+
+    Deadlines are absolute (``t0 + k dt``), so the loop never drifts; a late tick does not
+    shift the ones after it.
+    """
+
+    realtime = True
+
+    def __init__(self, dt: float, spin_s: float = 200e-6) -> None:
+        self.dt = dt
+        self.spin_s = spin_s
+        self._t0 = 0
+
+    def start(self) -> None:
+        self._t0 = time.monotonic_ns()
+
+    def now(self) -> float:
+        return (time.monotonic_ns() - self._t0) * 1e-9
+
+    def wait_tick(self, k: int) -> float:
+        deadline = self._t0 + round(k * self.dt * 1e9)
+        remaining = (deadline - time.monotonic_ns()) * 1e-9
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while (now := time.monotonic_ns()) < deadline:
+            pass
+        return (now - deadline) * 1e-9

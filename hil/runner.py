@@ -1,0 +1,183 @@
+"""Assemble a bench from its configuration, run a scenario and write the run folder."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drivers.base import Drive, TrueStateSource
+from drivers.simulated import SimulatedDrive
+from estimators.base import Estimator
+from estimators.kalman import LinearKF, NonlinearUKF, TrueState
+from hil.clock import Clock, RealTimeClock, VirtualClock
+from hil.config import Bench, ConfigError, Scenario
+from hil.controllers import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.loop import LoopResult, StopRunError, run_loop
+from hil.metrics import compute_metrics
+from hil.trace import CsvSink, TraceBuffer, TraceSink
+
+
+@dataclass
+class RunOptions:
+    """What ``hil run`` was asked for."""
+
+    controller: str = "fast-sdre"
+    estimator: str = "kf"
+    realtime: bool = False
+    out: Path | None = None
+
+
+@dataclass
+class RunOutcome:
+    out: Path
+    metrics: dict[str, Any]
+    result: LoopResult
+
+
+def make_estimator(name: str, bench: Bench, drive: Drive, x0_measured: float) -> Estimator:
+    """Build an estimator; its initial state from ``bench.toml`` or the first measurement."""
+    e = bench.estimator
+    x0 = np.array(e.initial_state if e.initial_state is not None else (x0_measured, 0.0, 0.0))
+    s = bench.sensor
+    r = e.measurement_noise or max(s.noise_std**2 + s.resolution**2 / 12.0, 1e-14)
+    dt = bench.loop.dt
+    if name == "kf":
+        return LinearKF(bench.plant, dt, x0, e.P0, e.process_noise, r)
+    if name == "ukf":
+        return NonlinearUKF(bench.plant, bench.limits, dt, x0, e.P0, e.process_noise, r, bench.substeps)
+    if name == "none":
+        if not isinstance(drive, TrueStateSource):
+            raise ConfigError(f"--estimator none needs a simulated drive, not {drive.name!r}")
+        return TrueState(drive)
+    raise ConfigError(f"unknown estimator {name!r}")
+
+
+def horizon_for(scenario: Scenario) -> float:
+    return max((m.tf for m in scenario.moves), default=1.0)
+
+
+def build_controller(scenario: Scenario, name: str) -> Controller:
+    bench = scenario.bench
+    if scenario.is_open_loop:
+        return OpenLoop(scenario.open_loop)
+    return make_controller(
+        name, bench.plant, bench.controller, bench.loop.dt, horizon_for(scenario), bench.limits.supply_voltage
+    )
+
+
+def new_run_dir(root: Path, scenario: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for n in range(1000):
+        path = root / (f"{stamp}-{scenario}" + (f"-{n}" if n else ""))
+        if not path.exists():
+            return path
+    raise ConfigError(f"{root}: cannot make a new run folder")
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """SIGTERM (and SIGINT) end the run through the loop's safe stop, not mid-step."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise StopRunError(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def run_scenario(
+    scenario: Scenario,
+    options: RunOptions,
+    *,
+    drive_factory: Callable[[Clock], Drive] | None = None,
+    extra_sinks: list[TraceSink] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> RunOutcome:
+    """Run one scenario and write ``trace.csv`` and ``metrics.json`` into the run folder."""
+    bench = scenario.bench
+    dt = bench.loop.dt
+    out = options.out or new_run_dir(Path("runs"), scenario.name)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{out}: cannot create the run folder: {exc}") from None
+    clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if options.realtime else VirtualClock(dt)
+    if drive_factory is None:
+        drive: Drive = SimulatedDrive(
+            bench.plant, bench.limits, bench.sensor, dt, clock.now, scenario.initial_state, bench.substeps
+        )
+    else:
+        drive = drive_factory(clock)
+    truth = drive if isinstance(drive, TrueStateSource) else None
+    # A 3x3 Riccati solve is ~30x slower with multi-threaded BLAS: one thread in the loop.
+    with threadpool_limits(limits=1), stop_on_signals():
+        controller = build_controller(scenario, options.controller)
+        design = _feasibility_design(scenario, controller)
+        if options.estimator == "none" and truth is None:
+            raise ConfigError(f"--estimator none needs a simulated drive, not {drive.name!r}")
+        trace = TraceBuffer()
+        trace.sinks.append(CsvSink(out / "trace.csv"))
+        trace.sinks.extend(extra_sinks or [])
+        result = run_loop(
+            scenario,
+            drive,
+            lambda m: make_estimator(options.estimator, bench, drive, m.position),
+            controller,
+            clock,
+            trace,
+            truth=truth,
+            on_progress=on_progress,
+        )
+        metrics = compute_metrics(
+            scenario, controller.name, options.estimator, drive.name, trace, result, design
+        )
+    metrics["notes"] = list(scenario.notes)
+    write_json(out / "metrics.json", metrics)
+    return RunOutcome(out, metrics, result)
+
+
+def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
+    """The fast-SDRE design used for feasibility (shares tables with the run's, if it is one)."""
+    if scenario.is_open_loop:
+        return None
+    bench = scenario.bench
+    if isinstance(controller, FastSDRE):
+        design = FastSDRE(controller.sdc, controller.weights, controller.dt, controller.horizon)
+        design._tables = controller._tables  # one backward solve serves both
+        return design
+    sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
+    return FastSDRE(sdc, bench.controller.weights, bench.loop.dt, horizon_for(scenario))
+
+
+def _clean(value: Any) -> Any:
+    """JSON has no NaN: write ``null`` for a value that is not a number."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write atomically: a reader never sees half a file."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    tmp.replace(path)

@@ -1,0 +1,127 @@
+"""The run's trace: a chunked in-memory table the loop fills, and the sinks that drain it.
+
+The loop writes one row per period into preallocated numpy chunks (a few array stores);
+full chunks go to the sinks *after* the period's command has been sent, so recording is
+never on the path from measurement to command. A sink that fails is reported and dropped;
+it never stops the actuator's safe stop.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+
+#: Columns of ``trace.csv`` (SI units: s, m, m/s, A, V, m, m, m, m/s, A).
+TRACE_COLUMNS = ("t", "x", "v", "i", "u", "target", "x_meas", "x_hat", "v_hat", "i_hat")
+#: Extra per-period columns kept for metrics and the recording.
+EXTRA_COLUMNS = ("i_meas", "jitter_us", "step_us", "estimator_us", "controller_us")
+COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS
+INDEX = {name: n for n, name in enumerate(COLUMNS)}
+
+
+class TraceSink(Protocol):
+    """Receives full chunks of rows, ``(rows, len(COLUMNS))`` arrays, in order."""
+
+    def write_rows(self, rows: np.ndarray) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class TraceBuffer:
+    """Rows of :data:`COLUMNS`; ``NaN`` marks a value the drive does not know.
+
+    Parameters
+    ----------
+    chunk_rows : rows per chunk handed to the sinks.
+    keep : keep all rows in memory for metrics (the soak run turns it off).
+    """
+
+    def __init__(self, chunk_rows: int = 250, keep: bool = True) -> None:
+        self.chunk_rows = chunk_rows
+        self.keep = keep
+        self.sinks: list[TraceSink] = []
+        self.errors: list[str] = []
+        self._chunks: list[np.ndarray] = []
+        self._chunk = np.full((chunk_rows, len(COLUMNS)), np.nan)
+        self._n = 0
+        self.rows_written = 0
+
+    def append(self, row: tuple[float, ...]) -> bool:
+        """Add a row of :data:`COLUMNS`; return True when a chunk is full and :meth:`flush` is due."""
+        self._chunk[self._n] = row
+        self._n += 1
+        return self._n == self.chunk_rows
+
+    def flush(self) -> None:
+        """Hand the filled rows to the sinks and start a new chunk."""
+        if self._n == 0:
+            return
+        rows = self._chunk[: self._n]
+        for sink in list(self.sinks):
+            try:
+                sink.write_rows(rows)
+            except Exception as exc:
+                self.errors.append(f"{type(sink).__name__}: {exc}")
+                self.sinks.remove(sink)
+        self.rows_written += self._n
+        if self.keep:
+            self._chunks.append(rows.copy())
+        self._chunk = np.full((self.chunk_rows, len(COLUMNS)), np.nan)
+        self._n = 0
+
+    def close(self) -> None:
+        self.flush()
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:
+                self.errors.append(f"{type(sink).__name__}: {exc}")
+
+    def table(self) -> np.ndarray:
+        """All committed rows as one array (flushed ones and the open chunk)."""
+        parts = [*self._chunks, self._chunk[: self._n]]
+        return np.vstack(parts) if parts else np.empty((0, len(COLUMNS)))
+
+    def column(self, name: str) -> np.ndarray:
+        return self.table()[:, INDEX[name]]
+
+
+class CsvSink:
+    """Writes ``trace.csv`` as chunks arrive; every row on disk is complete.
+
+    pyarrow formats the numbers (shortest round-trip form, NaN as an empty cell), about 5x
+    faster than Python's ``repr`` per value.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._file.write((",".join(TRACE_COLUMNS) + "\n").encode())
+        self._n = len(TRACE_COLUMNS)
+        self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        table = pa.table(
+            {name: pa.array(rows[:, n], from_pandas=True) for n, name in enumerate(TRACE_COLUMNS)}
+        )
+        pa_csv.write_csv(table, self._file, self._options)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_trace_csv(path: Path) -> dict[str, np.ndarray]:
+    """Read a ``trace.csv`` back into columns (empty cells become NaN)."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = [[float(v) if v else math.nan for v in row] for row in reader]
+    data = np.array(rows, dtype=float).reshape(-1, len(header))
+    return {name: data[:, n] for n, name in enumerate(header)}

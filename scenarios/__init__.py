@@ -1,0 +1,1 @@
+"""Scenario files (``*.toml``), shipped with the package so ``hil run NAME`` finds them."""
