@@ -92,7 +92,7 @@ class Limits:
     stroke_min: float = -0.01
     stroke_max: float = 0.15
     supply_voltage: float = 24.0
-    clutch_current: float = 10.0
+    clutch_current: float = 15.0
 
 
 def stribeck_force(p: PlantParams, v: float) -> float:
@@ -307,7 +307,9 @@ class PlantIntegrator:
                 v_n = 0.0
             else:
                 pos_c, _, i_c = self._propagate(_Step(p, theta * s.h), (pos, v, i), u, accel)
-                return self._event_step(_Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked)
+                return self._event_step(
+                    _Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked
+                )
         if pos_n <= lim.stroke_min:
             pos_n, v_n = lim.stroke_min, max(v_n, 0.0)
         elif pos_n >= lim.stroke_max:

@@ -108,11 +108,12 @@ class SimulatedDrive:
         self._advance()
         t_now = self._k * self.dt
         t_sample = t_now - self.sensor.latency
-        sample = self._history[0]
-        for entry in reversed(self._history):
-            if entry[0] <= t_sample + 1e-12:
+        sample = self._history[-1]
+        if self.sensor.latency:
+            for entry in reversed(self._history):
                 sample = entry
-                break
+                if entry[0] <= t_sample + 1e-12:
+                    break
         if not self._noise:
             # Drawn in blocks: one numpy call per 1000 reads instead of two per read.
             self._noise = self._rng.standard_normal(2000).tolist()

@@ -25,9 +25,16 @@ def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarra
 
 
 class LinearKF:
-    """Linear Kalman filter on the exact discretisation of the paper's linear part."""
+    """Linear Kalman filter on the exact discretisation of the paper's linear part.
+
+    The model is time-invariant, so the gain converges (in about 50 periods here). Once it
+    changes by less than ``steady_tol`` (relative) in a period, the filter switches to
+    filterpy's steady-state ``predict_steadystate``/``update_steadystate`` (x only; the
+    converged P and K are kept): 7 us per period instead of 28 us.
+    """
 
     name = "kf"
+    steady_tol = 1e-9
 
     def __init__(
         self,
@@ -49,13 +56,30 @@ class LinearKF:
         kf.R = np.array([[r]])
         self.filter = kf
         self._u = np.zeros((1, 1))
+        self._K = np.zeros((3, 1))
+        self.steady = False
+        self.steady_after: int | None = None
+        self._updates = 0
 
     def predict(self, u: float) -> None:
         self._u[0, 0] = u
-        self.filter.predict(u=self._u)
+        if self.steady:
+            self.filter.predict_steadystate(u=self._u)
+        else:
+            self.filter.predict(u=self._u)
 
     def update(self, z: float) -> None:
-        self.filter.update(z)
+        f = self.filter
+        if self.steady:
+            f.update_steadystate(z)
+            return
+        f.update(z)
+        self._updates += 1
+        change = np.abs(f.K - self._K).max() / max(np.abs(f.K).max(), 1e-300)
+        self._K = f.K.copy()
+        if change < self.steady_tol:
+            self.steady = True
+            self.steady_after = self._updates
 
     @property
     def state(self) -> np.ndarray:

@@ -19,7 +19,7 @@ from hil.config import (
     resolve_scenario,
     scenario_names,
 )
-from hil.riccati import DesignError
+from hil.riccati import DesignError, check_weights
 from hil.tomlcheck import Table, load_toml
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -90,6 +90,9 @@ def run(
     scen = load_scenario(scenario, bench)
     for note in scen.notes:
         click.echo(f"note: {note}")
+    w = scen.bench.controller.weights
+    for warning in check_weights(w.Q, w.R, w.S):
+        click.echo(f"warning: {warning}")
     options = RunOptions(controller=controller, estimator=estimator, realtime=realtime, out=out)
     n_steps = round(scen.duration * scen.bench.loop.rate_hz)
     if realtime:

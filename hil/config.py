@@ -80,12 +80,15 @@ class ControllerConfig:
         reference trajectory.
     sdc_v_min : speed (m/s) below which the friction SDC entry is frozen (see
         :func:`drivers.plant.friction_sdc`).
+    arrival_tolerance : a move is feasible when its nominal run ends this close (m) to the
+        target at ``t_f`` (see :mod:`hil.feasibility`).
     """
 
     weights: Weights
-    sdre_position_weight: float = 1e5
-    pid: tuple[float, float, float] = (4000.0, 2000.0, 300.0)
+    sdre_position_weight: float = 1e6
+    pid: tuple[float, float, float] = (12000.0, 20000.0, 1500.0)
     sdc_v_min: float = 1e-3
+    arrival_tolerance: float = 0.5e-3
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +279,7 @@ def parse_controller(t: Table, base: ControllerConfig, plant: PlantParams) -> Co
         sdre_position_weight=t.number("sdre_position_weight", base.sdre_position_weight, positive=True),
         pid=tuple(t.numbers("pid", list(base.pid), length=3)),  # type: ignore[arg-type]
         sdc_v_min=t.number("sdc_v_min", base.sdc_v_min, positive=True),
+        arrival_tolerance=t.number("arrival_tolerance", base.arrival_tolerance, positive=True),
     )
     t.done()
     return config

@@ -94,23 +94,29 @@ class FastSDRE:
         self.k2_active = any(abs(self._k2_row[r]) > 0.0 for r in sdc.a2_rows)
         Q_hold = weights.Q + np.diag([weights.hold_position_weight, 0.0, 0.0])
         self.hold_gain = (self.Rinv_BT @ care(sdc.A1, sdc.B, Q_hold, weights.R))[0]
-        self._tables: dict[bytes, np.ndarray] = {}
-        self._gain_rows: dict[int, list[tuple[float, float, float]]] = {}
+        self._tables: dict[bytes, list[tuple[float, float, float]]] = {}
         self._move: Move | None = None
         self._x_ref = np.zeros(3)
         self._target = 0.0
         self._gains: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
         self._hold = tuple(float(g) for g in self.hold_gain)
+        # The backward solve happens here, at design time, not in the loop's first period. A
+        # target-dependent terminal condition (A2 depending on position) would be solved at
+        # its first plan instead.
+        self.gain_table(self.terminal_condition(np.zeros(3)), horizon)
 
-    def gain_table(self, K_final: np.ndarray, horizon: float) -> np.ndarray:
-        """Gains ``R^-1 B^T K1`` by time-to-go (rows of 3), from one backward DRE solve."""
+    def gain_table(self, K_final: np.ndarray, horizon: float) -> list[tuple[float, float, float]]:
+        """Gains ``R^-1 B^T K1`` by time-to-go, from one backward DRE solve (cached).
+
+        Rows are plain tuples: indexing them in the loop is several times cheaper than numpy.
+        """
         key = np.asarray(K_final, dtype=float).tobytes()
-        table = self._tables.get(key)
-        if table is None or (table.shape[0] - 1) * self.dt < horizon - 1e-9:
+        rows = self._tables.get(key)
+        if rows is None or (len(rows) - 1) * self.dt < horizon - 1e-9:
             K = dre_backward(self.sdc.A1, self.G, self.weights.Q, K_final, horizon, self.dt)
-            table = np.einsum("j,tjk->tk", self.Rinv_BT[0], K)
-            self._tables[key] = table
-        return table
+            rows = [tuple(g) for g in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
+            self._tables[key] = rows
+        return rows
 
     def terminal_condition(self, x_ref: np.ndarray) -> np.ndarray:
         """``K1(t_f) = S - G^+ A2(x(t_f))`` (text after eq. 24), at the target state."""
@@ -120,11 +126,7 @@ class FastSDRE:
         self._move = move
         self._target = move.target
         self._x_ref = np.array([move.target, 0.0, 0.0])
-        table = self.gain_table(self.terminal_condition(self._x_ref), max(move.tf, self.horizon))
-        # Plain tuples: indexing them in the loop is several times cheaper than numpy rows.
-        self._gains = self._gain_rows.get(id(table)) or self._gain_rows.setdefault(
-            id(table), [tuple(row) for row in table.tolist()]
-        )
+        self._gains = self.gain_table(self.terminal_condition(self._x_ref), max(move.tf, self.horizon))
 
     def command(self, t: float, x_hat: np.ndarray) -> float:
         move = self._move
@@ -185,16 +187,21 @@ def minimum_jerk(s: float) -> tuple[float, float]:
 
 
 class PID:
-    """Position PID on a minimum-jerk reference from the start to the target in ``t_f``.
+    """Position PID on a minimum-jerk reference, with the model's speed feedforward.
 
-    ``u = kp e + ki int(e) + kd e'`` with ``e = r - x_hat``; the integrator stops while the
-    command is saturated (conditional anti-windup).
+    ``u = kff r' + kp e + ki int(e) + kd e'`` with ``e = r - x_hat`` and the steady-state
+    volts per metre-per-second ``kff = (R beta + kf ke) / kf`` of eq. (5): what an industrial
+    position drive does. The integrator stops while the command is saturated (conditional
+    anti-windup).
     """
 
     name = "pid"
 
-    def __init__(self, gains: tuple[float, float, float], dt: float, u_max: float) -> None:
+    def __init__(
+        self, gains: tuple[float, float, float], params: PlantParams, dt: float, u_max: float
+    ) -> None:
         self.kp, self.ki, self.kd = gains
+        self.kff = (params.R * params.beta + params.kf * params.ke) / params.kf if params.kf else 0.0
         self.dt = dt
         self.u_max = u_max
         self._integral = 0.0
@@ -211,9 +218,10 @@ class PID:
             return 0.0
         shape, rate = minimum_jerk((t - move.t_start) / move.tf)
         span = move.target - self._start
+        r_dot = span * rate / move.tf
         e = self._start + span * shape - x_hat[0]
-        de = span * rate / move.tf - x_hat[1]
-        u = self.kp * e + self.ki * self._integral + self.kd * de
+        de = r_dot - x_hat[1]
+        u = self.kff * r_dot + self.kp * e + self.ki * self._integral + self.kd * de
         if abs(u) < self.u_max:
             self._integral += e * self.dt
         return u
@@ -250,5 +258,5 @@ def make_controller(
     if name == "sdre":
         return ClassicSDRE(actuator_sdc(params, config.sdc_v_min), w, config.sdre_position_weight)
     if name == "pid":
-        return PID(config.pid, dt, u_max)
+        return PID(config.pid, params, dt, u_max)
     raise ValueError(f"unknown controller {name!r}")

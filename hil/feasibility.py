@@ -1,14 +1,18 @@
 """Is a move's ``t_f`` reachable within the supply and clutch limits, and what is the fastest?
 
 The answer is for the paper's controller: the fast SDRE's nominal move (true state, no
-noise, no saturation) on the full plant model. A ``t_f`` is feasible when that move's peak
-voltage stays within ``supply_voltage`` and its peak current within ``clutch_current``.
-Peak voltage falls monotonically as ``t_f`` grows, so the fastest feasible ``t_f`` is found
-by bisection.
+noise) on the full plant model, with the command saturated at ``supply_voltage`` as the
+drive does. A ``t_f`` is feasible when that move arrives within ``tolerance`` of the target
+at ``t_f`` and its current never exceeds ``clutch_current`` (the clutch would slip). The
+unsaturated peak voltage is reported too: with the paper's weights it is often a
+last-millisecond braking kick that saturation costs nothing, which is why feasibility is
+judged on arrival rather than on peak voltage. Arrival error grows as ``t_f`` shrinks, so
+the fastest feasible ``t_f`` is found by bisection.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,15 +26,15 @@ _MAX_TF = 120.0
 
 @dataclass(frozen=True)
 class NominalMove:
-    """Peaks of a nominal move: voltage (V), current (A); and its final error (m)."""
+    """A nominal move: peak demanded voltage (V), peak current (A), error at ``t_f`` (m)."""
 
     tf: float
     peak_voltage: float
     peak_current: float
     final_error: float
 
-    def within(self, limits: Limits) -> bool:
-        return self.peak_voltage <= limits.supply_voltage and self.peak_current <= limits.clutch_current
+    def feasible(self, limits: Limits, tolerance: float) -> bool:
+        return self.final_error <= tolerance and self.peak_current <= limits.clutch_current
 
 
 def nominal_move(
@@ -42,17 +46,18 @@ def nominal_move(
     tf: float,
     substeps: int = 20,
 ) -> NominalMove:
-    """Simulate the unsaturated fast-SDRE move from ``x0`` to ``target`` in ``tf`` seconds."""
+    """Simulate the fast-SDRE move from ``x0`` to ``target`` in ``tf`` seconds, saturated."""
     dt = controller.dt
-    free = Limits(limits.stroke_min - 1.0, limits.stroke_max + 1.0, np.inf, np.inf)
-    plant = PlantIntegrator(params, free, dt, substeps)
+    # No clutch, so that a current beyond it is seen rather than clipped.
+    plant = PlantIntegrator(params, dataclasses.replace(limits, clutch_current=np.inf), dt, substeps)
     controller.plan(Move(0.0, target, tf), np.array(x0))
     x = x0
     u_peak = i_peak = 0.0
+    u_max = limits.supply_voltage
     for k in range(round(tf / dt)):
         u = controller.command(k * dt, np.array(x))
         u_peak = max(u_peak, abs(u))
-        x = plant.step(x, u)
+        x = plant.step(x, min(max(u, -u_max), u_max))
         i_peak = max(i_peak, abs(x[2]))
     return NominalMove(tf, u_peak, i_peak, abs(x[0] - target))
 
@@ -64,13 +69,14 @@ def fastest_feasible_tf(
     x0: tuple[float, float, float],
     target: float,
     tf_guess: float,
+    tolerance: float,
     substeps: int = 20,
     rel_tol: float = 0.01,
 ) -> float | None:
-    """Smallest ``t_f`` whose nominal move respects the limits (``None``: none below 120 s)."""
+    """Smallest feasible ``t_f`` to 1 % (``None``: none below 120 s)."""
 
     def ok(tf: float) -> bool:
-        return nominal_move(controller, params, limits, x0, target, tf, substeps).within(limits)
+        return nominal_move(controller, params, limits, x0, target, tf, substeps).feasible(limits, tolerance)
 
     lo, hi = 0.0, tf_guess
     while not ok(hi):

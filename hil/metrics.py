@@ -80,17 +80,15 @@ def compute_metrics(
             entry["cost_j"] = move_cost(t, x, u, m, w.Q, w.R, w.S, dt)
         if design is not None:
             start = int(np.argmin(np.abs(t - m.t_start)))
-            x0 = (
-                (col["x"] if has_truth else col["x_hat"])[start],
-                (col["v"] if has_truth else col["v_hat"])[start],
-                (col["i"] if has_truth else col["i_hat"])[start],
-            )
-            x0 = tuple(float(v) for v in x0)
+            src = ("x", "v", "i") if has_truth else ("x_hat", "v_hat", "i_hat")
+            x0 = (float(col[src[0]][start]), float(col[src[1]][start]), float(col[src[2]][start]))
+            tol = bench.controller.arrival_tolerance
             nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
             entry["nominal_peak_voltage_v"] = nominal.peak_voltage
-            entry["tf_feasible"] = nominal.within(bench.limits)
+            entry["nominal_final_error_m"] = nominal.final_error
+            entry["tf_feasible"] = nominal.feasible(bench.limits, tol)
             entry["min_feasible_tf_s"] = fastest_feasible_tf(
-                design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps
+                design, bench.plant, bench.limits, x0, m.target, m.tf, tol, bench.substeps
             )
         moves.append(entry)
 

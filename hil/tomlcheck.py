@@ -167,6 +167,9 @@ class Table:
         """Reject every key that was not read: a misspelt key must not be silently ignored."""
         for key in self.data:
             if key not in self._seen:
-                close = difflib.get_close_matches(key, sorted(self._seen), n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
+                known = sorted(self._seen)
+                close = difflib.get_close_matches(key, known, n=1, cutoff=0.5) or [
+                    k for k in known if key.lower().startswith(k.lower())
+                ]
+                hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
                 raise self.error(self.key_name(key), f"unknown key{hint}")

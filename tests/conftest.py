@@ -26,4 +26,6 @@ def quiet_bench(bench):
     """The default bench with an ideal sensor (no noise, no quantisation)."""
     import dataclasses
 
-    return bench.replace(sensor=dataclasses.replace(bench.sensor, noise_std=0.0, resolution=0.0, current_noise_std=0.0))
+    return bench.replace(
+        sensor=dataclasses.replace(bench.sensor, noise_std=0.0, resolution=0.0, current_noise_std=0.0)
+    )

@@ -6,7 +6,17 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-TABLE1 = {"M": 0.25, "kf": 0.02, "Fc": 0.005, "Fm": 0.01, "alpha": 2.0, "beta": 1.4, "R": 9.75, "L": 2.4e-3, "ke": 0.75}
+TABLE1 = {
+    "M": 0.25,
+    "kf": 0.02,
+    "Fc": 0.005,
+    "Fm": 0.01,
+    "alpha": 2.0,
+    "beta": 1.4,
+    "R": 9.75,
+    "L": 2.4e-3,
+    "ke": 0.75,
+}
 
 
 def open_loop_step(u: float, x0: float, t_end: float, p: dict[str, float] = TABLE1):
@@ -17,17 +27,21 @@ def open_loop_step(u: float, x0: float, t_end: float, p: dict[str, float] = TABL
     one direction, ``sign(v) = sign(u)``, and Radau integrates the smooth ODE at tight
     tolerances. Returns a callable ``t -> [x, v, i]``.
     """
-    M, kf, Fc, Fm, al, beta, R, L, ke = (p[k] for k in ("M", "kf", "Fc", "Fm", "alpha", "beta", "R", "L", "ke"))
+    M, kf, Fc, Fm, al, beta, R, L, ke = (
+        p[k] for k in ("M", "kf", "Fc", "Fm", "alpha", "beta", "R", "L", "ke")
+    )
     s = np.sign(u)
     t_slip = -L / R * np.log(1.0 - Fm * R / (kf * abs(u)))
 
     def rhs(t, y):
-        x, v, i = y
+        _x, v, i = y
         fcm = Fc + (Fm - Fc) * np.exp(-al * abs(v))
         return [v, (kf * i - fcm * s - beta * v) / M, (u - ke * v - R * i) / L]
 
     i_slip = u / R * (1.0 - np.exp(-R * t_slip / L))
-    sol = solve_ivp(rhs, [t_slip, t_end], [x0, 0.0, i_slip], method="Radau", rtol=1e-11, atol=1e-13, dense_output=True)
+    sol = solve_ivp(
+        rhs, [t_slip, t_end], [x0, 0.0, i_slip], method="Radau", rtol=1e-11, atol=1e-13, dense_output=True
+    )
 
     def at(t):
         t = np.atleast_1d(t)

@@ -111,7 +111,7 @@ def test_slip_clutch_limits_transmitted_force():
     xs = simulate(p, lim, (0.0, 0.0, 5.0), lambda t: 100.0, 1000, load=load)
 
     def rhs(t, y):
-        x, v, i = y
+        _x, v, i = y
         fcm = p.Fc + (p.Fm - p.Fc) * np.exp(-p.alpha * abs(v))
         f_tx = p.kf * np.clip(i, -lim.clutch_current, lim.clutch_current)
         return [v, (f_tx - fcm * np.sign(v) - p.beta * v - load) / p.M, (100.0 - p.ke * v - p.R * i) / p.L]

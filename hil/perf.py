@@ -1,0 +1,136 @@
+"""``hil perf``: the benchmarks, measured side by side in one run on this machine."""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from hil.config import Bench, Move, load_bench, load_scenario
+from hil.controllers import ClassicSDRE, FastSDRE, actuator_sdc
+from hil.runner import RunOptions, make_estimator, run_scenario
+
+
+def _stats(samples_ns: list[int]) -> tuple[float, float]:
+    a = np.asarray(samples_ns) * 1e-3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def _interleaved(cases: dict[str, Callable[[int], None]], repeats: int) -> dict[str, tuple[float, float]]:
+    """Time each case ``repeats`` times, interleaving them so that load affects all alike."""
+    samples: dict[str, list[int]] = {name: [] for name in cases}
+    perf = time.perf_counter_ns
+    for n in range(repeats):
+        for name, case in cases.items():
+            t0 = perf()
+            case(n)
+            samples[name].append(perf() - t0)
+    return {name: _stats(s) for name, s in samples.items()}
+
+
+def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]]:
+    """Controller steps (fast vs classic SDRE) and the fast-SDRE + KF period."""
+    dt = bench.loop.dt
+    sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
+    w = bench.controller.weights
+    fast = FastSDRE(sdc, w, dt, 3.0)
+    classic = ClassicSDRE(sdc, w, bench.controller.sdre_position_weight)
+    move = Move(0.0, 0.0, 3.0)
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(repeats, 3)) * [0.05, 0.05, 2.0]
+    fast.plan(move, states[0])
+    classic.plan(move, states[0])
+    kf = make_estimator("kf", bench, _NoDrive(), 0.1)
+    kf_fast = FastSDRE(sdc, w, dt, 3.0)
+    kf_fast.plan(move, states[0])
+    z = 0.1 + 1e-5 * rng.standard_normal(repeats)
+
+    def kf_period(n: int) -> None:
+        kf.predict(1.0)
+        kf.update(z[n])
+        kf_fast.command((n % 3000) * dt, kf.state)
+
+    return _interleaved(
+        {
+            "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
+            "classic sdre step": lambda n: classic.command(0.0, states[n]),
+            "fast-sdre + kf period": kf_period,
+            "fast-sdre plan (re-plan, table hit)": lambda n: fast.plan(move, states[n]),
+        },
+        repeats,
+    )
+
+
+class _NoDrive:
+    name = "none"
+
+
+def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, float]]:
+    """Virtual-time ``paper-tf3`` at 1 kHz on the accurate plant: real-time factor per run."""
+    scenario = load_scenario("paper-tf3", bench)
+    out: dict[str, tuple[float, float]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        factors: dict[str, list[float]] = {"kf": [], "none": []}
+        for _ in range(runs):
+            for est in factors:
+                outcome = run_scenario(scenario, RunOptions(estimator=est, out=Path(tmp) / est))
+                factors[est].append(scenario.duration / outcome.metrics["wall_s"])
+    for est, f in factors.items():
+        a = np.asarray(f)
+        out[f"paper-tf3 virtual time, estimator {est}"] = (float(np.median(a)), float(np.percentile(a, 1)))
+    return out
+
+
+def realtime_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
+    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive."""
+    from hil.config import Scenario
+
+    scenario = Scenario(
+        name="perf-realtime",
+        description="real-time loop benchmark",
+        duration=seconds,
+        initial_state=(0.1, 0.0, 0.0),
+        moves=tuple(
+            Move(t, 0.02 if n % 2 == 0 else 0.1, 1.5) for n, t in enumerate(np.arange(0.0, seconds, 2.0))
+        ),
+        open_loop=(),
+        bench=bench.replace(limits=dataclasses.replace(bench.limits, supply_voltage=100.0)),
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        m = run_scenario(scenario, RunOptions(realtime=True, out=Path(tmp))).metrics
+    loop, steps = m["loop"], m["step_time_us"]
+    return {
+        "steps": loop["steps"],
+        "overruns": loop["overruns"],
+        "jitter_p50_us": loop["jitter_p50_us"],
+        "jitter_p99_us": loop["jitter_p99_us"],
+        "jitter_max_us": loop["jitter_max_us"],
+        "controller_p99_us": steps["controller_p99"],
+        "estimator_p99_us": steps["estimator_p99"],
+    }
+
+
+def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7) -> None:
+    bench = load_bench()
+    with threadpool_limits(limits=1):
+        click.echo(f"micro-benchmarks, {repeats} samples each, interleaved (median / p99, us):")
+        steps = step_benchmarks(bench, repeats)
+        for name, (med, p99) in steps.items():
+            click.echo(f"  {name:<38} {med:9.2f} / {p99:9.2f}")
+        ratio_med = steps["classic sdre step"][0] / steps["fast-sdre step"][0]
+        ratio_p99 = steps["classic sdre step"][1] / steps["fast-sdre step"][1]
+        click.echo(f"  classic / fast step time: {ratio_med:.0f}x at the median, {ratio_p99:.0f}x at p99")
+        click.echo(f"virtual-time simulation, {sim_runs} runs each (real-time factor: median / worst 1 %):")
+        for name, (med, low) in simulation_benchmark(bench, sim_runs).items():
+            click.echo(f"  {name:<38} {med:9.0f}x / {low:7.0f}x")
+    click.echo(
+        f"real-time loop at {bench.loop.rate_hz:g} Hz for {seconds:g} s (fast-sdre + kf, simulated drive):"
+    )
+    for key, value in realtime_benchmark(bench, seconds).items():
+        click.echo(f"  {key:<38} {value:9.2f}" if isinstance(value, float) else f"  {key:<38} {value:9d}")

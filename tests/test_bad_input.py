@@ -1,0 +1,138 @@
+"""Bad input: one clear line naming file and key, exit status 2, never a traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.trace import TRACE_COLUMNS, read_trace_csv
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = (ROOT / "bench.toml").read_text()
+
+
+def hil(*args: str, cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "hil.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def bench_with(tmp_path: Path, old: str, new: str) -> Path:
+    assert old in BENCH
+    path = tmp_path / "bench.toml"
+    path.write_text(BENCH.replace(old, new, 1))
+    return path
+
+
+BAD_BENCHES = [
+    ("M = 0.25 ", "M = -0.25 ", "plant.M: must be positive"),
+    ("R = 9.75 ", "R = 0.0 ", "plant.R: must be positive"),
+    ("M = 0.25 ", "Mass = 0.25 ", "plant.Mass: unknown key; did you mean 'M'?"),
+    ("M = 0.25 ", 'M = "heavy" ', "plant.M: must be a number"),
+    ('R = ["1/R"]', "R = [0.0]", "R must be symmetric positive definite"),
+    ('R = ["1/R"]', "R = [-2.0]", "R must be symmetric positive definite"),
+    ("kf = 0.02 ", "kf = 0.0 ", "not controllable"),
+    ("rate_hz = 1000.0", "rate_hz = 0", "loop.rate_hz: must be positive"),
+    ("[loop]", "[loop\n", "not valid TOML"),
+    ('Q = [0, "beta", "R"]', 'Q = [0, "gamma", "R"]', "unknown symbol 'gamma'"),
+    ("S = [1e9, 1e6, 0]", "S = [1e9, 1e6]", "controller.S: must be 3 rows of 3 numbers"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), BAD_BENCHES)
+def test_bad_bench_is_one_line_exit_2(tmp_path, old, new, message):
+    path = bench_with(tmp_path, old, new)
+    r = hil("run", "paper-tf2", "--bench", str(path), cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr
+    assert str(path) in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_unknown_scenario(tmp_path):
+    r = hil("run", "paper-tf9", cwd=tmp_path)
+    assert r.returncode == 2 and "unknown scenario" in r.stderr and "paper-tf2" in r.stderr
+
+
+BAD_SCENARIOS = [
+    ("duration = -1\n[[moves]]\ntarget = 0.0\ntf = 1\n", "duration: must be positive"),
+    ("duration = 1\n[[moves]]\ntarget = 0.5\ntf = 1\n", "outside the stroke"),
+    ("duration = 1\n[[moves]]\ntarget = 0.0\ntf = 1\nspeed = 3\n", "moves[0].speed: unknown key"),
+    ("duration = 1\n", "needs [[moves]]"),
+    ("duration = 1\n[[moves]]\ntarget = 0.0\n", "moves[0].tf: is required"),
+    (
+        "duration = 1\ninitial_state = [0.1, 0]\n[[moves]]\ntarget = 0.0\ntf = 1\n",
+        "initial_state: must have 3",
+    ),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_SCENARIOS)
+def test_bad_scenario_is_one_line_exit_2(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    r = hil("run", str(path), cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.text(max_size=200))
+def test_random_scenario_text_never_raises(tmp_path, text):
+    """Any text as a scenario: a ConfigError or a parsed scenario, never another exception."""
+    from hil.config import ConfigError, load_bench, parse_scenario
+    from hil.tomlcheck import Table, load_toml
+
+    path = tmp_path / "fuzz.toml"
+    path.write_bytes(text.encode("utf-8", "surrogatepass"))  # invalid UTF-8 included
+    try:
+        parse_scenario(Table(load_toml(path), path), "fuzz", load_bench(ROOT / "bench.toml"))
+    except ConfigError as exc:
+        assert str(exc).startswith(str(path))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
+    """Kill a real-time run mid-move: the drive ends at 0 V and the files are complete."""
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "run", "paper-tf3", "--realtime", "--out", str(out)],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 30
+    # Wait until the loop has written rows, then interrupt it mid-move.
+    while time.monotonic() < deadline:
+        trace = out / "trace.csv"
+        if trace.exists() and trace.stat().st_size > 20_000:
+            break
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["end_reason"].startswith("interrupted")
+    tr = read_trace_csv(out / "trace.csv")
+    assert tuple(tr) == TRACE_COLUMNS
+    n = len(tr["t"])
+    assert n == metrics["loop"]["steps"] + 1 < 4001
+    assert tr["u"][-1] == 0.0  # the final 0 V command
+    assert not np.any(np.isnan(tr["x"]))  # every row complete

@@ -1,0 +1,53 @@
+"""The Kalman filters against references: filterpy's full filter, and the true plant."""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from drivers.plant import PlantIntegrator, zoh_matrices
+from estimators.kalman import LinearKF, NonlinearUKF, process_noise
+
+DT = 1e-3
+
+
+def test_steady_state_switch_matches_the_full_filter(bench):
+    """After the switch the estimate equals filterpy's full covariance filter on the same data."""
+    p, e = bench.plant, bench.estimator
+    r = 1e-10
+    ours = LinearKF(p, DT, np.array([0.1, 0, 0]), e.P0, e.process_noise, r)
+    full = KalmanFilter(dim_x=3, dim_z=1, dim_u=1)
+    Ad, Bd, _ = zoh_matrices(p, DT)
+    full.F, full.B, full.H = Ad, Bd.reshape(3, 1), np.array([[1.0, 0, 0]])
+    full.x, full.P = np.array([[0.1], [0], [0]]), np.diag(e.P0)
+    full.Q, full.R = process_noise(e.process_noise, DT), np.array([[r]])
+    rng = np.random.default_rng(5)
+    plant = PlantIntegrator(p, bench.limits, DT)
+    x = (0.1, 0.0, 0.0)
+    for k in range(1000):
+        u = -20.0 if k < 600 else 5.0
+        z = x[0] + 1e-5 * rng.standard_normal()
+        ours.update(z)
+        full.update(z)
+        np.testing.assert_allclose(ours.state, full.x[:, 0], rtol=1e-6, atol=1e-9)
+        ours.predict(u)
+        full.predict(u=np.array([[u]]))
+        x = plant.step(x, u)
+    assert ours.steady and ours.steady_after < 200
+
+
+def test_ukf_tracks_speed_through_stick_slip(bench):
+    p, e = bench.plant, bench.estimator
+    ukf = NonlinearUKF(p, bench.limits, DT, np.array([0.05, 0, 0]), e.P0, e.process_noise, 1e-10)
+    plant = PlantIntegrator(p, bench.limits, DT)
+    rng = np.random.default_rng(2)
+    x = (0.05, 0.0, 0.0)
+    errors = []
+    for k in range(2000):
+        u = 15.0 * np.sin(2 * np.pi * k * DT)  # reverses, sticks, breaks away
+        ukf.update(x[0] + 1e-5 * rng.standard_normal())
+        if k > 100:
+            errors.append(ukf.state[1] - x[1])
+        ukf.predict(u)
+        x = plant.step(x, u)
+    assert np.sqrt(np.mean(np.square(errors))) < 2e-3  # m/s, against peaks of ~20 mm/s
