@@ -130,6 +130,10 @@ class SimulatedDrive:
             t=sample[0], position=position, current=current, faults=self.faults(), age=t_now - sample[0]
         )
 
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
     # Simulation extras -----------------------------------------------------------------
     def true_state(self) -> tuple[float, float, float]:
         self._advance()

@@ -8,8 +8,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+import can
 import click
 
+from drivers.can_protocol import parse_bus_spec
 from hil.config import (
     CONTROLLERS,
     ESTIMATORS,
@@ -19,6 +21,7 @@ from hil.config import (
     resolve_scenario,
     scenario_names,
 )
+from hil.loop import StopRunError
 from hil.riccati import DesignError, check_weights
 from hil.tomlcheck import Table, load_toml
 
@@ -73,6 +76,16 @@ def _bench_option(func: F) -> F:
 @click.option("--estimator", type=click.Choice(ESTIMATORS), default="kf", show_default=True)
 @click.option("--realtime", is_flag=True, help="Run on the wall clock instead of virtual time.")
 @click.option(
+    "--drive",
+    type=click.Choice(["sim", "can"]),
+    default="sim",
+    show_default=True,
+    help="The simulated actuator, or a drive on a CAN bus (real time).",
+)
+@click.option(
+    "--bus", default=None, help="INTERFACE:CHANNEL for --drive can (default: [can] bus of the bench)."
+)
+@click.option(
     "--out",
     type=click.Path(path_type=Path),
     default=None,
@@ -80,9 +93,16 @@ def _bench_option(func: F) -> F:
 )
 @bad_input_exits_2
 def run(
-    scenario: str, bench_file: Path | None, controller: str, estimator: str, realtime: bool, out: Path | None
+    scenario: str,
+    bench_file: Path | None,
+    controller: str,
+    estimator: str,
+    realtime: bool,
+    drive: str,
+    bus: str | None,
+    out: Path | None,
 ) -> None:
-    """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator."""
+    """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
     from hil.runner import RunOptions, run_scenario
     from hil.summary import print_summary
 
@@ -93,7 +113,12 @@ def run(
     w = scen.bench.controller.weights
     for warning in check_weights(w.Q, w.R, w.S):
         click.echo(f"warning: {warning}")
-    options = RunOptions(controller=controller, estimator=estimator, realtime=realtime, out=out)
+    options = RunOptions(
+        controller=controller, estimator=estimator, realtime=realtime, out=out, drive=drive, bus=bus
+    )
+    realtime = realtime or drive == "can"
+    if drive == "can":
+        _check_bus(scen.bench.can.with_bus(bus).bus)
     n_steps = round(scen.duration * scen.bench.loop.rate_hz)
     if realtime:
         with click.progressbar(length=n_steps, label=f"{scen.name} (real time)", file=sys.stderr) as bar:
@@ -111,14 +136,80 @@ def run(
         sys.exit(1)
 
 
+def _check_bus(spec: str) -> None:
+    try:
+        parse_bus_spec(spec)
+    except ValueError as exc:
+        raise ConfigError(f"--bus: {exc}") from None
+
+
+@main.command()
+@_bench_option
+@click.option("--bus", default=None, help="INTERFACE:CHANNEL (default: [can] bus of the bench).")
+@click.option(
+    "--scenario", default=None, help="Take the initial state and bench overrides from this scenario."
+)
+@click.option(
+    "--duration", type=float, default=None, help="Stop after this many seconds (default: run until killed)."
+)
+@bad_input_exits_2
+def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, duration: float | None) -> None:
+    """Serve the simulated actuator as a drive on a CAN bus, in real time, until stopped."""
+    import threading
+
+    from drivers.emulator import DriveEmulator
+    from hil.runner import stop_on_signals
+
+    bench = load_bench(bench_file)
+    x0: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    if scenario is not None:
+        scen = load_scenario(scenario, bench)
+        bench, x0 = scen.bench, scen.initial_state
+    config = bench.can.with_bus(bus)
+    _check_bus(config.bus)
+    emulator = DriveEmulator(bench.plant, bench.limits, bench.sensor, config, x0, bench.substeps)
+    stop = threading.Event()
+    click.echo(
+        f"emulating node {config.node_id} on {config.bus}: commands {config.command_id:#x}, "
+        f"status {config.status_id:#x} every {config.status_period * 1e3:g} ms",
+        err=True,
+    )
+    try:
+        with stop_on_signals():
+            emulator.serve(stop, duration)
+    except StopRunError:
+        pass
+    except can.CanError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    s = emulator.stats
+    click.echo(
+        f"stopped: {s.status_sent} status sent, {s.commands_applied} commands applied, "
+        f"{dict(emulator.receiver.rejected)} rejected, {s.watchdog_trips} watchdog trips",
+        err=True,
+    )
+
+
 @main.command()
 @click.option("--seconds", default=10.0, show_default=True, help="Length of the real-time loop run.")
 @click.option("--repeats", default=2000, show_default=True, help="Samples per micro-benchmark.")
-def perf(seconds: float, repeats: int) -> None:
+@click.option(
+    "--can",
+    "can_seconds",
+    type=float,
+    default=None,
+    help="Instead: a CAN exchange over remote for this long.",
+)
+def perf(seconds: float, repeats: int, can_seconds: float | None) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
-    from hil.perf import run_benchmarks
+    from hil.perf import can_benchmark, run_benchmarks
 
-    run_benchmarks(seconds=seconds, repeats=repeats)
+    if can_seconds is None:
+        run_benchmarks(seconds=seconds, repeats=repeats)
+        return
+    click.echo(f"1 kHz cyclic exchange over remote (python-can-remote), two processes, {can_seconds:g} s:")
+    for key, value in can_benchmark(can_seconds).items():
+        click.echo(f"  {key:<20} {value}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.can_protocol import CanConfig, parse_bus_spec
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig
 from hil.riccati import DesignError, check_controllable, check_weights, input_gain_matrix
@@ -102,6 +103,7 @@ class Bench:
     loop: LoopConfig
     estimator: EstimatorConfig
     controller: ControllerConfig
+    can: CanConfig = field(default_factory=CanConfig)
     substeps: int = 20
 
     def replace(self, **changes: object) -> Bench:
@@ -250,6 +252,7 @@ def parse_bench(top: Table, base: Bench | None = None) -> Bench:
         raise e_t.error(e_t.key_name("P0"), "covariances must be positive")
 
     controller = parse_controller(top.table("controller"), base.controller, plant)
+    can = parse_can(top.table("can"), base.can)
     bench = Bench(
         source=str(top.file),
         plant=plant,
@@ -258,6 +261,7 @@ def parse_bench(top: Table, base: Bench | None = None) -> Bench:
         loop=loop,
         estimator=estimator,
         controller=controller,
+        can=can,
         substeps=n_sub,
     )
     _check_design(bench, top)
@@ -282,6 +286,35 @@ def parse_controller(t: Table, base: ControllerConfig, plant: PlantParams) -> Co
         arrival_tolerance=t.number("arrival_tolerance", base.arrival_tolerance, positive=True),
     )
     t.done()
+    return config
+
+
+def parse_can(t: Table, base: CanConfig) -> CanConfig:
+    """The ``[can]`` table; ``[can.options]`` passes further arguments to python-can."""
+    bus = t.string("bus", base.bus)
+    try:
+        parse_bus_spec(bus)
+    except ValueError as exc:
+        raise t.error(t.key_name("bus"), str(exc)) from None
+    options_t = t.table("options")
+    options = tuple(sorted((k, options_t.raw(k)) for k in options_t.data)) if options_t.data else base.options
+    config = CanConfig(
+        bus=bus,
+        options=options,
+        node_id=t.integer("node_id", base.node_id),
+        command_base_id=t.integer("command_base_id", base.command_base_id),
+        status_base_id=t.integer("status_base_id", base.status_base_id),
+        status_period=t.number("status_period", base.status_period, positive=True),
+        watchdog_timeout=t.number("watchdog_timeout", base.watchdog_timeout, positive=True),
+        status_timeout=t.number("status_timeout", base.status_timeout, positive=True),
+        bitrate=t.integer("bitrate", base.bitrate, minimum=1),
+    )
+    t.done()
+    for key, can_id in (("command_base_id", config.command_id), ("status_base_id", config.status_id)):
+        if can_id > 0x7FF:
+            raise t.error(t.key_name(key), f"ID {can_id:#x} (base + node_id) exceeds 11 bits")
+    if config.command_id == config.status_id:
+        raise t.error(t.key_name("status_base_id"), "command and status frames need different IDs")
     return config
 
 

@@ -134,3 +134,78 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
     )
     for key, value in realtime_benchmark(bench, seconds).items():
         click.echo(f"  {key:<38} {value:9.2f}" if isinstance(value, float) else f"  {key:<38} {value:9d}")
+
+
+def can_benchmark(seconds: float) -> dict[str, object]:
+    """A 1 kHz cyclic exchange over ``remote`` between two OS processes.
+
+    Starts python-can-remote (a virtual bus on 127.0.0.1) and ``hil emulate`` as separate
+    processes, drives the emulator from this one with a :class:`CanDrive` for ``seconds``,
+    then stops both.
+    """
+    import socket
+    import subprocess
+    import sys
+
+    from drivers.can_drive import CanDrive
+    from drivers.can_protocol import bus_load
+    from hil.clock import RealTimeClock
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    spec = f"remote:ws://127.0.0.1:{port}/"
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "-i",
+            "virtual",
+            "-c",
+            "perf",
+            "-H",
+            "127.0.0.1",
+            "-p",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    emulator = None
+    try:
+        deadline = time.monotonic() + 10
+        while socket.socket().connect_ex(("127.0.0.1", port)) != 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "emulate", "--bus", spec],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        bench = load_bench()
+        config = bench.can.with_bus(spec)
+        clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
+        drive = CanDrive(config, clock.now)
+        drive.open()
+        drive.enable()
+        clock.start()
+        overruns = 0
+        try:
+            for k in range(round(seconds / bench.loop.dt)):
+                if clock.wait_tick(k) > bench.loop.dt:
+                    overruns += 1
+                drive.read()
+                drive.command(6.0 if (k // 2000) % 2 == 0 else -6.0)  # back and forth
+        finally:
+            drive.disable()
+            drive.close()
+        return {
+            **drive.can_metrics(),
+            "bench_overruns": overruns,
+            "bus_load": bus_load(config, bench.loop.rate_hz),
+        }
+    finally:
+        for proc in (emulator, server):
+            if proc is not None:
+                proc.terminate()
+                proc.wait(10)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -16,6 +17,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from drivers.base import Drive, TrueStateSource
+from drivers.can_drive import CanDrive
+from drivers.can_protocol import bus_load, parse_bus_spec
+from drivers.emulator import DriveEmulator
 from drivers.simulated import SimulatedDrive
 from estimators.base import Estimator
 from estimators.kalman import LinearKF, NonlinearUKF, TrueState
@@ -35,6 +39,8 @@ class RunOptions:
     estimator: str = "kf"
     realtime: bool = False
     out: Path | None = None
+    drive: str = "sim"
+    bus: str | None = None
 
 
 @dataclass
@@ -103,32 +109,28 @@ def run_scenario(
     scenario: Scenario,
     options: RunOptions,
     *,
-    drive_factory: Callable[[Clock], Drive] | None = None,
     extra_sinks: list[TraceSink] | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> RunOutcome:
-    """Run one scenario and write ``trace.csv`` and ``metrics.json`` into the run folder."""
+    """Run one scenario and write ``trace.csv`` and ``metrics.json`` (and ``can.asc``)."""
     bench = scenario.bench
     dt = bench.loop.dt
+    if options.estimator == "none" and options.drive != "sim":
+        raise ConfigError(
+            f"--estimator none needs the simulated drive (the true state), not --drive {options.drive}"
+        )
     out = options.out or new_run_dir(Path("runs"), scenario.name)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"{out}: cannot create the run folder: {exc}") from None
-    clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if options.realtime else VirtualClock(dt)
-    if drive_factory is None:
-        drive: Drive = SimulatedDrive(
-            bench.plant, bench.limits, bench.sensor, dt, clock.now, scenario.initial_state, bench.substeps
-        )
-    else:
-        drive = drive_factory(clock)
-    truth = drive if isinstance(drive, TrueStateSource) else None
-    # A 3x3 Riccati solve is ~30x slower with multi-threaded BLAS: one thread in the loop.
-    with threadpool_limits(limits=1), stop_on_signals():
+    # A CAN drive runs on its own (real) time: so must the loop.
+    realtime = options.realtime or options.drive == "can"
+    clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if realtime else VirtualClock(dt)
+    with threadpool_limits(limits=1), stop_on_signals(), _drive(scenario, options, clock, out) as drive:
+        truth = drive if isinstance(drive, TrueStateSource) else None
         controller = build_controller(scenario, options.controller)
         design = _feasibility_design(scenario, controller)
-        if options.estimator == "none" and truth is None:
-            raise ConfigError(f"--estimator none needs a simulated drive, not {drive.name!r}")
         trace = TraceBuffer()
         trace.sinks.append(CsvSink(out / "trace.csv"))
         trace.sinks.extend(extra_sinks or [])
@@ -142,12 +144,49 @@ def run_scenario(
             truth=truth,
             on_progress=on_progress,
         )
-        metrics = compute_metrics(
-            scenario, controller.name, options.estimator, drive.name, trace, result, design
-        )
+    metrics = compute_metrics(scenario, controller.name, options.estimator, drive.name, trace, result, design)
+    if isinstance(drive, CanDrive):
+        metrics["can"] = {**drive.can_metrics(), "bus_load": bus_load(drive.config, bench.loop.rate_hz)}
     metrics["notes"] = list(scenario.notes)
     write_json(out / "metrics.json", metrics)
     return RunOutcome(out, metrics, result)
+
+
+@contextmanager
+def _drive(scenario: Scenario, options: RunOptions, clock: Clock, out: Path) -> Iterator[Drive]:
+    """The run's drive; for ``--drive can`` on a ``virtual`` bus, the emulator in a thread."""
+    bench = scenario.bench
+    if options.drive == "sim":
+        yield SimulatedDrive(
+            bench.plant,
+            bench.limits,
+            bench.sensor,
+            bench.loop.dt,
+            clock.now,
+            scenario.initial_state,
+            bench.substeps,
+        )
+        return
+    config = bench.can.with_bus(options.bus)
+    try:
+        interface, _ = parse_bus_spec(config.bus)
+    except ValueError as exc:
+        raise ConfigError(f"--bus: {exc}") from None
+    stop = threading.Event()
+    thread = None
+    if interface == "virtual":
+        emulator = DriveEmulator(
+            bench.plant, bench.limits, bench.sensor, config, scenario.initial_state, bench.substeps
+        )
+        thread = threading.Thread(target=emulator.serve, args=(stop,), name="drive-emulator", daemon=True)
+        thread.start()
+        emulator.ready.wait(5.0)
+    try:
+        yield CanDrive(config, clock.now, out / "can.asc")
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(5.0)
 
 
 def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:

@@ -1,0 +1,244 @@
+"""The drive's CAN protocol: ``actuator.dbc`` read by cantools, plus the checks a receiver makes.
+
+Two frames (see the DBC for bit layout, scaling, ranges and cycle times):
+
+- ``BENCH_COMMAND`` (bench -> drive, ID ``command_base_id + node_id``): voltage set-point,
+  enable, clear-faults, rolling counter.
+- ``DRIVE_STATUS`` (drive -> bench, ID ``status_base_id + node_id``): position, current, fault
+  bits by name, enabled, rolling counter, and the counter of the last command applied.
+
+A receiver accepts a frame only if its ID is its own, its length is the DBC's, every signal is
+within the DBC's range and its counter is the previous one + 1 (mod 256). Anything else is
+counted by reason and never applied; after a skipped counter the receiver re-synchronises on
+the frame it rejected, so one lost frame costs one frame, not the link.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+import cantools.database
+
+from drivers.base import Fault
+
+COMMAND = "BENCH_COMMAND"
+STATUS = "DRIVE_STATUS"
+#: Fault bits carried in the status frame, by DBC signal name.
+FAULT_SIGNALS = {
+    "fault_overcurrent": Fault.OVERCURRENT,
+    "fault_end_stop": Fault.END_STOP,
+    "fault_watchdog": Fault.WATCHDOG,
+    "fault_undervoltage": Fault.UNDERVOLTAGE,
+    "fault_command_rejected": Fault.COMMAND_REJECTED,
+}
+
+
+def dbc_path() -> Path:
+    return Path(str(resources.files("drivers").joinpath("actuator.dbc")))
+
+
+@cache
+def database() -> cantools.database.can.Database:
+    """The protocol, parsed once."""
+    return cantools.database.load_file(dbc_path())  # type: ignore[return-value]
+
+
+@dataclass(frozen=True, slots=True)
+class CanConfig:
+    """``[can]`` of ``bench.toml``.
+
+    Attributes
+    ----------
+    bus : ``INTERFACE:CHANNEL``, split at the first colon (``virtual:bench``,
+        ``remote:ws://127.0.0.1:54701/``, ``socketcan:vcan0``).
+    options : further python-can arguments (``bitrate``, ...).
+    node_id : added to both base IDs.
+    command_base_id, status_base_id : arbitration IDs before the node ID.
+    status_period : the drive's status period (s).
+    watchdog_timeout : drive side: no valid command for this long -> 0 V, brake, fault (s).
+    status_timeout : bench side: no fresh status for this long stops the run (s).
+    bitrate : for the bus-load figure (bit/s).
+    """
+
+    bus: str = "virtual:bench"
+    options: tuple[tuple[str, Any], ...] = ()
+    node_id: int = 1
+    command_base_id: int = 0x200
+    status_base_id: int = 0x180
+    status_period: float = 1e-3
+    watchdog_timeout: float = 0.02
+    status_timeout: float = 0.02
+    bitrate: int = 500_000
+
+    @property
+    def command_id(self) -> int:
+        return self.command_base_id + self.node_id
+
+    @property
+    def status_id(self) -> int:
+        return self.status_base_id + self.node_id
+
+    def with_bus(self, bus: str | None) -> CanConfig:
+        return self if bus is None else dataclasses.replace(self, bus=bus)
+
+
+def parse_bus_spec(spec: str) -> tuple[str, str]:
+    """``INTERFACE:CHANNEL`` -> ``(interface, channel)``, split at the first colon."""
+    interface, sep, channel = spec.partition(":")
+    if not sep or not interface or not channel:
+        raise ValueError(
+            f"bus {spec!r} is not INTERFACE:CHANNEL (e.g. virtual:bench, remote:ws://127.0.0.1:54701/)"
+        )
+    if interface not in can.VALID_INTERFACES:
+        raise ValueError(f"bus {spec!r}: unknown python-can interface {interface!r}")
+    return interface, channel
+
+
+def open_bus(config: CanConfig, **extra: Any) -> can.BusABC:
+    """A python-can bus for ``config.bus``; failures become ``can.CanError``."""
+    interface, channel = parse_bus_spec(config.bus)
+    kwargs = {**dict(config.options), **extra}
+    if interface == "virtual":
+        kwargs.setdefault("preserve_timestamps", False)
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except Exception as exc:
+        raise can.CanError(f"cannot open bus {config.bus}: {exc}") from exc
+
+
+def frame_bits(data_bytes: int) -> tuple[int, int]:
+    """Bits on the wire of a classic CAN frame with an 11-bit ID: (no stuffing, worst case).
+
+    47 bits of framing + 8 per data byte; worst-case bit stuffing adds one bit per four of the
+    34 + 8n stuffable bits (ISO 11898-1).
+    """
+    bare = 47 + 8 * data_bytes
+    return bare, bare + (34 + 8 * data_bytes - 1) // 4
+
+
+def bus_load(config: CanConfig, command_rate_hz: float) -> dict[str, float]:
+    """Bus load (%) of one command and one status stream at their rates."""
+    db = database()
+    streams = [
+        (db.get_message_by_name(COMMAND).length, command_rate_hz),
+        (db.get_message_by_name(STATUS).length, 1.0 / config.status_period),
+    ]
+    best = sum(frame_bits(n)[0] * rate for n, rate in streams)
+    worst = sum(frame_bits(n)[1] * rate for n, rate in streams)
+    return {
+        "frames_per_s": sum(rate for _, rate in streams),
+        "load_percent_min": 100.0 * best / config.bitrate,
+        "load_percent_worst": 100.0 * worst / config.bitrate,
+    }
+
+
+@dataclass
+class Receiver:
+    """Validates frames of one message: ID, length, ranges, rolling counter.
+
+    ``rejected`` counts refusals by reason; ``lost`` counts frames missing between counters.
+    """
+
+    message_name: str
+    frame_id: int
+    rejected: Counter[str] = field(default_factory=Counter)
+    accepted: int = 0
+    lost: int = 0
+    _last_counter: int | None = None
+
+    def __post_init__(self) -> None:
+        self.message = database().get_message_by_name(self.message_name)
+        self._ranges = [(s.name, s.minimum, s.maximum) for s in self.message.signals]
+
+    def accept(self, msg: can.Message) -> dict[str, float] | None:
+        """The decoded signals of a valid frame, else ``None`` (and the reason counted)."""
+        if (
+            msg.arbitration_id != self.frame_id
+            or msg.is_extended_id
+            or msg.is_remote_frame
+            or msg.is_error_frame
+        ):
+            return None  # not ours: ignored, not counted
+        if len(msg.data) != self.message.length or msg.dlc != self.message.length:
+            self.rejected["length"] += 1
+            return None
+        try:
+            values = self.message.decode(bytes(msg.data), decode_choices=False)
+        except (cantools.database.errors.DecodeError, ValueError):
+            self.rejected["undecodable"] += 1
+            return None
+        for name, low, high in self._ranges:
+            v = values[name]
+            if (low is not None and v < low) or (high is not None and v > high):
+                self.rejected["range"] += 1
+                return None
+        counter = int(values["counter"])
+        last = self._last_counter
+        self._last_counter = counter
+        if last is not None:
+            if counter == last:
+                self.rejected["repeated_counter"] += 1
+                return None
+            gap = (counter - last) % 256 - 1
+            if gap:
+                self.lost += gap
+                self.rejected["skipped_counter"] += 1
+                return None
+        self.accepted += 1
+        return values  # type: ignore[return-value]
+
+    def reset(self) -> None:
+        self._last_counter = None
+
+
+def encode_command(
+    config: CanConfig, voltage: float, enable: bool, clear_faults: bool, counter: int
+) -> can.Message:
+    """A ``BENCH_COMMAND`` frame; the voltage is limited to the DBC's range first."""
+    msg = database().get_message_by_name(COMMAND)
+    sig = msg.get_signal_by_name("voltage_setpoint")
+    volts = min(max(voltage, sig.minimum), sig.maximum)
+    data = msg.encode(
+        {
+            "voltage_setpoint": volts,
+            "enable": int(enable),
+            "clear_faults": int(clear_faults),
+            "counter": counter % 256,
+        }
+    )
+    return can.Message(arbitration_id=config.command_id, data=data, is_extended_id=False)
+
+
+def encode_status(
+    config: CanConfig,
+    position: float,
+    current: float,
+    faults: Fault,
+    enabled: bool,
+    counter: int,
+    command_counter: int,
+) -> can.Message:
+    """A ``DRIVE_STATUS`` frame; position and current are limited to the DBC's ranges."""
+    msg = database().get_message_by_name(STATUS)
+    values: dict[str, float] = {name: int(bool(faults & bit)) for name, bit in FAULT_SIGNALS.items()}
+    for name, value in (("position", position), ("current", current)):
+        sig = msg.get_signal_by_name(name)
+        values[name] = min(max(value, sig.minimum), sig.maximum)
+    values.update(enabled=int(enabled), counter=counter % 256, command_counter=command_counter % 256)
+    return can.Message(arbitration_id=config.status_id, data=msg.encode(values), is_extended_id=False)
+
+
+def faults_of(values: dict[str, float]) -> Fault:
+    f = Fault.NONE
+    for name, bit in FAULT_SIGNALS.items():
+        if values[name]:
+            f |= bit
+    return f

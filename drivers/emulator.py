@@ -1,0 +1,145 @@
+"""A drive emulator: the simulated actuator served as a real drive on a CAN bus.
+
+It decodes ``BENCH_COMMAND`` frames (rejecting bad length, range or counter), integrates the
+plant in real time, and sends ``DRIVE_STATUS`` every ``status_period``. It enforces what a
+real drive does:
+
+- a command watchdog: no valid command for ``watchdog_timeout`` -> 0 V, brake engaged, the
+  ``fault_watchdog`` bit latched;
+- latched faults keep the drive disabled until a command with ``clear_faults`` arrives, and
+  then until ``enable`` rises again (0 -> 1);
+- the supply limit (saturation), end stops, clutch and brake of the simulated plant;
+- rejected commands are never applied and raise ``fault_command_rejected`` in the next status.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+
+from drivers.base import Fault
+from drivers.can_protocol import COMMAND, CanConfig, Receiver, encode_status, open_bus
+from drivers.plant import Limits, PlantParams
+from drivers.simulated import SensorConfig, SimulatedDrive
+
+LATCHING = Fault.WATCHDOG
+
+
+@dataclass
+class EmulatorStats:
+    commands_applied: int = 0
+    status_sent: int = 0
+    watchdog_trips: int = 0
+
+
+class DriveEmulator:
+    """Serve a :class:`~drivers.simulated.SimulatedDrive` on a bus, in real time.
+
+    Parameters
+    ----------
+    params, limits, sensor : the simulated actuator.
+    config : the ``[can]`` settings (IDs, status period, watchdog).
+    x0 : initial true state ``(x, v, i)``.
+    substeps : plant sub-steps around events.
+    """
+
+    def __init__(
+        self,
+        params: PlantParams,
+        limits: Limits,
+        sensor: SensorConfig,
+        config: CanConfig,
+        x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        substeps: int = 20,
+    ) -> None:
+        self.config = config
+        self._t0 = time.monotonic()
+        self.drive = SimulatedDrive(params, limits, sensor, config.status_period, self._clock, x0, substeps)
+        self.receiver = Receiver(COMMAND, config.command_id)
+        self.stats = EmulatorStats()
+        self.faults = Fault.NONE
+        self._rejected_since_status = False
+        self._last_valid = time.monotonic()
+        self._enable_seen = False  # the previous valid command's enable bit
+        self._command_counter = 0
+        self._lock = threading.Lock()
+        self.ready = threading.Event()
+
+    def _clock(self) -> float:
+        return time.monotonic() - self._t0
+
+    def on_message(self, msg: can.Message) -> None:
+        """Notifier thread: validate and apply a command frame."""
+        rejected_before = sum(self.receiver.rejected.values())
+        values = self.receiver.accept(msg)
+        if values is None:
+            if sum(self.receiver.rejected.values()) != rejected_before:
+                self._rejected_since_status = True
+            return
+        with self._lock:
+            self._last_valid = time.monotonic()
+            self._command_counter = int(values["counter"])
+            enable = bool(values["enable"])
+            if values["clear_faults"]:
+                self.faults &= ~LATCHING
+            rising = enable and not self._enable_seen
+            self._enable_seen = enable
+            if not enable or self.faults & LATCHING:
+                self.drive.disable()
+            elif rising or self.drive.enabled:
+                self.drive.enable()
+                self.drive.command(values["voltage_setpoint"])
+                self.stats.commands_applied += 1
+
+    def serve(self, stop: threading.Event, duration: float | None = None) -> None:
+        """Run until ``stop`` is set (or ``duration`` s): watchdog, plant, status frames."""
+        bus = open_bus(self.config)
+        notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
+        self._t0 = time.monotonic()
+        self.drive.open()
+        period = self.config.status_period
+        counter = 0
+        try:
+            self.ready.set()
+            k = 0
+            while not stop.is_set() and (duration is None or k * period < duration):
+                k += 1
+                deadline = self._t0 + k * period
+                remaining = deadline - time.monotonic()
+                if remaining > 2e-4:
+                    time.sleep(remaining - 2e-4)
+                while time.monotonic() < deadline:
+                    pass
+                self._watchdog()
+                with self._lock:
+                    m = self.drive.read()
+                    faults = self.faults | m.faults
+                    if self._rejected_since_status:
+                        faults |= Fault.COMMAND_REJECTED
+                        self._rejected_since_status = False
+                    enabled = self.drive.enabled
+                    command_counter = self._command_counter
+                counter = (counter + 1) % 256
+                msg = encode_status(
+                    self.config, m.position, m.current or 0.0, faults, enabled, counter, command_counter
+                )
+                try:
+                    bus.send(msg)
+                    self.stats.status_sent += 1
+                except can.CanError:
+                    pass  # a real drive keeps going; the bench sees the gap
+        finally:
+            notifier.stop()
+            with self._lock:
+                self.drive.disable()
+            bus.shutdown()
+
+    def _watchdog(self) -> None:
+        with self._lock:
+            if self.drive.enabled and time.monotonic() - self._last_valid > self.config.watchdog_timeout:
+                self.drive.disable()  # 0 V, brake engaged
+                self.faults |= Fault.WATCHDOG
+                self.stats.watchdog_trips += 1

@@ -1,0 +1,299 @@
+"""The CAN drive: the DBC protocol, the emulator, buses across a process boundary."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.base import DriveError, Fault
+from drivers.can_drive import CanDrive
+from drivers.can_protocol import (
+    COMMAND,
+    STATUS,
+    CanConfig,
+    Receiver,
+    bus_load,
+    dbc_path,
+    encode_command,
+    encode_status,
+    frame_bits,
+    parse_bus_spec,
+)
+from drivers.emulator import DriveEmulator
+from tests.conftest import hil_process, stop_process
+
+CONFIG = CanConfig()
+
+
+def test_dbc_defines_the_documented_frames():
+    db = cantools.database.load_file(dbc_path())
+    cmd, status = db.get_message_by_name(COMMAND), db.get_message_by_name(STATUS)
+    assert (cmd.frame_id, cmd.length, cmd.cycle_time) == (0x200, 4, 1)
+    assert (status.frame_id, status.length, status.cycle_time) == (0x180, 8, 1)
+    assert {s.name for s in cmd.signals} == {"voltage_setpoint", "enable", "clear_faults", "counter"}
+    assert {"position", "current", "fault_watchdog", "counter", "command_counter"} <= {
+        s.name for s in status.signals
+    }
+
+
+def test_command_and_status_round_trip_through_cantools():
+    db = cantools.database.load_file(dbc_path())
+    msg = encode_command(CONFIG, -23.456, True, False, 300)
+    assert msg.arbitration_id == 0x201
+    assert db.decode_message(COMMAND, msg.data) == {
+        "voltage_setpoint": pytest.approx(-23.46),
+        "enable": 1,
+        "clear_faults": 0,
+        "counter": 300 % 256,
+    }
+    msg = encode_status(CONFIG, 0.0123456, -2.5, Fault.WATCHDOG | Fault.END_STOP, False, 7, 9)
+    values = db.decode_message(STATUS, msg.data)
+    assert values["position"] == pytest.approx(0.012346, abs=1e-9)
+    assert (
+        values["fault_watchdog"] == 1 and values["fault_end_stop"] == 1 and values["fault_overcurrent"] == 0
+    )
+    assert (values["counter"], values["command_counter"], values["enabled"]) == (7, 9, 0)
+
+
+def status_frames(n: int, start: int = 0) -> list[can.Message]:
+    return [encode_status(CONFIG, 0.01, 0.0, Fault.NONE, True, start + k, 0) for k in range(n)]
+
+
+def test_receiver_rejects_and_counts_bad_frames():
+    rx = Receiver(STATUS, CONFIG.status_id)
+    good = status_frames(6)
+    assert rx.accept(good[0]) is not None
+    assert rx.accept(can.Message(arbitration_id=0x123, data=good[1].data, is_extended_id=False)) is None
+    assert rx.rejected == {}  # foreign IDs are ignored, not counted
+    assert (
+        rx.accept(can.Message(arbitration_id=CONFIG.status_id, data=good[1].data[:5], is_extended_id=False))
+        is None
+    )
+    assert rx.accept(good[0]) is None  # repeated counter
+    assert rx.accept(good[1]) is not None
+    assert rx.accept(good[3]) is None  # skipped counter 2: rejected, re-synchronised
+    assert rx.accept(good[4]) is not None
+    # Out of range: current raw 0x7FFF = 32.767 A > 30 A.
+    data = bytearray(good[5].data)
+    data[3:5] = (0x7FFF).to_bytes(2, "little")
+    assert (
+        rx.accept(can.Message(arbitration_id=CONFIG.status_id, data=bytes(data), is_extended_id=False))
+        is None
+    )
+    assert rx.rejected == {"length": 1, "repeated_counter": 1, "skipped_counter": 1, "range": 1}
+    assert rx.lost == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    arbitration_id=st.sampled_from([CONFIG.command_id, CONFIG.status_id, 0x000, 0x7FF]),
+    data=st.binary(min_size=0, max_size=8),
+)
+def test_fuzzed_frames_never_crash_and_are_never_applied_unless_valid(arbitration_id, data):
+    """Random and truncated frames into the drive emulator's command path."""
+    emulator = DriveEmulator_for_fuzz()
+    msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+    emulator.on_message(msg)
+    values = Receiver(COMMAND, CONFIG.command_id).accept(msg)
+    applied = emulator.stats.commands_applied
+    # A frame applies only if it is a valid enabling command (first counter: no history).
+    assert applied == (1 if values is not None and values["enable"] else 0)
+    if values is None:
+        assert not emulator.drive.enabled
+
+
+def DriveEmulator_for_fuzz() -> DriveEmulator:
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    return DriveEmulator(PlantParams(), Limits(), SensorConfig(), CONFIG, (0.05, 0.0, 0.0))
+
+
+def test_bus_spec_and_bus_load():
+    assert parse_bus_spec("remote:ws://127.0.0.1:54701/") == ("remote", "ws://127.0.0.1:54701/")
+    with pytest.raises(ValueError, match="INTERFACE:CHANNEL"):
+        parse_bus_spec("vcan0")
+    with pytest.raises(ValueError, match="unknown python-can interface"):
+        parse_bus_spec("nosuch:x")
+    assert frame_bits(8) == (111, 135)
+    load = bus_load(CONFIG, 1000.0)
+    # 4-byte command (79..95 bits) + 8-byte status (111..135 bits) per ms at 500 kbit/s.
+    assert load["load_percent_min"] == pytest.approx(100 * (79 + 111) * 1000 / 500_000)
+    assert load["load_percent_worst"] == pytest.approx(100 * (95 + 135) * 1000 / 500_000)
+
+
+def exchange(bus_spec: str, seconds: float = 0.5, emulator_in_thread: bool = True):
+    """Cyclic 1 kHz exchange between a CanDrive and an emulator on ``bus_spec``."""
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(bus=bus_spec)
+    stop = threading.Event()
+    if emulator_in_thread:
+        emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+        thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+        thread.start()
+        emulator.ready.wait(5)
+    t0 = time.monotonic()
+    drive = CanDrive(config, lambda: time.monotonic() - t0)
+    drive.open()
+    drive.enable()
+    try:
+        positions = []
+        for _k in range(int(seconds * 1000)):
+            drive.command(12.0)
+            positions.append(drive.read().position)
+            time.sleep(0.001)
+    finally:
+        drive.disable()
+        drive.close()
+        stop.set()
+        if emulator_in_thread:
+            thread.join(5)
+    return drive.can_metrics(), np.array(positions)
+
+
+@pytest.mark.parametrize("interface", ["virtual", "remote", "socketcan"])
+def test_cyclic_exchange_over_each_interface(interface, request):
+    if interface == "socketcan":
+        if not Path("/sys/class/net/vcan0").exists():
+            pytest.skip(
+                "no vcan0: this kernel has no SocketCAN (`ip link add dev vcan0 type vcan` where it does)"
+            )
+        spec = "socketcan:vcan0"
+    elif interface == "remote":
+        spec = request.getfixturevalue("remote_bus")
+    else:
+        spec = f"virtual:exchange-{os.getpid()}"
+    metrics, positions = exchange(spec)
+    assert metrics["frames_sent"] >= 500
+    assert metrics["frames_received"] > 400
+    assert metrics["frames_lost"] == 0 and metrics["rejected"] == {}
+    assert positions[-1] > positions[0] + 1e-4  # +12 V moved the emulated stroke out
+    assert metrics["latency_us"]["p50"] is not None
+
+
+def test_no_drive_on_the_bus_is_a_clear_drive_error():
+    drive = CanDrive(CanConfig(bus=f"virtual:empty-{os.getpid()}"), time.monotonic)
+    with pytest.raises(DriveError, match="no status from the drive"):
+        drive.open()
+    drive.close()
+
+
+def start_emulator(bus: str, scenario: str):
+    proc = hil_process("emulate", "--bus", bus, "--scenario", scenario)
+    time.sleep(0.5)
+    return proc
+
+
+def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
+    """Bus server, emulator and bench in three OS processes; the move arrives as in simulation.
+
+    Tolerance 0.2 mm: the CAN loop sees the drive's 1 um position through a 1 ms status period
+    and up to ~1.5 ms command-to-status latency, against 0.04 mm in virtual time."""
+    emulator = start_emulator(remote_bus, "paper-tf2")
+    out = tmp_path / "run"
+    try:
+        bench = hil_process("run", "paper-tf2", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        _stdout, stderr = bench.communicate(timeout=60)
+        assert bench.returncode == 0, stderr
+    finally:
+        stop_process(emulator)
+    _, emu_err = emulator.communicate(timeout=10)
+    assert emulator.returncode == 0 and "stopped:" in emu_err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["drive"] == "can" and m["end_reason"] == "completed"
+    assert m["final_position_error_m"] < 0.2e-3
+    can_m = m["can"]
+    assert can_m["frames_lost"] == 0 and can_m["rejected"] == {}
+    assert can_m["frames_sent"] >= 3000 and can_m["frames_received"] >= 2900
+    # The log decodes with the DBC, frame for frame.
+    db = cantools.database.load_file(dbc_path())
+    sent = received = 0
+    for msg in can.ASCReader(str(out / "can.asc")):
+        name = {0x201: COMMAND, 0x181: STATUS}[msg.arbitration_id]
+        db.decode_message(name, msg.data)
+        sent += not msg.is_rx
+        received += msg.is_rx
+    assert sent == can_m["frames_sent"]
+    assert received >= can_m["frames_received"]
+    tr = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1, usecols=(0, 4))
+    assert tr[-1, 1] == 0.0  # the final 0 V command
+
+
+def test_watchdog_stops_the_actuator_when_the_bench_dies(tmp_path, remote_bus):
+    """SIGKILL the bench mid-move: the emulated drive stops within its watchdog time and holds."""
+    emulator = start_emulator(remote_bus, "paper-tf3")
+    out = tmp_path / "run"
+    listener = can.Bus(interface="remote", channel=remote_bus.partition(":")[2])
+    try:
+        bench = hil_process("run", "paper-tf3", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        db = cantools.database.load_file(dbc_path())
+        deadline = time.monotonic() + 30
+        moving = False
+        while time.monotonic() < deadline and not moving:  # wait until the stroke moves
+            msg = listener.recv(1.0)
+            if msg is not None and msg.arbitration_id == 0x181:
+                moving = db.decode_message(STATUS, msg.data)["position"] < 0.095
+        assert moving, "the move never started"
+        os.kill(bench.pid, signal.SIGKILL)
+        killed = time.monotonic()
+        bench.wait(10)
+        samples = []
+        while time.monotonic() < killed + 0.3:
+            msg = listener.recv(0.1)
+            if msg is not None and msg.arbitration_id == 0x181:
+                samples.append((time.monotonic() - killed, db.decode_message(STATUS, msg.data)))
+    finally:
+        listener.shutdown()
+        stop_process(emulator)
+    watchdog = 0.02
+    late = [v for t, v in samples if t > watchdog + 0.03]  # 30 ms allowance for transport
+    assert late, "no status after the kill"
+    assert all(v["fault_watchdog"] == 1 and v["enabled"] == 0 for v in late)
+    held = np.array([v["position"] for v in late])
+    # The brake holds: what varies is the 10 um sensor noise; still moving it would cover
+    # more than 5 mm in this window.
+    spread = float(held.max() - held.min())
+    assert spread < 0.1e-3
+
+
+def test_status_timeout_stops_the_run_safely(tmp_path, remote_bus):
+    """The emulator dies mid-run: the bench commands 0 V, stops, and its files are complete."""
+    emulator = start_emulator(remote_bus, "paper-tf3")
+    out = tmp_path / "run"
+    try:
+        bench = hil_process("run", "paper-tf3", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (
+            (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 30_000
+        ):
+            time.sleep(0.05)
+        emulator.kill()
+        stdout, stderr = bench.communicate(timeout=30)
+    finally:
+        stop_process(emulator)
+    assert bench.returncode == 1, stderr
+    assert "Traceback" not in stderr
+    assert "status timeout" in stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["end_reason"].startswith("drive fault: status timeout")
+    tr = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1, usecols=(0, 4))
+    assert tr[-1, 1] == 0.0 and len(tr) == m["loop"]["steps"] + 1
+
+
+def test_bad_bus_spec_is_exit_2(tmp_path):
+    proc = hil_process("run", "paper-tf2", "--drive", "can", "--bus", "vcan0", cwd=tmp_path)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "INTERFACE:CHANNEL" in stderr and len(stderr.strip().splitlines()) == 1
