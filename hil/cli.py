@@ -85,6 +85,16 @@ def _bench_option(func: F) -> F:
 @click.option(
     "--bus", default=None, help="INTERFACE:CHANNEL for --drive can (default: [can] bus of the bench)."
 )
+@click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream the run to it live.")
+@click.option(
+    "--connect", default=None, metavar="URL", help="Stream to a running rerun viewer (rerun+http://...)."
+)
+@click.option(
+    "--rrd",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Save the recording here (default: run.rrd in the run folder).",
+)
 @click.option(
     "--out",
     type=click.Path(path_type=Path),
@@ -100,6 +110,9 @@ def run(
     realtime: bool,
     drive: str,
     bus: str | None,
+    spawn: bool,
+    connect: str | None,
+    rrd: Path | None,
     out: Path | None,
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
@@ -114,7 +127,15 @@ def run(
     for warning in check_weights(w.Q, w.R, w.S):
         click.echo(f"warning: {warning}")
     options = RunOptions(
-        controller=controller, estimator=estimator, realtime=realtime, out=out, drive=drive, bus=bus
+        controller=controller,
+        estimator=estimator,
+        realtime=realtime,
+        out=out,
+        drive=drive,
+        bus=bus,
+        rrd=rrd,
+        spawn=spawn,
+        connect=connect,
     )
     realtime = realtime or drive == "can"
     if drive == "can":
@@ -134,6 +155,163 @@ def run(
     print_summary(outcome.metrics, outcome.out)
     if outcome.result.faults:
         sys.exit(1)
+
+
+def _values(identified: Path | None, settings: tuple[str, ...]) -> dict[str, float]:
+    """Parameter values from an ``identified.json`` and ``--set NAME=VALUE`` options."""
+    import json
+
+    from hil.experiment import MODEL_PARAMETERS
+
+    values: dict[str, float] = {}
+    if identified is not None:
+        try:
+            values.update(json.loads(identified.read_text())["parameters"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{identified}: not an identified.json: {exc}") from None
+    for item in settings:
+        name, sep, number = item.partition("=")
+        if not sep or name not in MODEL_PARAMETERS:
+            raise ConfigError(
+                f"--set {item}: expected NAME=VALUE with NAME one of {', '.join(MODEL_PARAMETERS)}"
+            )
+        try:
+            values[name] = float(number)
+        except ValueError:
+            raise ConfigError(f"--set {item}: {number!r} is not a number") from None
+    return values
+
+
+def _out_dir(out: Path | None, label: str) -> Path:
+    from hil.runner import new_run_dir
+
+    path = out or new_run_dir(Path("runs"), label)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot create the output folder: {exc}") from None
+    return path
+
+
+def _print_scores(scores: dict[str, dict[str, float]]) -> None:
+    click.echo(f"  {'signal':<10} {'fit %':>10} {'rel. error %':>14}")
+    for name, s in scores.items():
+        click.echo(f"  {name:<10} {s['fit_percent']:>10.3f} {s['relative_error_percent']:>14.4g}")
+
+
+@main.command()
+@click.argument("experiment")
+@click.option(
+    "--identified",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Use the parameters of an identified.json.",
+)
+@click.option(
+    "--set", "settings", multiple=True, metavar="NAME=VALUE", help="Set a model parameter (repeatable)."
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Output folder (default: under runs/)."
+)
+@bad_input_exits_2
+def validate(experiment: str, identified: Path | None, settings: tuple[str, ...], out: Path | None) -> None:
+    """Simulate the model through a measured EXPERIMENT and score it (fit %, relative error %)."""
+    from hil.experiment import load_experiment
+    from hil.runner import write_json
+    from hil.validation import log_validation, plot_validation, score, simulate
+
+    exp = load_experiment(experiment)
+    values = _values(identified, settings)
+    folder = _out_dir(out, f"validate-{exp.name}")
+    sim = simulate(exp, values)
+    scores = score(exp, sim)
+    write_json(
+        folder / "validation.json",
+        {"experiment": exp.source, "parameters": {**exp.model, **values}, "signals": scores},
+    )
+    log_validation(folder / "validation.rrd", exp, sim)
+    plot_validation(folder / "validation.png", exp, sim, scores)
+    click.echo(f"{exp.name}: {exp.description}")
+    _print_scores(scores)
+    click.echo(f"  output folder {folder}")
+
+
+@main.command()
+@click.argument("experiment")
+@click.option("--params", default=None, help="Comma-separated parameters to fit (default: the experiment's).")
+@click.option("--method", type=click.Choice(["inverse", "output-error"]), default=None)
+@click.option(
+    "--holdout", default=None, help="A second experiment to validate the fit on (data it did not fit)."
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Output folder (default: under runs/)."
+)
+@bad_input_exits_2
+def identify(
+    experiment: str, params: str | None, method: str | None, holdout: str | None, out: Path | None
+) -> None:
+    """Fit model parameters to a measured EXPERIMENT; write identified.json and a bench fragment."""
+    from hil.experiment import MODEL_PARAMETERS, load_experiment
+    from hil.identify import bench_fragment, fit_of
+    from hil.identify import identify as run_identify
+    from hil.runner import write_json
+
+    exp = load_experiment(experiment)
+    chosen = tuple(p.strip() for p in params.split(",")) if params else None
+    for p in chosen or ():
+        if p not in MODEL_PARAMETERS:
+            raise ConfigError(f"--params: unknown parameter {p!r} (known: {', '.join(MODEL_PARAMETERS)})")
+    held = load_experiment(holdout) if holdout else None
+    folder = _out_dir(out, f"identify-{exp.name}")
+    result = run_identify(exp, chosen, method)
+    report: dict[str, object] = {
+        "experiment": exp.source,
+        "method": result.method,
+        "converged": result.converged,
+        "message": result.message,
+        "parameters": result.parameters,
+        "std": result.std,
+        **({"extra": result.extra} if result.extra else {}),
+    }
+    if not result.converged:
+        write_json(folder / "identified.json", report)
+        click.echo(
+            f"identification did not converge: {result.message}; stopped at {result.parameters}", err=True
+        )
+        click.echo(f"  no bench fragment written; see {folder / 'identified.json'}", err=True)
+        sys.exit(1)
+    fits: dict[str, dict[str, float]] = {"before": fit_of(exp, {}), "after": fit_of(exp, result.parameters)}
+    if held is not None:
+        fits["holdout"] = fit_of(held, result.parameters)
+    report["fit_percent"] = fits
+    write_json(folder / "identified.json", report)
+    (folder / "bench-fragment.toml").write_text(bench_fragment(result))
+    click.echo(f"{exp.name}: {result.method}, {result.message}")
+    for name, value in result.parameters.items():
+        std = result.std[name]
+        relative = 100 * std / abs(value) if value else float("nan")
+        click.echo(f"  {name:<8} {value:12.6g}  +- {std:.3g} ({relative:.2f} %)")
+    for label, per_signal in fits.items():
+        click.echo(f"  fit % {label:<8} " + ", ".join(f"{k} {v:.3f}" for k, v in per_signal.items()))
+    click.echo(f"  output folder {folder}")
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@bad_input_exits_2
+def view(recording: Path) -> None:
+    """Open a saved recording (.rrd) in the rerun viewer."""
+    import subprocess
+
+    from hil.recording import read_rrd
+
+    if not recording.is_file():
+        raise ConfigError(f"{recording}: no such file")
+    read_rrd(recording)  # a clear error for a file that is not a recording
+    try:
+        subprocess.run([sys.executable, "-m", "rerun", str(recording)], check=False)
+    except OSError as exc:
+        raise ConfigError(f"cannot start the rerun viewer: {exc}") from None
 
 
 def _check_bus(spec: str) -> None:

@@ -19,6 +19,9 @@ class Clock(Protocol):
     def wait_tick(self, k: int) -> float:
         """Block until tick ``k`` (time ``k dt``); return the lateness (s) with which it came."""
 
+    def slack(self) -> float | None:
+        """Seconds left before the next tick (``None``: no deadline, virtual time)."""
+
 
 class VirtualClock:
     """Deterministic simulated time: tick ``k`` is at exactly ``k dt``, reached at once."""
@@ -39,6 +42,9 @@ class VirtualClock:
         self._k = k
         return 0.0
 
+    def slack(self) -> float | None:
+        return None
+
 
 class RealTimeClock:
     """Wall-clock ticks on ``time.monotonic_ns``: sleep, then spin for the last ``spin_s``.
@@ -53,6 +59,7 @@ class RealTimeClock:
         self.dt = dt
         self.spin_s = spin_s
         self._t0 = 0
+        self._next = 0
 
     def start(self) -> None:
         self._t0 = time.monotonic_ns()
@@ -62,9 +69,13 @@ class RealTimeClock:
 
     def wait_tick(self, k: int) -> float:
         deadline = self._t0 + round(k * self.dt * 1e9)
+        self._next = deadline + round(self.dt * 1e9)
         remaining = (deadline - time.monotonic_ns()) * 1e-9
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)
         while (now := time.monotonic_ns()) < deadline:
             pass
         return (now - deadline) * 1e-9
+
+    def slack(self) -> float | None:
+        return (self._next - time.monotonic_ns()) * 1e-9

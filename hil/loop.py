@@ -63,6 +63,7 @@ def run_loop(
     n_steps = round(scenario.duration / dt)
     result = LoopResult()
     perf = time.perf_counter_ns
+    slack = clock.slack if clock.realtime else None
     planned: Move | None = None
     u = 0.0
     k = 0
@@ -114,6 +115,7 @@ def run_loop(
                 trace.flush()
                 if on_progress is not None:
                     on_progress(k + 1)
+            trace.drain(slack)  # recording only in the period's slack
         k = n_steps
     except (KeyboardInterrupt, StopRunError) as exc:
         result.reason = f"interrupted ({type(exc).__name__})"

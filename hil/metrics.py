@@ -127,6 +127,8 @@ def compute_metrics(
             "jitter_p50_us": jit[0],
             "jitter_p99_us": jit[1],
             "jitter_max_us": jit[2],
+            "step_p50_us": _percentiles(col["step_us"][body])[0],
+            "step_p99_us": _percentiles(col["step_us"][body])[1],
         },
         "step_time_us": {
             "controller_p50": ctl_p[0],

@@ -72,23 +72,26 @@ class _NoDrive:
 
 
 def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, float]]:
-    """Virtual-time ``paper-tf3`` at 1 kHz on the accurate plant: real-time factor per run."""
+    """Virtual-time ``paper-tf3`` at 1 kHz on the accurate plant: real-time factor per run,
+    with and without the rerun recording."""
     scenario = load_scenario("paper-tf3", bench)
     out: dict[str, tuple[float, float]] = {}
+    cases = {"kf": ("kf", False), "none": ("none", False), "kf + rerun": ("kf", True)}
     with tempfile.TemporaryDirectory() as tmp:
-        factors: dict[str, list[float]] = {"kf": [], "none": []}
+        factors: dict[str, list[float]] = {name: [] for name in cases}
         for _ in range(runs):
-            for est in factors:
-                outcome = run_scenario(scenario, RunOptions(estimator=est, out=Path(tmp) / est))
-                factors[est].append(scenario.duration / outcome.metrics["wall_s"])
-    for est, f in factors.items():
+            for name, (est, record) in cases.items():
+                options = RunOptions(estimator=est, record=record, out=Path(tmp) / est)
+                outcome = run_scenario(scenario, options)
+                factors[name].append(scenario.duration / outcome.metrics["wall_s"])
+    for name, f in factors.items():
         a = np.asarray(f)
-        out[f"paper-tf3 virtual time, estimator {est}"] = (float(np.median(a)), float(np.percentile(a, 1)))
+        out[f"paper-tf3 virtual time, {name}"] = (float(np.median(a)), float(np.percentile(a, 1)))
     return out
 
 
-def realtime_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
-    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive."""
+def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dict[str, float]:
+    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive (with or without rerun)."""
     from hil.config import Scenario
 
     scenario = Scenario(
@@ -103,7 +106,7 @@ def realtime_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
         bench=bench.replace(limits=dataclasses.replace(bench.limits, supply_voltage=100.0)),
     )
     with tempfile.TemporaryDirectory() as tmp:
-        m = run_scenario(scenario, RunOptions(realtime=True, out=Path(tmp))).metrics
+        m = run_scenario(scenario, RunOptions(realtime=True, record=record, out=Path(tmp))).metrics
     loop, steps = m["loop"], m["step_time_us"]
     return {
         "steps": loop["steps"],
@@ -113,6 +116,7 @@ def realtime_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
         "jitter_max_us": loop["jitter_max_us"],
         "controller_p99_us": steps["controller_p99"],
         "estimator_p99_us": steps["estimator_p99"],
+        "step_p99_us": m["loop"]["step_p99_us"],
     }
 
 
@@ -130,10 +134,13 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
         for name, (med, low) in simulation_benchmark(bench, sim_runs).items():
             click.echo(f"  {name:<38} {med:9.0f}x / {low:7.0f}x")
     click.echo(
-        f"real-time loop at {bench.loop.rate_hz:g} Hz for {seconds:g} s (fast-sdre + kf, simulated drive):"
+        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each (fast-sdre + kf, simulated drive):"
     )
-    for key, value in realtime_benchmark(bench, seconds).items():
-        click.echo(f"  {key:<38} {value:9.2f}" if isinstance(value, float) else f"  {key:<38} {value:9d}")
+    with_rr = realtime_benchmark(bench, seconds, record=True)
+    without = realtime_benchmark(bench, seconds, record=False)
+    click.echo(f"  {'':<38} {'with rerun':>11} {'without':>11}")
+    for key in with_rr:
+        click.echo(f"  {key:<38} {with_rr[key]:11.2f} {without[key]:11.2f}")
 
 
 def can_benchmark(seconds: float) -> dict[str, object]:

@@ -28,6 +28,7 @@ from hil.config import Bench, ConfigError, Scenario
 from hil.controllers import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
 from hil.loop import LoopResult, StopRunError, run_loop
 from hil.metrics import compute_metrics
+from hil.recording import RerunSink, open_recording
 from hil.trace import CsvSink, TraceBuffer, TraceSink
 
 
@@ -41,6 +42,10 @@ class RunOptions:
     out: Path | None = None
     drive: str = "sim"
     bus: str | None = None
+    rrd: Path | None = None  # default: run.rrd in the run folder
+    spawn: bool = False
+    connect: str | None = None
+    record: bool = True
 
 
 @dataclass
@@ -133,6 +138,11 @@ def run_scenario(
         design = _feasibility_design(scenario, controller)
         trace = TraceBuffer()
         trace.sinks.append(CsvSink(out / "trace.csv"))
+        rrd = None
+        if options.record:
+            rrd = options.rrd or out / "run.rrd"
+            rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
+            trace.sinks.append(RerunSink(rec))
         trace.sinks.extend(extra_sinks or [])
         result = run_loop(
             scenario,
@@ -148,6 +158,7 @@ def run_scenario(
     if isinstance(drive, CanDrive):
         metrics["can"] = {**drive.can_metrics(), "bus_load": bus_load(drive.config, bench.loop.rate_hz)}
     metrics["notes"] = list(scenario.notes)
+    metrics["recording"] = str(rrd) if rrd is not None else None
     write_json(out / "metrics.json", metrics)
     return RunOutcome(out, metrics, result)
 

@@ -1,15 +1,19 @@
 """The run's trace: a chunked in-memory table the loop fills, and the sinks that drain it.
 
-The loop writes one row per period into preallocated numpy chunks (a few array stores);
-full chunks go to the sinks *after* the period's command has been sent, so recording is
-never on the path from measurement to command. A sink that fails is reported and dropped;
-it never stops the actuator's safe stop.
+The loop writes one row per period into preallocated numpy chunks (a few array stores). A
+full chunk becomes small writing tasks (a CSV slice, one rerun entity), and the loop runs them
+*after* the period's command has been sent, only while the period has slack left
+(:meth:`TraceBuffer.drain`): recording is never on the path from measurement to command and
+never makes a tick late. In virtual time everything is written at once. A sink that fails is
+reported and dropped; it never stops the actuator's safe stop.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -28,7 +32,8 @@ INDEX = {name: n for n, name in enumerate(COLUMNS)}
 class TraceSink(Protocol):
     """Receives full chunks of rows, ``(rows, len(COLUMNS))`` arrays, in order."""
 
-    def write_rows(self, rows: np.ndarray) -> None: ...
+    def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
+        """The writing of ``rows``, cut into pieces of a few hundred microseconds each."""
 
     def close(self) -> None: ...
 
@@ -51,6 +56,7 @@ class TraceBuffer:
         self._chunk = np.full((chunk_rows, len(COLUMNS)), np.nan)
         self._n = 0
         self.rows_written = 0
+        self._pending: deque[tuple[TraceSink, Callable[[], None]]] = deque()
 
     def append(self, row: tuple[float, ...]) -> bool:
         """Add a row of :data:`COLUMNS`; return True when a chunk is full and :meth:`flush` is due."""
@@ -59,24 +65,42 @@ class TraceBuffer:
         return self._n == self.chunk_rows
 
     def flush(self) -> None:
-        """Hand the filled rows to the sinks and start a new chunk."""
+        """Queue the filled rows' writing tasks and start a new chunk."""
         if self._n == 0:
             return
         rows = self._chunk[: self._n]
-        for sink in list(self.sinks):
+        for sink in self.sinks:
             try:
-                sink.write_rows(rows)
+                self._pending.extend((sink, task) for task in sink.tasks(rows))
             except Exception as exc:
-                self.errors.append(f"{type(sink).__name__}: {exc}")
-                self.sinks.remove(sink)
+                self._fail(sink, exc)
         self.rows_written += self._n
         if self.keep:
-            self._chunks.append(rows.copy())
+            self._chunks.append(rows)
         self._chunk = np.full((self.chunk_rows, len(COLUMNS)), np.nan)
         self._n = 0
 
+    def drain(self, slack: Callable[[], float] | None = None, margin: float = 500e-6) -> None:
+        """Run queued writing tasks while ``slack()`` (s to the next tick) exceeds ``margin``;
+        all of them when ``slack`` is ``None``."""
+        pending = self._pending
+        while pending and (slack is None or slack() > margin):
+            sink, task = pending.popleft()
+            if sink not in self.sinks:
+                continue
+            try:
+                task()
+            except Exception as exc:
+                self._fail(sink, exc)
+
+    def _fail(self, sink: TraceSink, exc: Exception) -> None:
+        self.errors.append(f"{type(sink).__name__}: {exc}")
+        if sink in self.sinks:
+            self.sinks.remove(sink)
+
     def close(self) -> None:
         self.flush()
+        self.drain()
         for sink in self.sinks:
             try:
                 sink.close()
@@ -106,7 +130,10 @@ class CsvSink:
         self._n = len(TRACE_COLUMNS)
         self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
 
-    def write_rows(self, rows: np.ndarray) -> None:
+    def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
+        return [lambda part=rows[s : s + 125]: self._write(part) for s in range(0, len(rows), 125)]
+
+    def _write(self, rows: np.ndarray) -> None:
         table = pa.table(
             {name: pa.array(rows[:, n], from_pandas=True) for n, name in enumerate(TRACE_COLUMNS)}
         )
