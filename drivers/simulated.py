@@ -11,6 +11,9 @@ import numpy as np
 from drivers.base import Fault, Measurement, TimeSource
 from drivers.plant import Limits, PlantIntegrator, PlantParams
 
+#: The drive reports undervoltage below this fraction of its nominal supply.
+UNDERVOLTAGE_FRACTION = 0.6
+
 
 @dataclass(frozen=True, slots=True)
 class SensorConfig:
@@ -70,6 +73,8 @@ class SimulatedDrive:
         self.dt = dt
         self._now = now
         self._plant = PlantIntegrator(params, limits, dt, substeps)
+        self._substeps = substeps
+        self.nominal_supply = limits.supply_voltage
         self._x = x0
         self._k = 0  # periods integrated; the plant's time is k dt
         self._u = 0.0
@@ -134,6 +139,15 @@ class SimulatedDrive:
     def enabled(self) -> bool:
         return self._enabled
 
+    def set_plant(self, params: PlantParams | None = None, limits: Limits | None = None) -> None:
+        """Change the plant from now on (fault injection: friction, end stops, clutch, supply)."""
+        self._advance()
+        self.params = params or self.params
+        self.limits = limits or self.limits
+        self._plant = PlantIntegrator(self.params, self.limits, self.dt, self._substeps)
+        v_max = self.limits.supply_voltage
+        self._u = min(max(self._u, -v_max), v_max)
+
     # Simulation extras -----------------------------------------------------------------
     def true_state(self) -> tuple[float, float, float]:
         self._advance()
@@ -150,6 +164,8 @@ class SimulatedDrive:
             f |= Fault.OVERCURRENT
         if x <= self.limits.stroke_min or x >= self.limits.stroke_max:
             f |= Fault.END_STOP
+        if self.limits.supply_voltage < UNDERVOLTAGE_FRACTION * self.nominal_supply:
+            f |= Fault.UNDERVOLTAGE
         return f
 
     def _advance(self) -> None:

@@ -153,7 +153,7 @@ def run(
     else:
         outcome = run_scenario(scen, options)
     print_summary(outcome.metrics, outcome.out)
-    if outcome.result.faults:
+    if not outcome.metrics["passed"]:
         sys.exit(1)
 
 

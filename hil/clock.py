@@ -58,16 +58,17 @@ class RealTimeClock:
     def __init__(self, dt: float, spin_s: float = 200e-6) -> None:
         self.dt = dt
         self.spin_s = spin_s
-        self._t0 = 0
+        self._t0: int | None = None  # before start, time stands at 0
         self._next = 0
 
     def start(self) -> None:
         self._t0 = time.monotonic_ns()
 
     def now(self) -> float:
-        return (time.monotonic_ns() - self._t0) * 1e-9
+        return 0.0 if self._t0 is None else (time.monotonic_ns() - self._t0) * 1e-9
 
     def wait_tick(self, k: int) -> float:
+        assert self._t0 is not None, "start() the clock first"
         deadline = self._t0 + round(k * self.dt * 1e9)
         self._next = deadline + round(self.dt * 1e9)
         remaining = (deadline - time.monotonic_ns()) * 1e-9

@@ -16,7 +16,9 @@ import numpy as np
 from drivers.can_protocol import CanConfig, parse_bus_spec
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig
+from hil.faults import FaultEvent, parse_faults
 from hil.riccati import DesignError, check_controllable, check_weights, input_gain_matrix
+from hil.safety import SafetyConfig
 from hil.tomlcheck import ConfigError, Table, load_toml
 
 CONTROLLERS = ("fast-sdre", "sdre", "lqr", "pid")
@@ -104,6 +106,7 @@ class Bench:
     estimator: EstimatorConfig
     controller: ControllerConfig
     can: CanConfig = field(default_factory=CanConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     substeps: int = 20
 
     def replace(self, **changes: object) -> Bench:
@@ -121,6 +124,44 @@ class Move:
     @property
     def t_end(self) -> float:
         return self.t_start + self.tf
+
+
+@dataclass(frozen=True, slots=True)
+class PositionCheck:
+    """The stroke must be within ``tolerance`` (m) of ``target`` (m) at ``t`` (s)."""
+
+    t: float
+    target: float
+    tolerance: float
+
+
+@dataclass(frozen=True, slots=True)
+class Criteria:
+    """What a scenario must achieve to pass (``[criteria]``; unset ones are not checked).
+
+    Attributes
+    ----------
+    final_error_max : |position - target| at each move's t_f, for moves ending before any
+        detected fault (m).
+    peak_current_max : max |i| (A); peak_voltage_max : max |u| applied (V).
+    no_overrun : no late real-time tick.
+    fault_detected : a fault of this kind must be detected (``"any"`` for any kind).
+    fault_detected_within : ... within this time of the first injected fault's start (s).
+    no_fault : no fault may be detected (e.g. spikes must be rejected, not tripped on).
+    safe_state : from the first detected fault on, every command is 0 V (after a retreat,
+        from its end) and the run ends at 0 V.
+    positions : position checks.
+    """
+
+    final_error_max: float | None = None
+    peak_current_max: float | None = None
+    peak_voltage_max: float | None = None
+    no_overrun: bool = False
+    fault_detected: str | None = None
+    fault_detected_within: float | None = None
+    no_fault: bool = False
+    safe_state: bool = False
+    positions: tuple[PositionCheck, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +189,8 @@ class Scenario:
     open_loop: tuple[tuple[float, float], ...]
     bench: Bench
     notes: tuple[str, ...] = field(default=())
+    faults: tuple[FaultEvent, ...] = field(default=())
+    criteria: Criteria = field(default_factory=lambda: Criteria())
 
     @property
     def is_open_loop(self) -> bool:
@@ -253,6 +296,7 @@ def parse_bench(top: Table, base: Bench | None = None) -> Bench:
 
     controller = parse_controller(top.table("controller"), base.controller, plant)
     can = parse_can(top.table("can"), base.can)
+    safety = parse_safety(top.table("safety"), base.safety)
     bench = Bench(
         source=str(top.file),
         plant=plant,
@@ -262,6 +306,7 @@ def parse_bench(top: Table, base: Bench | None = None) -> Bench:
         estimator=estimator,
         controller=controller,
         can=can,
+        safety=safety,
         substeps=n_sub,
     )
     _check_design(bench, top)
@@ -315,6 +360,28 @@ def parse_can(t: Table, base: CanConfig) -> CanConfig:
             raise t.error(t.key_name(key), f"ID {can_id:#x} (base + node_id) exceeds 11 bits")
     if config.command_id == config.status_id:
         raise t.error(t.key_name("status_base_id"), "command and status frames need different IDs")
+    return config
+
+
+def parse_safety(t: Table, base: SafetyConfig) -> SafetyConfig:
+    """The ``[safety]`` table (see :mod:`hil.safety`)."""
+    config = SafetyConfig(
+        dropout_periods=t.integer("dropout_periods", base.dropout_periods, minimum=1),
+        spike_gate=t.number("spike_gate", base.spike_gate, positive=True),
+        implausible_periods=t.integer("implausible_periods", base.implausible_periods, minimum=1),
+        stall_time=t.number("stall_time", base.stall_time, positive=True),
+        stall_voltage_fraction=t.number("stall_voltage_fraction", base.stall_voltage_fraction, positive=True),
+        stall_motion=t.number("stall_motion", base.stall_motion, positive=True),
+        soft_margin=t.number("soft_margin", base.soft_margin, nonnegative=True),
+        on_sensor_loss=t.string("on_sensor_loss", base.on_sensor_loss, ("brake", "retreat")),
+        retreat_position=(
+            t.number("retreat_position") if t.has("retreat_position") else base.retreat_position
+        ),
+        retreat_tf=t.number("retreat_tf", base.retreat_tf, positive=True),
+    )
+    t.done()
+    if config.on_sensor_loss == "retreat" and config.retreat_position is None:
+        raise t.error(t.key_name("retreat_position"), 'is required with on_sensor_loss = "retreat"')
     return config
 
 
@@ -390,7 +457,17 @@ def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
         raise top.error("notes", "must be a list of strings")
     overrides = {
         k: top.data[k]
-        for k in ("plant", "limits", "sensor", "loop", "estimator", "controller", "simulation")
+        for k in (
+            "plant",
+            "limits",
+            "sensor",
+            "loop",
+            "estimator",
+            "controller",
+            "simulation",
+            "can",
+            "safety",
+        )
         if k in top.data
     }
     sub = Table(overrides, top.file)
@@ -424,6 +501,8 @@ def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
             raise top.error("open_loop", "a scenario is open loop or has moves, not both")
     elif not moves:
         raise top.error("moves", "a scenario needs [[moves]], [passing_car] or [open_loop]")
+    faults = parse_faults(top.tables("faults"))
+    criteria = _parse_criteria(top.table("criteria"))
     top.done()
     return Scenario(
         name=name,
@@ -434,7 +513,38 @@ def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
         open_loop=tuple(sorted(open_loop)),
         bench=scenario_bench,
         notes=notes,
+        faults=faults,
+        criteria=criteria,
     )
+
+
+def _parse_criteria(t: Table) -> Criteria:
+    positions = []
+    for p in t.tables("positions"):
+        positions.append(
+            PositionCheck(
+                p.number("t", nonnegative=True), p.number("target"), p.number("tolerance", positive=True)
+            )
+        )
+        p.done()
+    detected = t.raw("fault_detected", None)
+    if detected is not None and not isinstance(detected, str):
+        raise t.error(t.key_name("fault_detected"), 'must be a fault kind or "any"')
+    criteria = Criteria(
+        final_error_max=t.number("final_error_max", positive=True) if t.has("final_error_max") else None,
+        peak_current_max=t.number("peak_current_max", positive=True) if t.has("peak_current_max") else None,
+        peak_voltage_max=t.number("peak_voltage_max", positive=True) if t.has("peak_voltage_max") else None,
+        no_overrun=t.boolean("no_overrun", False),
+        fault_detected=detected,
+        fault_detected_within=(
+            t.number("fault_detected_within", positive=True) if t.has("fault_detected_within") else None
+        ),
+        no_fault=t.boolean("no_fault", False),
+        safe_state=t.boolean("safe_state", False),
+        positions=tuple(positions),
+    )
+    t.done()
+    return criteria
 
 
 def _parse_move(t: Table, lim: Limits) -> Move:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -24,6 +25,7 @@ from estimators.base import Estimator
 from hil.clock import Clock
 from hil.config import Move, Scenario
 from hil.controllers import Controller
+from hil.safety import Supervisor
 from hil.trace import TraceBuffer
 
 
@@ -41,6 +43,7 @@ class LoopResult:
     faults: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     planning_us: list[float] = field(default_factory=list)
+    error: str | None = None  # the traceback of an unexpected exception
 
 
 def run_loop(
@@ -50,13 +53,16 @@ def run_loop(
     controller: Controller,
     clock: Clock,
     trace: TraceBuffer,
+    supervisor: Supervisor,
     *,
     truth: TrueStateSource | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> LoopResult:
     """Run ``scenario`` to its end (or to a stop) and leave the drive at 0 V, disabled.
 
-    ``make_estimator`` builds the estimator from the drive's first measurement.
+    ``make_estimator`` builds the estimator from the drive's first measurement. The
+    ``supervisor`` checks every measurement and command (:mod:`hil.safety`); a fault it
+    detects is reacted to in the same period.
     """
     dt = clock.dt
     u_max = scenario.bench.limits.supply_voltage
@@ -73,6 +79,7 @@ def run_loop(
     next_move = 0
     target = nan
     estimator: Estimator | None = None
+    braked = False
     try:
         drive.open()
         estimator = make_estimator(drive.read())
@@ -88,21 +95,37 @@ def run_loop(
             t1 = perf()
             if k:
                 estimator.predict(u)
-            estimator.update(m.position)
+            if supervisor.use_measurement(t, m, float(estimator.state[0])):
+                estimator.update(m.position)
             x_hat = estimator.state
             t2 = perf()
             while next_move < len(moves) and moves[next_move].t_start <= t + 1e-12:
                 # A move that starts before the last one ended re-plans it, within this period.
                 planned = moves[next_move]
                 next_move += 1
-                tp = perf()
-                controller.plan(planned, x_hat)
-                result.planning_us.append((perf() - tp) * 1e-3)
-                target = planned.target
-            u_raw = controller.command(t, x_hat)
-            if not math.isfinite(u_raw):
-                raise DriveError(f"controller produced {u_raw} at t = {t:.3f} s")
-            u = min(max(u_raw, -u_max), u_max)
+                if supervisor.state == "normal":
+                    tp = perf()
+                    controller.plan(planned, x_hat)
+                    result.planning_us.append((perf() - tp) * 1e-3)
+                    target = planned.target
+            if supervisor.state == "retreat" and target != supervisor.config.retreat_position:
+                target = supervisor.config.retreat_position
+                controller.plan(Move(t, target, supervisor.config.retreat_tf), x_hat)  # type: ignore[arg-type]
+            if not braked:
+                supervisor.check_plant(t, m, u, u_max)  # u: what was applied up to now
+            if not (math.isfinite(x_hat[0]) and math.isfinite(x_hat[1]) and math.isfinite(x_hat[2])):
+                supervisor.trip(t, "software", f"the estimator produced {x_hat.tolist()}")
+            if supervisor.state == "retreat" and t >= supervisor.retreat_until:
+                supervisor.trip(t, "retreat-done", "the retreat time is over")
+            if supervisor.state == "braked":
+                u = u_demand = 0.0
+            else:
+                u_demand = controller.command(t, x_hat)
+                u = supervisor.envelope(t, u_demand, float(x_hat[1]), float(x_hat[0]), u_max)
+            if supervisor.state == "braked" and not braked:
+                braked = True
+                drive.command(0.0)
+                drive.disable()  # the brake holds; the run records the safe state to its end
             t3 = perf()
             drive.command(u)
             t4 = perf()
@@ -110,7 +133,7 @@ def run_loop(
             i_meas = nan if m.current is None else m.current
             if trace.append(
                 (t, x, v, i, u, target, m.position, x_hat[0], x_hat[1], x_hat[2], i_meas,
-                 lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3)
+                 lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, u_demand)
             ):  # fmt: skip
                 trace.flush()
                 if on_progress is not None:
@@ -122,11 +145,19 @@ def run_loop(
     except DriveError as exc:
         result.reason = f"drive fault: {exc}"
         result.faults.append(str(exc))
+    except Exception as exc:  # a bug anywhere in the loop still ends in the safe stop
+        result.reason = f"error: {type(exc).__name__}: {exc}"
+        result.faults.append(result.reason)
+        result.error = traceback.format_exc()
     finally:
         _safe_stop(drive, trace, truth, k * dt, planned, estimator)
         result.steps = k
         result.wall_s = time.perf_counter() - wall0
         trace.close()
+    result.faults[:0] = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in supervisor.events]
+    if supervisor.events and result.reason == "completed":
+        first = supervisor.events[0]
+        result.reason = f"safe stop: {first.kind} at {first.t:.3f} s"
     return result
 
 
@@ -152,4 +183,4 @@ def _safe_stop(
     except Exception:
         pass
     target = planned.target if planned is not None else nan
-    trace.append((t, *x, 0.0, target, nan, *x_hat, nan, nan, nan, nan, nan))
+    trace.append((t, *x, 0.0, target, nan, *x_hat, nan, nan, nan, nan, nan, 0.0))

@@ -112,6 +112,7 @@ def compute_metrics(
         "tf_s": tf,
         "final_position_error_m": final_error,
         "max_abs_voltage_v": float(np.nanmax(np.abs(u))),
+        "max_abs_demand_v": float(np.nanmax(np.abs(col["u_demand"]))),
         "max_abs_current_a": float(np.nanmax(np.abs(cur))) if not np.all(np.isnan(cur)) else None,
         "energy_delivered_j": _integral(u * cur, dt),
         "copper_loss_j": _integral(bench.plant.R * cur**2, dt),
@@ -139,6 +140,7 @@ def compute_metrics(
         "planning_us_max": max(result.planning_us) if result.planning_us else None,
         "moves": moves,
         "faults": result.faults,
+        "error_traceback": result.error,
         "recorder_errors": trace.errors,
         "wall_s": result.wall_s,
     }

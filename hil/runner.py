@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import signal
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from drivers.base import Drive, TrueStateSource
+from drivers.base import Drive, Measurement, TrueStateSource
 from drivers.can_drive import CanDrive
 from drivers.can_protocol import bus_load, parse_bus_spec
 from drivers.emulator import DriveEmulator
@@ -26,9 +27,12 @@ from estimators.kalman import LinearKF, NonlinearUKF, TrueState
 from hil.clock import Clock, RealTimeClock, VirtualClock
 from hil.config import Bench, ConfigError, Scenario
 from hil.controllers import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.criteria import evaluate_criteria
+from hil.faults import FaultInjector, FaultyController, FaultyDrive, FaultyEstimator
 from hil.loop import LoopResult, StopRunError, run_loop
 from hil.metrics import compute_metrics
 from hil.recording import RerunSink, open_recording
+from hil.safety import Supervisor
 from hil.trace import CsvSink, TraceBuffer, TraceSink
 
 
@@ -132,10 +136,27 @@ def run_scenario(
     # A CAN drive runs on its own (real) time: so must the loop.
     realtime = options.realtime or options.drive == "can"
     clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if realtime else VirtualClock(dt)
-    with threadpool_limits(limits=1), stop_on_signals(), _drive(scenario, options, clock, out) as drive:
+    with (
+        threadpool_limits(limits=1),
+        stop_on_signals(),
+        _drive(scenario, options, clock, out) as (drive, plant),
+    ):
         truth = drive if isinstance(drive, TrueStateSource) else None
-        controller = build_controller(scenario, options.controller)
+        controller: Controller = build_controller(scenario, options.controller)
         design = _feasibility_design(scenario, controller)
+        try:
+            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
+        except ValueError as exc:
+            raise ConfigError(f"{scenario.name}: {exc}") from None
+        loop_drive: Drive = FaultyDrive(drive, injector, clock.now) if scenario.faults else drive
+        if scenario.faults:
+            controller = FaultyController(controller, injector)  # type: ignore[assignment]
+
+        def estimator_for(m: Measurement) -> Estimator:
+            est = make_estimator(options.estimator, bench, drive, m.position)
+            return FaultyEstimator(est, injector) if scenario.faults else est  # type: ignore[return-value]
+
+        supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
         trace = TraceBuffer()
         trace.sinks.append(CsvSink(out / "trace.csv"))
         rrd = None
@@ -146,15 +167,25 @@ def run_scenario(
         trace.sinks.extend(extra_sinks or [])
         result = run_loop(
             scenario,
-            drive,
-            lambda m: make_estimator(options.estimator, bench, drive, m.position),
+            loop_drive,
+            estimator_for,
             controller,
             clock,
             trace,
+            supervisor,
             truth=truth,
             on_progress=on_progress,
         )
     metrics = compute_metrics(scenario, controller.name, options.estimator, drive.name, trace, result, design)
+    metrics["safety"] = {
+        "events": [dataclasses.asdict(e) for e in supervisor.events],
+        "rejected_samples": supervisor.rejected_samples,
+        "stale_samples": supervisor.stale_samples,
+        "envelope_clamps": supervisor.envelope_clamps,
+        "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
+    }
+    metrics["criteria"] = evaluate_criteria(scenario, trace, result, supervisor, injector, bool(truth))
+    metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
     if isinstance(drive, CanDrive):
         metrics["can"] = {**drive.can_metrics(), "bus_load": bus_load(drive.config, bench.loop.rate_hz)}
     metrics["notes"] = list(scenario.notes)
@@ -164,11 +195,15 @@ def run_scenario(
 
 
 @contextmanager
-def _drive(scenario: Scenario, options: RunOptions, clock: Clock, out: Path) -> Iterator[Drive]:
-    """The run's drive; for ``--drive can`` on a ``virtual`` bus, the emulator in a thread."""
+def _drive(
+    scenario: Scenario, options: RunOptions, clock: Clock, out: Path
+) -> Iterator[tuple[Drive, SimulatedDrive | None]]:
+    """The run's drive and, where the bench has it, the simulated plant behind it (for plant
+    faults): the simulated drive itself, or for ``--drive can`` on a ``virtual`` bus the
+    emulator that runs in a thread of this process."""
     bench = scenario.bench
     if options.drive == "sim":
-        yield SimulatedDrive(
+        sim = SimulatedDrive(
             bench.plant,
             bench.limits,
             bench.sensor,
@@ -177,6 +212,7 @@ def _drive(scenario: Scenario, options: RunOptions, clock: Clock, out: Path) -> 
             scenario.initial_state,
             bench.substeps,
         )
+        yield sim, sim
         return
     config = bench.can.with_bus(options.bus)
     try:
@@ -185,15 +221,17 @@ def _drive(scenario: Scenario, options: RunOptions, clock: Clock, out: Path) -> 
         raise ConfigError(f"--bus: {exc}") from None
     stop = threading.Event()
     thread = None
+    plant = None
     if interface == "virtual":
         emulator = DriveEmulator(
             bench.plant, bench.limits, bench.sensor, config, scenario.initial_state, bench.substeps
         )
+        plant = emulator.drive
         thread = threading.Thread(target=emulator.serve, args=(stop,), name="drive-emulator", daemon=True)
         thread.start()
         emulator.ready.wait(5.0)
     try:
-        yield CanDrive(config, clock.now, out / "can.asc")
+        yield CanDrive(config, clock.now, out / "can.asc"), plant
     finally:
         stop.set()
         if thread is not None:

@@ -61,6 +61,10 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
     ]
     for fault in m["faults"]:
         rows.append(("FAULT", fault))
+    for c in m.get("criteria", []):
+        value = c["value"]
+        shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+        rows.append(("PASS" if c["passed"] else "FAIL", f"{c['criterion']}: {shown} (limit {c['limit']})"))
     for err in m["recorder_errors"]:
         rows.append(("recorder error", err))
     return rows

@@ -125,8 +125,8 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
             break
         time.sleep(0.05)
     proc.send_signal(sig)
-    _stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 0, stderr
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1, stderr  # an interrupted run did not pass
     assert "Traceback" not in stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["end_reason"].startswith("interrupted")

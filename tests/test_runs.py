@@ -58,12 +58,14 @@ def test_open_loop_scenario_matches_reference(tmp_path):
 
 
 def test_printed_weights_run_away_with_kilovolt_spikes(tmp_path):
-    m, _tr, out = run(tmp_path, "paper-printed-weights")
+    m, tr, out = run(tmp_path, "paper-printed-weights")
     assert "indefinite" in out
-    assert m["max_abs_voltage_v"] > 1000.0
-    # Away from the target: the stroke ends farther from 0 than it started.
-    assert m["final_position_error_m"] > 0.1
+    assert m["max_abs_demand_v"] > 1000.0  # what the controller asked for
+    assert m["max_abs_voltage_v"] < 200.0  # what the current envelope let through
+    # Away from the target: the stroke moved out from 0.1 m while the target was 0.
+    assert np.nanmax(tr["x"]) > 0.1 + 1e-3
     assert m["tf_feasible"] is False
+    assert m["safety"]["events"] and tr["u"][-1] == 0.0
 
 
 @pytest.mark.parametrize("controller", ["fast-sdre", "lqr", "pid"])

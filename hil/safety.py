@@ -1,0 +1,188 @@
+"""The bench's safety supervisor: the command envelope, fault detection and reactions.
+
+Every period, between the drive and the controller:
+
+- **measurement checks** (before the estimator's update): a sample that is not new (dropout,
+  lost status) or implausible (farther than ``spike_gate`` from the estimator's prediction)
+  is not used; the estimator runs on its prediction. More than ``dropout_periods`` stale or
+  ``implausible_periods`` rejected samples in a row is a fault.
+- **command envelope** (after the controller, always): the voltage within the supply; the
+  voltage within the current limit (``|u - ke v_hat| <= R clutch_current``, the steady-state
+  current bound); and inside ``soft_margin`` of an end stop no voltage that pushes outward.
+  A command that is not a finite number is a fault.
+- **plant checks**: the drive's fault bits (overcurrent, watchdog, undervoltage, end stop), a
+  measured current beyond the clutch limit, and a stall (pushing with at least
+  ``stall_voltage_fraction`` of the supply for ``stall_time`` while the measured position
+  moves less than ``stall_motion``: an obstruction, an early end stop, a stuck sensor or a
+  slipping clutch).
+
+A fault is reacted to in the period it is detected, and recorded with its time and cause.
+The reactions (``[safety]`` of the bench, overridable per scenario):
+
+- ``brake`` (every fault; sensor loss by default): 0 V, the drive disabled, its brake holds;
+  the run goes on recording the safe state to its end.
+- ``retreat`` (sensor loss only, ``on_sensor_loss = "retreat"``): the controller drives to
+  ``retreat_position`` in ``retreat_tf`` on the estimator's prediction alone (dead
+  reckoning), then brakes. For a passing car: better a retracted chute than a stopped one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from drivers.base import Fault, Measurement
+from drivers.plant import Limits, PlantParams
+
+#: Drive fault bits that trip the supervisor.
+TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """``[safety]`` of the bench (SI units)."""
+
+    dropout_periods: int = 10
+    spike_gate: float = 2e-3
+    implausible_periods: int = 20
+    stall_time: float = 0.1
+    stall_voltage_fraction: float = 0.3
+    stall_motion: float = 0.2e-3
+    soft_margin: float = 1e-3
+    on_sensor_loss: str = "brake"
+    retreat_position: float | None = None
+    retreat_tf: float = 1.5
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """A detected fault: when (s), what, why, and the reaction taken."""
+
+    t: float
+    kind: str
+    cause: str
+    reaction: str
+
+
+class Supervisor:
+    """Watches one run. ``state`` is ``"normal"``, ``"retreat"`` or ``"braked"``."""
+
+    def __init__(self, config: SafetyConfig, params: PlantParams, limits: Limits, dt: float) -> None:
+        self.config = config
+        self.params = params
+        self.limits = limits
+        self.dt = dt
+        self.state = "normal"
+        self.events: list[SafetyEvent] = []
+        self.rejected_samples = 0
+        self.stale_samples = 0
+        self.envelope_clamps = 0
+        self._last_t: float | None = None
+        self._stale = 0
+        self._implausible = 0
+        window = max(2, round(config.stall_time / dt))
+        self._stall_z: deque[float] = deque(maxlen=window)
+        self._pushing = 0
+        self._soft_min = limits.stroke_min + config.soft_margin
+        self._soft_max = limits.stroke_max - config.soft_margin
+        self.retreat_until = math.inf
+
+    @property
+    def tripped(self) -> bool:
+        return self.state != "normal"
+
+    def trip(self, t: float, kind: str, cause: str, sensor_loss: bool = False) -> str:
+        """Record a fault and choose the reaction; returns it."""
+        reaction = "brake"
+        if (
+            sensor_loss
+            and self.state == "normal"
+            and self.config.on_sensor_loss == "retreat"
+            and self.config.retreat_position is not None
+        ):
+            reaction = "retreat"
+            self.state = "retreat"
+            self.retreat_until = t + self.config.retreat_tf
+        elif self.state != "braked":
+            self.state = "braked"
+        else:
+            return "brake"
+        self.events.append(SafetyEvent(t, kind, cause, reaction))
+        return reaction
+
+    def use_measurement(self, t: float, m: Measurement, x_pred: float) -> bool:
+        """Checks a sample before the estimator's update; ``False``: do not use it."""
+        if self._last_t is not None and m.t <= self._last_t:
+            self._stale += 1
+            self.stale_samples += 1
+            if self._stale > self.config.dropout_periods and self.state == "normal":
+                self.trip(t, "sensor-dropout", f"no new position sample for {self._stale} periods", True)
+            return False
+        self._last_t = m.t
+        self._stale = 0
+        if not math.isfinite(m.position) or abs(m.position - x_pred) > self.config.spike_gate:
+            self._implausible += 1
+            self.rejected_samples += 1
+            if self._implausible > self.config.implausible_periods and self.state == "normal":
+                self.trip(
+                    t,
+                    "sensor-implausible",
+                    f"{self._implausible} samples in a row farther than {self.config.spike_gate * 1e3:g} mm "
+                    "from the prediction",
+                    True,
+                )
+            return False
+        self._implausible = 0
+        self._stall_z.append(m.position)
+        return True
+
+    def check_plant(self, t: float, m: Measurement, u_applied: float, supply: float) -> None:
+        """Drive fault bits, overcurrent, stall. Call once per period while normal."""
+        if self.state == "braked":
+            return
+        bits = m.faults & TRIPPING
+        if bits:
+            self.trip(t, "drive-fault", f"the drive reports {bits!r}")
+            return
+        if m.current is not None and abs(m.current) > self.limits.clutch_current:
+            self.trip(
+                t,
+                "overcurrent",
+                f"measured current {m.current:.2f} A beyond {self.limits.clutch_current:g} A",
+            )
+            return
+        if abs(u_applied) >= self.config.stall_voltage_fraction * supply:
+            self._pushing += 1
+        else:
+            self._pushing = 0
+        z = self._stall_z
+        if self._pushing >= z.maxlen and len(z) == z.maxlen and max(z) - min(z) < self.config.stall_motion:
+            self.trip(
+                t,
+                "stall",
+                f"|u| >= {self.config.stall_voltage_fraction * supply:.0f} V for {self.config.stall_time:g} s"
+                f" and the stroke moved {1e3 * (max(z) - min(z)):.3f} mm"
+                " (obstruction, end stop, stuck sensor or clutch)",
+            )
+
+    def envelope(self, t: float, u: float, v_hat: float, x_hat: float, supply: float) -> float:
+        """The command the drive may get: within supply, current limit and stroke."""
+        if not math.isfinite(u):
+            self.trip(t, "software", f"the controller produced {u}")
+            return 0.0
+        p = self.params
+        back_emf = p.ke * v_hat if math.isfinite(v_hat) else 0.0
+        span = p.R * self.limits.clutch_current
+        low = max(-supply, back_emf - span)
+        high = min(supply, back_emf + span)
+        if x_hat >= self._soft_max:
+            high = min(high, 0.0)
+        if x_hat <= self._soft_min:
+            low = max(low, 0.0)
+        if low > high:
+            low = high = 0.0
+        clamped = min(max(u, low), high)
+        if clamped != u:
+            self.envelope_clamps += 1
+        return clamped
