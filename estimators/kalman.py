@@ -2,9 +2,11 @@
 
 Our code builds the filters' matrices from the plant model; filterpy does the filtering.
 
-- ``kf``: linear Kalman filter on the exact ZOH discretisation of ``(A1, B)``. It omits the
-  Coulomb/Stribeck force (at most ``Fm`` = 0.01 N here, 0.2 % of the force at 2.5 A), which
-  it absorbs as process noise on the speed.
+- ``kf``: linear Kalman filter on the exact ZOH discretisation of ``(A1, B)``, with the
+  Coulomb/Stribeck force of its own speed estimate as a second, known input
+  (``-Fcm(v_hat) tanh(v_hat / 1 mm/s) / M``). Without it the prediction is 20 % fast at
+  35 mm/s (friction is 16 % of the drive force there), which matters when the filter must
+  dead-reckon through a sensor dropout.
 - ``ukf``: unscented Kalman filter whose process model is the full nonlinear plant
   (:class:`drivers.plant.PlantIntegrator`, stick-slip included).
 - ``none``: the true state of a simulated drive (simulation only).
@@ -12,11 +14,13 @@ Our code builds the filters' matrices from the plant model; filterpy does the fi
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from drivers.base import TrueStateSource
-from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
+from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -45,24 +49,27 @@ class LinearKF:
         q: tuple[float, float, float],
         r: float,
     ) -> None:
-        Ad, Bd, _ = zoh_matrices(params, dt)
-        kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=1)
+        Ad, Bd, Ed = zoh_matrices(params, dt)
+        kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=2)
         kf.x = np.asarray(x0, dtype=float).reshape(3, 1)
         kf.F = Ad
-        kf.B = Bd.reshape(3, 1)
+        kf.B = np.column_stack([Bd, Ed])  # inputs: voltage (V), friction acceleration (m/s^2)
+        self.params = params
         kf.H = np.array([[1.0, 0.0, 0.0]])
         kf.P = np.diag(P0)
         kf.Q = process_noise(q, dt)
         kf.R = np.array([[r]])
         self.filter = kf
-        self._u = np.zeros((1, 1))
+        self._u = np.zeros((2, 1))
         self._K = np.zeros((3, 1))
         self.steady = False
         self.steady_after: int | None = None
         self._updates = 0
 
     def predict(self, u: float) -> None:
+        v = float(self.filter.x[1, 0])
         self._u[0, 0] = u
+        self._u[1, 0] = -stribeck_force(self.params, v) * math.tanh(v / 1e-3) / self.params.M
         if self.steady:
             self.filter.predict_steadystate(u=self._u)
         else:

@@ -322,6 +322,103 @@ def _check_bus(spec: str) -> None:
 
 
 @main.command()
+@click.argument("scenarios", nargs=-1)
+@_bench_option
+@click.option("--drive", type=click.Choice(["sim", "can"]), default="sim", show_default=True)
+@click.option(
+    "--bus", default=None, help="INTERFACE:CHANNEL for --drive can (default: [can] bus of the bench)."
+)
+@click.option("--controller", type=click.Choice(CONTROLLERS), default="fast-sdre", show_default=True)
+@click.option("--estimator", type=click.Choice(ESTIMATORS), default="kf", show_default=True)
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Suite folder (default: under runs/)."
+)
+@bad_input_exits_2
+def suite(
+    scenarios: tuple[str, ...],
+    bench_file: Path | None,
+    drive: str,
+    bus: str | None,
+    controller: str,
+    estimator: str,
+    out: Path | None,
+) -> None:
+    """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
+    from hil.runner import RunOptions
+    from hil.suite import junit_xml, run_case
+
+    bench = load_bench(bench_file)
+    names = list(scenarios) or scenario_names()
+    parsed = [load_scenario(name, bench) for name in names]  # bad input stops here, before any run
+    if drive == "can":
+        _check_bus(bench.can.with_bus(bus).bus)
+    folder = _out_dir(out, "suite")
+    results = []
+    with click.progressbar(
+        parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
+    ) as bar:
+        for scen in bar:
+            options = RunOptions(
+                controller=controller,
+                estimator=estimator,
+                drive=drive,
+                bus=bus,
+                out=folder / scen.name,
+                record=False,
+            )
+            results.append(run_case(scen, options))
+    junit_xml(results, folder / "junit.xml")
+    width = max(len(r.scenario) for r in results)
+    for r in results:
+        verdict = "pass" if r.passed else ("ERROR" if r.error else "FAIL")
+        detail = r.error or "; ".join(r.failed)
+        click.echo(f"  {r.scenario:<{width}}  {verdict:<5} {r.wall_s:6.2f} s  {detail}")
+    failed = sum(not r.passed for r in results)
+    click.echo(f"{len(results) - failed} passed, {failed} failed")
+    click.echo(f"  junit {folder / 'junit.xml'}")
+    if failed:
+        sys.exit(1)
+
+
+@main.command()
+@_bench_option
+@click.option(
+    "--hours", type=float, default=1.0, show_default=True, help="Simulated operation (virtual time)."
+)
+@click.option("--no-trace", is_flag=True, help="Do not write trace.csv (about 630 MB per simulated hour).")
+@click.option(
+    "--memory-bound-mb", type=float, default=50.0, show_default=True, help="Allowed RSS growth after warm-up."
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Output folder (default: under runs/)."
+)
+@bad_input_exits_2
+def soak(
+    bench_file: Path | None, hours: float, no_trace: bool, memory_bound_mb: float, out: Path | None
+) -> None:
+    """Hours of simulated operation with a random set-point every few seconds."""
+    from hil.runner import write_json
+    from hil.soak import soak as run_soak
+
+    bench = load_bench(bench_file)
+    folder = _out_dir(out, "soak")
+    report = run_soak(bench, hours * 3600.0, folder, write_trace=not no_trace)
+    report["memory_bound_mb"] = memory_bound_mb
+    report["passed"] = bool(
+        report["rows"] == report["rows_expected"]
+        and report["time_gaps"] == 0
+        and report["moves_reached"] == report["moves_checked"] == report["moves"]
+        and report["rss_growth_after_warmup_mb"] <= memory_bound_mb
+        and not report["faults"]
+    )
+    write_json(folder / "soak.json", report)
+    for key, value in report.items():
+        click.echo(f"  {key:<28} {value:.4g}" if isinstance(value, float) else f"  {key:<28} {value}")
+    if not report["passed"]:
+        sys.exit(1)
+
+
+@main.command()
 @_bench_option
 @click.option("--bus", default=None, help="INTERFACE:CHANNEL (default: [can] bus of the bench).")
 @click.option(

@@ -452,9 +452,10 @@ def load_scenario(name_or_path: str, bench: Bench) -> Scenario:
 
 def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
     description = top.string("description", "")
-    notes = tuple(top.raw("notes", []) or [])
-    if not all(isinstance(n, str) for n in notes):
+    raw_notes = top.raw("notes", [])
+    if not isinstance(raw_notes, list) or not all(isinstance(n, str) for n in raw_notes):
         raise top.error("notes", "must be a list of strings")
+    notes = tuple(raw_notes)
     overrides = {
         k: top.data[k]
         for k in (
@@ -490,10 +491,14 @@ def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
         ol = top.table("open_loop")
         if ol.has("voltage"):
             open_loop.append((0.0, ol.number("voltage")))
-        for n, step in enumerate(ol.raw("steps", []) or []):
+        steps = ol.raw("steps", [])
+        if not isinstance(steps, list):
+            raise ol.error("open_loop.steps", "must be a list of [t, u] pairs (s, V)")
+        for n, step in enumerate(steps):
             if not (isinstance(step, list) and len(step) == 2):
                 raise ol.error(f"open_loop.steps[{n}]", "must be [t, u] (s, V)")
-            open_loop.append((float(step[0]), float(step[1])))
+            t_step, u_step = (ol._to_number(f"open_loop.steps[{n}]", v, None) for v in step)
+            open_loop.append((t_step, u_step))
         ol.done()
         if not open_loop:
             raise ol.error("open_loop", "needs voltage = ... or steps = [[t, u], ...]")

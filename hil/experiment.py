@@ -201,7 +201,10 @@ def load_experiment(name_or_path: str) -> Experiment:
     model.setdefault("offset", 0.0)
     model_t.done()
     ident = _parse_identify(top.table("identify"), model)
-    notes = tuple(top.raw("notes", []) or [])
+    raw_notes = top.raw("notes", [])
+    if not isinstance(raw_notes, list) or not all(isinstance(n, str) for n in raw_notes):
+        raise top.error("notes", "must be a list of strings")
+    notes = tuple(raw_notes)
     top.done()
     return Experiment(
         name=path.stem,

@@ -80,6 +80,7 @@ def run_loop(
     target = nan
     estimator: Estimator | None = None
     braked = False
+    retreating = False
     try:
         drive.open()
         estimator = make_estimator(drive.read())
@@ -108,7 +109,8 @@ def run_loop(
                     controller.plan(planned, x_hat)
                     result.planning_us.append((perf() - tp) * 1e-3)
                     target = planned.target
-            if supervisor.state == "retreat" and target != supervisor.config.retreat_position:
+            if supervisor.state == "retreat" and not retreating:
+                retreating = True
                 target = supervisor.config.retreat_position
                 controller.plan(Move(t, target, supervisor.config.retreat_tf), x_hat)  # type: ignore[arg-type]
             if not braked:

@@ -16,9 +16,9 @@ def test_steady_state_switch_matches_the_full_filter(bench):
     p, e = bench.plant, bench.estimator
     r = 1e-10
     ours = LinearKF(p, DT, np.array([0.1, 0, 0]), e.P0, e.process_noise, r)
-    full = KalmanFilter(dim_x=3, dim_z=1, dim_u=1)
-    Ad, Bd, _ = zoh_matrices(p, DT)
-    full.F, full.B, full.H = Ad, Bd.reshape(3, 1), np.array([[1.0, 0, 0]])
+    full = KalmanFilter(dim_x=3, dim_z=1, dim_u=2)
+    Ad, Bd, Ed = zoh_matrices(p, DT)
+    full.F, full.B, full.H = Ad, np.column_stack([Bd, Ed]), np.array([[1.0, 0, 0]])
     full.x, full.P = np.array([[0.1], [0], [0]]), np.diag(e.P0)
     full.Q, full.R = process_noise(e.process_noise, DT), np.array([[r]])
     rng = np.random.default_rng(5)
@@ -30,8 +30,10 @@ def test_steady_state_switch_matches_the_full_filter(bench):
         ours.update(z)
         full.update(z)
         np.testing.assert_allclose(ours.state, full.x[:, 0], rtol=1e-6, atol=1e-9)
+        v = float(full.x[1, 0])
+        friction = -(p.Fc + (p.Fm - p.Fc) * np.exp(-p.alpha * abs(v))) * np.tanh(v / 1e-3) / p.M
         ours.predict(u)
-        full.predict(u=np.array([[u]]))
+        full.predict(u=np.array([[u], [friction]]))
         x = plant.step(x, u)
     assert ours.steady and ours.steady_after < 200
 
