@@ -131,9 +131,7 @@ class SimulatedDrive:
         current = None
         if s.measure_current:
             current = sample[2] + s.current_noise_std * self._noise.pop()
-        return Measurement(
-            t=sample[0], position=position, current=current, faults=self.faults(), age=t_now - sample[0]
-        )
+        return Measurement(sample[0], position, current, self.faults(), t_now - sample[0])
 
     @property
     def enabled(self) -> bool:
@@ -159,12 +157,19 @@ class SimulatedDrive:
 
     def faults(self) -> Fault:
         x, _, i = self._x
+        limits = self.limits
+        if (
+            abs(i) <= limits.clutch_current
+            and limits.stroke_min < x < limits.stroke_max
+            and limits.supply_voltage >= UNDERVOLTAGE_FRACTION * self.nominal_supply
+        ):
+            return Fault.NONE  # the usual case, without IntFlag arithmetic (microseconds)
         f = Fault.NONE
-        if abs(i) > self.limits.clutch_current:
+        if abs(i) > limits.clutch_current:
             f |= Fault.OVERCURRENT
-        if x <= self.limits.stroke_min or x >= self.limits.stroke_max:
+        if x <= limits.stroke_min or x >= limits.stroke_max:
             f |= Fault.END_STOP
-        if self.limits.supply_voltage < UNDERVOLTAGE_FRACTION * self.nominal_supply:
+        if limits.supply_voltage < UNDERVOLTAGE_FRACTION * self.nominal_supply:
             f |= Fault.UNDERVOLTAGE
         return f
 

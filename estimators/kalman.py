@@ -31,10 +31,13 @@ def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarra
 class LinearKF:
     """Linear Kalman filter on the exact discretisation of the paper's linear part.
 
-    The model is time-invariant, so the gain converges (in about 50 periods here). Once it
-    changes by less than ``steady_tol`` (relative) in a period, the filter switches to
-    filterpy's steady-state ``predict_steadystate``/``update_steadystate`` (x only; the
-    converged P and K are kept): 7 us per period instead of 28 us.
+    The model is time-invariant, so the gain converges (in about 50 periods here). Until it
+    changes by less than ``steady_tol`` (relative) in a period, filterpy's full filter runs
+    (covariance and gain, about 28 us a period). Then the filter is the steady-state one,
+    ``x <- F x + B u; x <- x + K (z - H x)`` with filterpy's converged ``K``: what filterpy's
+    ``predict_steadystate``/``update_steadystate`` compute, written out in floats because
+    their numpy calls cost 7 us a period, a third of the whole loop's budget for 100x real
+    time. ``filter.x`` is kept in step on every read of :attr:`state`.
     """
 
     name = "kf"
@@ -65,20 +68,36 @@ class LinearKF:
         self.steady = False
         self.steady_after: int | None = None
         self._updates = 0
+        # The steady-state filter, in floats: F, B (rows), K and x, set at the switch.
+        self._F: tuple[tuple[float, ...], ...] = ()
+        self._B: tuple[tuple[float, ...], ...] = ()
+        self._gain: tuple[float, ...] = ()
+        self._x: tuple[float, ...] = ()
 
     def predict(self, u: float) -> None:
+        if self.steady:
+            x, v, i = self._x
+            a = -stribeck_force(self.params, v) * math.tanh(v / 1e-3) / self.params.M
+            (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = self._F
+            (b0, e0), (b1, e1), (b2, e2) = self._B
+            self._x = (
+                f00 * x + f01 * v + f02 * i + b0 * u + e0 * a,
+                f10 * x + f11 * v + f12 * i + b1 * u + e1 * a,
+                f20 * x + f21 * v + f22 * i + b2 * u + e2 * a,
+            )
+            return
         v = float(self.filter.x[1, 0])
         self._u[0, 0] = u
         self._u[1, 0] = -stribeck_force(self.params, v) * math.tanh(v / 1e-3) / self.params.M
-        if self.steady:
-            self.filter.predict_steadystate(u=self._u)
-        else:
-            self.filter.predict(u=self._u)
+        self.filter.predict(u=self._u)
 
     def update(self, z: float) -> None:
         f = self.filter
         if self.steady:
-            f.update_steadystate(z)
+            x, v, i = self._x
+            k0, k1, k2 = self._gain
+            y = z - x  # H = [1, 0, 0]
+            self._x = (x + k0 * y, v + k1 * y, i + k2 * y)
             return
         f.update(z)
         self._updates += 1
@@ -87,9 +106,15 @@ class LinearKF:
         if change < self.steady_tol:
             self.steady = True
             self.steady_after = self._updates
+            self._F = tuple(tuple(row) for row in f.F.tolist())
+            self._B = tuple(tuple(row) for row in f.B.tolist())
+            self._gain = tuple(f.K[:, 0].tolist())
+            self._x = tuple(f.x[:, 0].tolist())
 
     @property
     def state(self) -> np.ndarray:
+        if self.steady:
+            self.filter.x[:, 0] = self._x
         return self.filter.x[:, 0]
 
 

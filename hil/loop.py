@@ -140,7 +140,10 @@ def run_loop(
                 trace.flush()
                 if on_progress is not None:
                     on_progress(k + 1)
-            trace.drain(slack)  # recording only in the period's slack
+                if slack is None:
+                    trace.drain()  # virtual time: no deadline, write the chunk now
+            if slack is not None:
+                trace.drain(slack)  # real time: recording only in the period's slack
         k = n_steps
     except (KeyboardInterrupt, StopRunError) as exc:
         result.reason = f"interrupted ({type(exc).__name__})"

@@ -12,6 +12,8 @@ import click
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from estimators.base import Estimator
+from estimators.kalman import LinearKF
 from hil.config import Bench, Move, load_bench, load_scenario
 from hil.controllers import ClassicSDRE, FastSDRE, actuator_sdc
 from hil.runner import RunOptions, make_estimator, run_scenario
@@ -22,20 +24,25 @@ def _stats(samples_ns: list[int]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
-def _interleaved(cases: dict[str, Callable[[int], None]], repeats: int) -> dict[str, tuple[float, float]]:
-    """Time each case ``repeats`` times, interleaving them so that load affects all alike."""
+def _interleaved(
+    cases: dict[str, Callable[[int], None]], repeats: int, block: int = 50
+) -> dict[str, tuple[float, float]]:
+    """Time each case ``repeats`` times, in alternating blocks of ``block`` calls: load on the
+    shared machine affects all cases alike, and each case runs with its own code and data in
+    cache (a 1 ms LAPACK call just before a microsecond step made that step 2-4x slower)."""
     samples: dict[str, list[int]] = {name: [] for name in cases}
     perf = time.perf_counter_ns
-    for n in range(repeats):
+    for start in range(0, repeats, block):
         for name, case in cases.items():
-            t0 = perf()
-            case(n)
-            samples[name].append(perf() - t0)
+            for n in range(start, min(start + block, repeats)):
+                t0 = perf()
+                case(n)
+                samples[name].append(perf() - t0)
     return {name: _stats(s) for name, s in samples.items()}
 
 
 def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]]:
-    """Controller steps (fast vs classic SDRE) and the fast-SDRE + KF period."""
+    """Controller steps (fast vs classic SDRE) and the fast-SDRE + KF period, interleaved."""
     dt = bench.loop.dt
     sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
     w = bench.controller.weights
@@ -46,21 +53,29 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
     states = rng.normal(size=(repeats, 3)) * [0.05, 0.05, 2.0]
     fast.plan(move, states[0])
     classic.plan(move, states[0])
-    kf = make_estimator("kf", bench, _NoDrive(), 0.1)
-    kf_fast = FastSDRE(sdc, w, dt, 3.0)
-    kf_fast.plan(move, states[0])
     z = 0.1 + 1e-5 * rng.standard_normal(repeats)
+    converged = make_estimator("kf", bench, _NoDrive(), 0.1)
+    for n in range(200):  # the gain converges in about 50 periods
+        converged.predict(1.0)
+        converged.update(z[n])
+    assert isinstance(converged, LinearKF) and converged.steady
+    full = make_estimator("kf", bench, _NoDrive(), 0.1)
+    full.steady_tol = -1.0  # type: ignore[attr-defined] # never switch: filterpy's full filter
 
-    def kf_period(n: int) -> None:
-        kf.predict(1.0)
-        kf.update(z[n])
-        kf_fast.command((n % 3000) * dt, kf.state)
+    def period(kf: Estimator) -> Callable[[int], None]:
+        def one(n: int) -> None:
+            kf.predict(1.0)
+            kf.update(z[n])
+            fast.command((n % 3000) * dt, kf.state)
+
+        return one
 
     return _interleaved(
         {
             "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
             "classic sdre step": lambda n: classic.command(0.0, states[n]),
-            "fast-sdre + kf period": kf_period,
+            "fast-sdre + kf period": period(converged),
+            "  same, first ~50 periods (full filter)": period(full),
             "fast-sdre plan (re-plan, table hit)": lambda n: fast.plan(move, states[n]),
         },
         repeats,
@@ -182,7 +197,10 @@ def can_benchmark(seconds: float) -> dict[str, object]:
     emulator = None
     try:
         deadline = time.monotonic() + 10
-        while socket.socket().connect_ex(("127.0.0.1", port)) != 0 and time.monotonic() < deadline:
+        while time.monotonic() < deadline:
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
             time.sleep(0.05)
         emulator = subprocess.Popen(
             [sys.executable, "-m", "hil.cli", "emulate", "--bus", spec],

@@ -157,8 +157,10 @@ def run_scenario(
             return FaultyEstimator(est, injector) if scenario.faults else est  # type: ignore[return-value]
 
         supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
-        trace = TraceBuffer()
-        trace.sinks.append(CsvSink(out / "trace.csv"))
+        # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
+        rows = 250 if realtime else 1000
+        trace = TraceBuffer(chunk_rows=rows)
+        trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=rows // 2 if realtime else rows))
         rrd = None
         if options.record:
             rrd = options.rrd or out / "run.rrd"

@@ -37,6 +37,7 @@ from drivers.plant import Limits, PlantParams
 
 #: Drive fault bits that trip the supervisor.
 TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP
+_TRIPPING_MASK = int(TRIPPING)
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,9 +142,8 @@ class Supervisor:
         """Drive fault bits, overcurrent, stall. Call once per period while normal."""
         if self.state == "braked":
             return
-        bits = m.faults & TRIPPING
-        if bits:
-            self.trip(t, "drive-fault", f"the drive reports {bits!r}")
+        if int(m.faults) & _TRIPPING_MASK:  # int: IntFlag's own "&" costs microseconds
+            self.trip(t, "drive-fault", f"the drive reports {m.faults & TRIPPING!r}")
             return
         if m.current is not None and abs(m.current) > self.limits.clutch_current:
             self.trip(

@@ -97,7 +97,7 @@ def soak(
     trace = TraceBuffer(chunk_rows=2000, keep=False)
     trace.sinks.append(check)
     if write_trace:
-        trace.sinks.append(CsvSink(out / "trace.csv"))
+        trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=2000))
     rss0 = rss_bytes()
     with threadpool_limits(limits=1):
         result = run_loop(

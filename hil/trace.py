@@ -123,15 +123,17 @@ class CsvSink:
     faster than Python's ``repr`` per value.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, rows_per_task: int = 125) -> None:
         self.path = path
+        self.rows_per_task = rows_per_task  # 125 rows: about 0.5 ms of formatting
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._file.write((",".join(TRACE_COLUMNS) + "\n").encode())
         self._n = len(TRACE_COLUMNS)
         self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
 
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
-        return [lambda part=rows[s : s + 125]: self._write(part) for s in range(0, len(rows), 125)]
+        n = self.rows_per_task
+        return [lambda part=rows[s : s + n]: self._write(part) for s in range(0, len(rows), n)]
 
     def _write(self, rows: np.ndarray) -> None:
         table = pa.table(
