@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
@@ -94,8 +95,16 @@ class DriveEmulator:
                 self.drive.command(values["voltage_setpoint"])
                 self.stats.commands_applied += 1
 
-    def serve(self, stop: threading.Event, duration: float | None = None) -> None:
-        """Run until ``stop`` is set (or ``duration`` s): watchdog, plant, status frames."""
+    def serve(
+        self,
+        stop: threading.Event,
+        duration: float | None = None,
+        on_ready: Callable[[], None] | None = None,
+    ) -> None:
+        """Run until ``stop`` is set (or ``duration`` s): watchdog, plant, status frames.
+
+        ``on_ready`` is called once the bus is open and the first period is about to start.
+        """
         bus = open_bus(self.config)
         notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
         self._t0 = time.monotonic()
@@ -104,6 +113,8 @@ class DriveEmulator:
         counter = 0
         try:
             self.ready.set()
+            if on_ready is not None:
+                on_ready()
             k = 0
             while not stop.is_set() and (duration is None or k * period < duration):
                 k += 1

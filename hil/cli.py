@@ -11,6 +11,7 @@ from typing import Any, TypeVar
 import can
 import click
 
+from drivers.base import DriveError
 from drivers.can_protocol import parse_bus_spec
 from hil.config import (
     CONTROLLERS,
@@ -444,14 +445,17 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
     _check_bus(config.bus)
     emulator = DriveEmulator(bench.plant, bench.limits, bench.sensor, config, x0, bench.substeps)
     stop = threading.Event()
-    click.echo(
-        f"emulating node {config.node_id} on {config.bus}: commands {config.command_id:#x}, "
-        f"status {config.status_id:#x} every {config.status_period * 1e3:g} ms",
-        err=True,
-    )
+
+    def announce() -> None:  # scripts and tests wait for this line: the drive is on the bus
+        click.echo(
+            f"emulating node {config.node_id} on {config.bus}: commands {config.command_id:#x}, "
+            f"status {config.status_id:#x} every {config.status_period * 1e3:g} ms",
+            err=True,
+        )
+
     try:
         with stop_on_signals():
-            emulator.serve(stop, duration)
+            emulator.serve(stop, duration, on_ready=announce)
     except StopRunError:
         pass
     except can.CanError as exc:
@@ -468,6 +472,7 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
 @main.command()
 @click.option("--seconds", default=10.0, show_default=True, help="Length of the real-time loop run.")
 @click.option("--repeats", default=2000, show_default=True, help="Samples per micro-benchmark.")
+@click.option("--runs", default=7, show_default=True, help="Simulation runs per case.")
 @click.option(
     "--can",
     "can_seconds",
@@ -475,15 +480,20 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
     default=None,
     help="Instead: a CAN exchange over remote for this long.",
 )
-def perf(seconds: float, repeats: int, can_seconds: float | None) -> None:
+def perf(seconds: float, repeats: int, runs: int, can_seconds: float | None) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
     from hil.perf import can_benchmark, run_benchmarks
 
     if can_seconds is None:
-        run_benchmarks(seconds=seconds, repeats=repeats)
+        run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs)
         return
     click.echo(f"1 kHz cyclic exchange over remote (python-can-remote), two processes, {can_seconds:g} s:")
-    for key, value in can_benchmark(can_seconds).items():
+    try:
+        figures = can_benchmark(can_seconds)
+    except (DriveError, TimeoutError) as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    for key, value in figures.items():
         click.echo(f"  {key:<20} {value}")
 
 

@@ -53,7 +53,7 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
     states = rng.normal(size=(repeats, 3)) * [0.05, 0.05, 2.0]
     fast.plan(move, states[0])
     classic.plan(move, states[0])
-    z = 0.1 + 1e-5 * rng.standard_normal(repeats)
+    z = 0.1 + 1e-5 * rng.standard_normal(max(repeats, 200))
     converged = make_estimator("kf", bench, _NoDrive(), 0.1)
     for n in range(200):  # the gain converges in about 50 periods
         converged.predict(1.0)
@@ -165,48 +165,15 @@ def can_benchmark(seconds: float) -> dict[str, object]:
     processes, drives the emulator from this one with a :class:`CanDrive` for ``seconds``,
     then stops both.
     """
-    import socket
-    import subprocess
-    import sys
-
     from drivers.can_drive import CanDrive
     from drivers.can_protocol import bus_load
     from hil.clock import RealTimeClock
+    from hil.rig import start_emulator, start_remote_bus, stop_process
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    spec = f"remote:ws://127.0.0.1:{port}/"
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can_remote",
-            "-i",
-            "virtual",
-            "-c",
-            "perf",
-            "-H",
-            "127.0.0.1",
-            "-p",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    server, spec = start_remote_bus("perf")
     emulator = None
     try:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            with socket.socket() as probe:
-                if probe.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.05)
-        emulator = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "emulate", "--bus", spec],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        emulator = start_emulator(spec)
         bench = load_bench()
         config = bench.can.with_bus(spec)
         clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
@@ -232,5 +199,4 @@ def can_benchmark(seconds: float) -> dict[str, object]:
     finally:
         for proc in (emulator, server):
             if proc is not None:
-                proc.terminate()
-                proc.wait(10)
+                stop_process(proc)

@@ -31,75 +31,27 @@ def quiet_bench(bench):
     )
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, timeout: float = 10.0) -> None:
-    import socket
-    import time
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
-
-
-def stop_process(proc, timeout: float = 10.0) -> None:
-    import signal
-    import subprocess
-
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout)
-
-
 @pytest.fixture
 def remote_bus():
     """python-can-remote serving a virtual bus on 127.0.0.1, in its own process."""
-    import subprocess
+    from hil.rig import start_remote_bus, stop_process
 
-    port = free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can_remote",
-            "-i",
-            "virtual",
-            "-c",
-            f"bench{port}",
-            "-H",
-            "127.0.0.1",
-            "-p",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc, spec = start_remote_bus("bench")  # its own server process: the name is private
     try:
-        wait_for_port(port)
-        yield f"remote:ws://127.0.0.1:{port}/"
+        yield spec
     finally:
         stop_process(proc)
+
+
+#: The environment of a ``hil`` process started by a test: this checkout first on the path.
+HIL_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def hil_process(*args: str, **kwargs):
     """``hil ...`` in its own OS process, as a user would start it."""
     import subprocess
 
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = HIL_ENV
     return subprocess.Popen(
         [sys.executable, "-m", "hil.cli", *args],
         env=env,

@@ -31,7 +31,9 @@ from drivers.can_protocol import (
     parse_bus_spec,
 )
 from drivers.emulator import DriveEmulator
-from tests.conftest import hil_process, stop_process
+from hil import rig
+from hil.rig import stop_process
+from tests.conftest import HIL_ENV, hil_process
 
 CONFIG = CanConfig()
 
@@ -192,9 +194,7 @@ def test_no_drive_on_the_bus_is_a_clear_drive_error():
 
 
 def start_emulator(bus: str, scenario: str):
-    proc = hil_process("emulate", "--bus", bus, "--scenario", scenario)
-    time.sleep(0.5)
-    return proc
+    return rig.start_emulator(bus, scenario, env=HIL_ENV)  # returns once it is on the bus
 
 
 def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):

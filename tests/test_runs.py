@@ -205,3 +205,19 @@ def test_realtime_run_counts_jitter(tmp_path):
     assert m["loop"]["steps"] == 300
     assert m["loop"]["jitter_max_us"] >= m["loop"]["jitter_p99_us"] >= m["loop"]["jitter_p50_us"] >= 0
     assert m["tf_s"] == 0.25
+
+
+def test_perf_runs_every_benchmark_and_reports_it():
+    """The benchmark command itself works (its figures are read by people, never asserted)."""
+    result = CliRunner().invoke(main, ["perf", "--seconds", "0.2", "--repeats", "60", "--runs", "1"])
+    assert result.exit_code == 0, result.output
+    for figure in (
+        "fast-sdre step",
+        "classic sdre step",
+        "fast-sdre + kf period",
+        "classic / fast step time",
+        "paper-tf3 virtual time, kf + rerun",
+        "jitter_p99_us",
+        "overruns",
+    ):
+        assert figure in result.output

@@ -1,0 +1,114 @@
+"""A CAN rig on one machine, in separate OS processes: a python-can-remote bus server and the
+drive emulator. Used by ``hil perf --can`` and by the tests, started as a user would start them.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+
+#: The line ``hil emulate`` writes to stderr once its drive is on the bus.
+EMULATOR_READY = "emulating node"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, timeout: float = 10.0) -> None:
+    """Block until something listens on 127.0.0.1:``port``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
+
+
+def start_remote_bus(channel: str, timeout: float = 10.0) -> tuple[subprocess.Popen[bytes], str]:
+    """python-can-remote serving a ``virtual`` bus on 127.0.0.1 only; returns it and its bus spec."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "-i",
+            "virtual",
+            "-c",
+            channel,
+            "-H",
+            "127.0.0.1",
+            "-p",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        wait_for_port(port, timeout)
+    except TimeoutError:
+        stop_process(proc)
+        raise
+    return proc, f"remote:ws://127.0.0.1:{port}/"
+
+
+def start_emulator(
+    bus: str,
+    scenario: str | None = None,
+    env: Mapping[str, str] | None = None,
+    timeout: float = 30.0,
+) -> subprocess.Popen[str]:
+    """``hil emulate --bus BUS [--scenario S]`` in its own process, returned once it serves.
+
+    Its stderr stays a pipe (read it with ``communicate`` after :func:`stop_process`).
+    """
+    args = [sys.executable, "-m", "hil.cli", "emulate", "--bus", bus]
+    if scenario is not None:
+        args += ["--scenario", scenario]
+    proc = subprocess.Popen(
+        args,
+        env=dict(env) if env is not None else os.environ.copy(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready = threading.Event()
+    seen: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            seen.append(line)
+            if EMULATOR_READY in line:
+                ready.set()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    if not ready.wait(timeout):
+        stop_process(proc)
+        raise TimeoutError(f"hil emulate did not come up on {bus} in {timeout:g} s: {''.join(seen)[-500:]}")
+    watcher.join()
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL after ``timeout``; always reaped."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
