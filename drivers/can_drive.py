@@ -54,6 +54,7 @@ class CanDrive:
         self.frames_sent = 0
         self.frames_received = 0
         self.late_status = 0
+        self.status_gap_max = 0.0  # s, the longest time between two valid status frames
         self.bus_errors: list[str] = []
 
     # Drive protocol --------------------------------------------------------------------
@@ -136,8 +137,11 @@ class CanDrive:
         if values is None:
             return
         self.frames_received += 1
-        if self._last_rx is not None and t_rx - self._last_rx > 1.5 * self.config.status_period:
-            self.late_status += 1
+        if self._last_rx is not None:
+            gap = t_rx - self._last_rx
+            self.status_gap_max = max(self.status_gap_max, gap)
+            if gap > 1.5 * self.config.status_period:
+                self.late_status += 1
         self._last_rx = t_rx
         sent = self._sent_at[int(values["command_counter"])]
         if not np.isnan(sent):
@@ -170,6 +174,7 @@ class CanDrive:
             "frames_lost": self._receiver.lost,
             "rejected": dict(self._receiver.rejected),
             "late_status": self.late_status,
+            "status_gap_max_ms": self.status_gap_max * 1e3,
             "latency_us": {"p50": pct[0], "p99": pct[1], "max": float(lat.max()) if lat.size else None},
             "bus_errors": self.bus_errors[:10],
         }

@@ -37,7 +37,7 @@ class LinearKF:
     ``x <- F x + B u; x <- x + K (z - H x)`` with filterpy's converged ``K``: what filterpy's
     ``predict_steadystate``/``update_steadystate`` compute, written out in floats because
     their numpy calls cost 7 us a period, a third of the whole loop's budget for 100x real
-    time. ``filter.x`` is kept in step on every read of :attr:`state`.
+    time. From the switch on, :attr:`state` is the estimate (``filter.x`` stays as it was).
     """
 
     name = "kf"
@@ -114,7 +114,7 @@ class LinearKF:
     @property
     def state(self) -> np.ndarray:
         if self.steady:
-            self.filter.x[:, 0] = self._x
+            return np.array(self._x)
         return self.filter.x[:, 0]
 
 

@@ -99,6 +99,7 @@ def run_loop(
             if supervisor.use_measurement(t, m, float(estimator.state[0])):
                 estimator.update(m.position)
             x_hat = estimator.state
+            xh, vh, ih = x_hat.tolist()  # floats for the loop's own checks (numpy scalars are slow)
             t2 = perf()
             while next_move < len(moves) and moves[next_move].t_start <= t + 1e-12:
                 # A move that starts before the last one ended re-plans it, within this period.
@@ -115,15 +116,15 @@ def run_loop(
                 controller.plan(Move(t, target, supervisor.config.retreat_tf), x_hat)  # type: ignore[arg-type]
             if not braked:
                 supervisor.check_plant(t, m, u, u_max)  # u: what was applied up to now
-            if not (math.isfinite(x_hat[0]) and math.isfinite(x_hat[1]) and math.isfinite(x_hat[2])):
-                supervisor.trip(t, "software", f"the estimator produced {x_hat.tolist()}")
+            if not (math.isfinite(xh) and math.isfinite(vh) and math.isfinite(ih)):
+                supervisor.trip(t, "software", f"the estimator produced {[xh, vh, ih]}")
             if supervisor.state == "retreat" and t >= supervisor.retreat_until:
                 supervisor.trip(t, "retreat-done", "the retreat time is over")
             if supervisor.state == "braked":
                 u = u_demand = 0.0
             else:
                 u_demand = controller.command(t, x_hat)
-                u = supervisor.envelope(t, u_demand, float(x_hat[1]), float(x_hat[0]), u_max)
+                u = supervisor.envelope(t, u_demand, vh, xh, u_max)
             if supervisor.state == "braked" and not braked:
                 braked = True
                 drive.command(0.0)
@@ -134,7 +135,7 @@ def run_loop(
             x, v, i = truth.true_state() if truth is not None else (nan, nan, nan)
             i_meas = nan if m.current is None else m.current
             if trace.append(
-                (t, x, v, i, u, target, m.position, x_hat[0], x_hat[1], x_hat[2], i_meas,
+                (t, x, v, i, u, target, m.position, xh, vh, ih, i_meas,
                  lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, u_demand)
             ):  # fmt: skip
                 trace.flush()

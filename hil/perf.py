@@ -175,7 +175,8 @@ def can_benchmark(seconds: float) -> dict[str, object]:
     try:
         emulator = start_emulator(spec)
         bench = load_bench()
-        config = bench.can.with_bus(spec)
+        # A stall of the shared machine is measured (status_gap_max_ms), not a reason to stop.
+        config = dataclasses.replace(bench.can.with_bus(spec), status_timeout=1.0)
         clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
         drive = CanDrive(config, clock.now)
         drive.open()
