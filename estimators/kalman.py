@@ -33,11 +33,11 @@ class LinearKF:
 
     The model is time-invariant, so the gain converges (in about 50 periods here). Until it
     changes by less than ``steady_tol`` (relative) in a period, filterpy's full filter runs
-    (covariance and gain, about 28 us a period). Then the filter is the steady-state one,
+    (covariance and gain, 30-60 us a period here). Then the filter is the steady-state one,
     ``x <- F x + B u; x <- x + K (z - H x)`` with filterpy's converged ``K``: what filterpy's
     ``predict_steadystate``/``update_steadystate`` compute, written out in floats because
-    their numpy calls cost 7 us a period, a third of the whole loop's budget for 100x real
-    time. From the switch on, :attr:`state` is the estimate (``filter.x`` stays as it was).
+    their numpy calls cost 7 us a period, most of the 10 us that 100x real time allows.
+    From the switch on, :attr:`state` is the estimate (``filter.x`` stays as it was).
     """
 
     name = "kf"

@@ -19,7 +19,7 @@ from drivers.simulated import SensorConfig
 from hil.faults import FaultEvent, parse_faults
 from hil.riccati import DesignError, check_controllable, check_weights, input_gain_matrix
 from hil.safety import SafetyConfig
-from hil.tomlcheck import ConfigError, Table, load_toml
+from hil.tomlcheck import ConfigError, Table, load_toml, resolve_packaged  # noqa: F401 - ConfigError is re-exported
 
 CONTROLLERS = ("fast-sdre", "sdre", "lqr", "pid")
 ESTIMATORS = ("kf", "ukf", "none")
@@ -217,6 +217,10 @@ def default_bench_path() -> Path:
     if packaged.is_file():
         return packaged
     return Path(__file__).resolve().parent.parent / "bench.toml"  # an editable install
+
+
+#: The tables of a bench file; a scenario may override any of them.
+BENCH_TABLES = ("plant", "limits", "sensor", "loop", "estimator", "controller", "simulation", "can", "safety")
 
 
 def load_bench(path: Path | None = None) -> Bench:
@@ -431,16 +435,7 @@ def scenario_names() -> list[str]:
 
 def resolve_scenario(name_or_path: str) -> Path:
     """A scenario by packaged name (``paper-tf2``) or by file path."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" and path.exists():
-        return path
-    candidate = scenario_dir() / f"{name_or_path}.toml"
-    if candidate.is_file():
-        return candidate
-    raise ConfigError(
-        f"{name_or_path}: unknown scenario (known: {', '.join(scenario_names())}; "
-        "or give a path to a .toml file)"
-    )
+    return resolve_packaged(name_or_path, scenario_dir(), "scenario")
 
 
 def load_scenario(name_or_path: str, bench: Bench) -> Scenario:
@@ -456,21 +451,7 @@ def parse_scenario(top: Table, name: str, bench: Bench) -> Scenario:
     if not isinstance(raw_notes, list) or not all(isinstance(n, str) for n in raw_notes):
         raise top.error("notes", "must be a list of strings")
     notes = tuple(raw_notes)
-    overrides = {
-        k: top.data[k]
-        for k in (
-            "plant",
-            "limits",
-            "sensor",
-            "loop",
-            "estimator",
-            "controller",
-            "simulation",
-            "can",
-            "safety",
-        )
-        if k in top.data
-    }
+    overrides = {k: top.data[k] for k in BENCH_TABLES if k in top.data}
     sub = Table(overrides, top.file)
     scenario_bench = parse_bench(sub, bench) if overrides else bench
     for k in overrides:

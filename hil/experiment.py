@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.plant import PlantParams
-from hil.tomlcheck import ConfigError, Table, load_toml
+from hil.tomlcheck import ConfigError, Table, load_toml, resolve_packaged
 
 #: Unit -> (quantity, factor to SI).
 UNITS: dict[str, tuple[str, float]] = {
@@ -120,14 +120,7 @@ def experiment_dir() -> Path:
 
 
 def resolve_experiment(name_or_path: str) -> Path:
-    path = Path(name_or_path)
-    if path.suffix == ".toml" and path.exists():
-        return path
-    candidate = experiment_dir() / f"{name_or_path}.toml"
-    if candidate.is_file():
-        return candidate
-    known = ", ".join(sorted(p.stem for p in experiment_dir().glob("*.toml")))
-    raise ConfigError(f"{name_or_path}: unknown experiment (known: {known}; or give a path to a .toml file)")
+    return resolve_packaged(name_or_path, experiment_dir(), "experiment")
 
 
 def load_experiment(name_or_path: str) -> Experiment:

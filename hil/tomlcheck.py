@@ -173,3 +173,15 @@ class Table:
                 ]
                 hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
                 raise self.error(self.key_name(key), f"unknown key{hint}")
+
+
+def resolve_packaged(name_or_path: str, folder: Path, what: str) -> Path:
+    """A packaged ``what`` by name (a ``.toml`` in ``folder``) or an existing ``.toml`` path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        return path
+    candidate = folder / f"{name_or_path}.toml"
+    if candidate.is_file():
+        return candidate
+    known = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
+    raise ConfigError(f"{name_or_path}: unknown {what} (known: {known}; or give a path to a .toml file)")

@@ -10,7 +10,7 @@ import math
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.config import ConfigError, load_bench, parse_bench, parse_scenario
+from hil.config import BENCH_TABLES, ConfigError, load_bench, parse_bench, parse_scenario
 from hil.riccati import DesignError
 from hil.runner import RunOptions, run_scenario
 from hil.tomlcheck import Table, load_toml
@@ -115,22 +115,7 @@ def test_random_benches_error_clearly_or_load(tmp_path, text):
     path.write_text(text)
     try:
         top = Table(load_toml(path), path)
-        for key in [
-            k
-            for k in top.data
-            if k
-            not in (
-                "plant",
-                "limits",
-                "sensor",
-                "loop",
-                "estimator",
-                "controller",
-                "simulation",
-                "can",
-                "safety",
-            )
-        ]:
+        for key in [k for k in top.data if k not in BENCH_TABLES]:
             top.raw(key)  # scenario-only keys are not the bench's business here
         parse_bench(top, BENCH)
     except ConfigError as exc:
