@@ -117,9 +117,14 @@ def run(
     out: Path | None,
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
+    from hil.recording import NO_DISPLAY, has_display
     from hil.runner import RunOptions, run_scenario
     from hil.summary import print_summary
 
+    if spawn and not has_display():
+        raise ConfigError(
+            f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
+        )
     bench = load_bench(bench_file)
     scen = load_scenario(scenario, bench)
     for note in scen.notes:
@@ -299,20 +304,47 @@ def identify(
 
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
+@click.option("--web", is_flag=True, help="Serve the web viewer on 127.0.0.1 instead (no display needed).")
+@click.option("--port", default=9090, show_default=True, help="HTTP port of the web viewer (--web).")
+@click.option(
+    "--grpc-port", default=9877, show_default=True, help="gRPC port the web viewer reads from (--web)."
+)
 @bad_input_exits_2
-def view(recording: Path) -> None:
-    """Open a saved recording (.rrd) in the rerun viewer."""
+def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
+    """Open a saved recording (.rrd) in the rerun viewer (native, or --web in a browser)."""
     import subprocess
+    from urllib.parse import quote
 
-    from hil.recording import read_rrd
+    from hil.recording import NO_DISPLAY, has_display, read_rrd, viewer_command
+    from hil.rig import stop_process_group
+    from hil.runner import stop_on_signals
 
     if not recording.is_file():
         raise ConfigError(f"{recording}: no such file")
     read_rrd(recording)  # a clear error for a file that is not a recording
+    if web:
+        args = viewer_command("--serve-web", "--web-viewer-port", str(port), str(recording), port=grpc_port)
+        source = quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+        click.echo(f"web viewer on http://127.0.0.1:{port}/?url={source}  (Ctrl-C to stop)")
+    elif has_display():
+        args = viewer_command(str(recording))
+    else:
+        raise ConfigError(f"{recording}: {NO_DISPLAY}; use --web")
     try:
-        subprocess.run([sys.executable, "-m", "rerun", str(recording)], check=False)
+        # Its own process group: ``python -m rerun`` starts the viewer binary as a child of its own.
+        viewer = subprocess.Popen(args, start_new_session=True, stderr=subprocess.PIPE, text=True)
     except OSError as exc:
         raise ConfigError(f"cannot start the rerun viewer: {exc}") from None
+    try:
+        with stop_on_signals():
+            _, stderr = viewer.communicate()
+    except StopRunError:
+        stop_process_group(viewer)
+        return
+    if viewer.returncode != 0:
+        last = (stderr.strip().splitlines() or ["(no output)"])[-1]
+        click.echo(f"error: the rerun viewer exited with status {viewer.returncode}: {last}", err=True)
+        sys.exit(1)
 
 
 def _check_bus(spec: str) -> None:

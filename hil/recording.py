@@ -20,6 +20,9 @@ loop its period.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,6 +35,9 @@ from hil.tomlcheck import ConfigError
 from hil.trace import INDEX
 
 TIMELINE = "time"
+#: The viewer's gRPC port (rerun's default).
+VIEWER_PORT = 9876
+NO_DISPLAY = "no display for the native rerun viewer (DISPLAY and WAYLAND_DISPLAY unset)"
 #: Entity path -> trace column.
 ENTITIES: dict[str, str] = {
     "/plant/x": "x",
@@ -79,13 +85,46 @@ def open_recording(
     if rrd is not None:
         sinks.append(rr.FileSink(str(rrd)))
     if spawn:
-        rec.spawn(connect=False)
-        sinks.append(rr.GrpcSink())
+        sinks.append(rr.GrpcSink(spawn_viewer()))
     if connect is not None:
         sinks.append(rr.GrpcSink(connect))
     if sinks:
         rec.set_sinks(*sinks)
     return rec
+
+
+def has_display() -> bool:
+    """Can a native viewer window open here? (Linux needs X11 or Wayland; others have one.)"""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def viewer_command(*args: str, port: int = VIEWER_PORT) -> list[str]:
+    """The rerun viewer's command line, its servers bound to 127.0.0.1 only."""
+    return [sys.executable, "-m", "rerun", "--bind", "127.0.0.1", "--port", str(port), *args]
+
+
+def spawn_viewer(port: int = VIEWER_PORT, timeout: float = 20.0) -> str:
+    """Start a native viewer (loopback only: ``rr.spawn`` listens on every interface) and
+    return the gRPC URL to stream to, once it listens."""
+    from hil.rig import wait_for_port
+
+    if not has_display():
+        raise ConfigError(f"--spawn: {NO_DISPLAY}")
+    # Detached (its own session): the viewer stays open after the run, as rr.spawn's does.
+    proc = subprocess.Popen(
+        viewer_command(port=port),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        wait_for_port(port, timeout)
+    except TimeoutError:
+        proc.kill()
+        raise ConfigError(f"--spawn: the rerun viewer did not start on 127.0.0.1:{port}") from None
+    return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
 def log_series(rec: rr.RecordingStream, entity: str, t: np.ndarray, values: np.ndarray) -> None:

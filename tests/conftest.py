@@ -47,14 +47,13 @@ def remote_bus():
 HIL_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def hil_process(*args: str, **kwargs):
+def hil_process(*args: str, env: dict[str, str] | None = None, **kwargs):
     """``hil ...`` in its own OS process, as a user would start it."""
     import subprocess
 
-    env = HIL_ENV
     return subprocess.Popen(
         [sys.executable, "-m", "hil.cli", *args],
-        env=env,
+        env=env if env is not None else HIL_ENV,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

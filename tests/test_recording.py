@@ -40,3 +40,73 @@ def test_rrd_option_and_view_rejects_a_non_recording(tmp_path):
     assert result.exit_code == 2 and "not a readable rerun recording" in result.output
     result = CliRunner().invoke(main, ["view", str(tmp_path / "missing.rrd")])
     assert result.exit_code == 2 and "no such file" in result.output
+
+
+def _own_address() -> str | None:
+    """This machine's address on its first non-loopback interface (None if it has none)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("10.255.255.255", 1))  # no packet is sent: this only picks a route
+        except OSError:
+            return None
+        address = s.getsockname()[0]
+    return None if address.startswith("127.") else address
+
+
+def test_view_without_a_display_says_so_and_spawn_refuses_before_running(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "r"
+    result = CliRunner().invoke(main, ["run", "paper-open-loop", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, ["view", str(out / "run.rrd")])
+    assert result.exit_code == 2 and "no display" in result.output and "--web" in result.output
+    result = CliRunner().invoke(main, ["run", "paper-open-loop", "--spawn", "--out", str(tmp_path / "s")])
+    assert result.exit_code == 2 and "--spawn: no display" in result.output
+    assert not (tmp_path / "s").exists()  # refused at the edge, before any run
+
+
+def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
+    """``hil view --web`` in its own process: the web viewer answers on 127.0.0.1, not on the
+    machine's other address, and SIGTERM ends it with its viewer."""
+    import signal
+    import socket
+    import time
+    import urllib.request
+
+    from hil.rig import free_port, wait_for_port
+    from tests.conftest import HIL_ENV, hil_process
+
+    out = tmp_path / "r"
+    assert CliRunner().invoke(main, ["run", "paper-open-loop", "--out", str(out)]).exit_code == 0
+    http, grpc = free_port(), free_port()
+    env = {k: v for k, v in HIL_ENV.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = hil_process(
+        "view", str(out / "run.rrd"), "--web", "--port", str(http), "--grpc-port", str(grpc), env=env
+    )
+    try:
+        wait_for_port(http, timeout=30)
+        wait_for_port(grpc, timeout=30)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{http}/", timeout=10).read().decode()
+        assert "rerun" in page.lower()
+        other = _own_address()
+        if other is not None:
+            for port in (http, grpc):
+                with socket.socket() as s:
+                    s.settimeout(2)
+                    assert s.connect_ex((other, port)) != 0, f"port {port} answers on {other}"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=20)
+    assert proc.returncode == 0, stderr
+    assert f"http://127.0.0.1:{http}/" in stdout
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # the viewer went with it
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", http)) != 0:
+                break
+        time.sleep(0.1)
+    else:
+        raise AssertionError("the web viewer still listens after hil view ended")
