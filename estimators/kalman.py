@@ -20,7 +20,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from drivers.base import TrueStateSource
-from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
+from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -58,6 +58,9 @@ class LinearKF:
         kf.F = Ad
         kf.B = np.column_stack([Bd, Ed])  # inputs: voltage (V), friction acceleration (m/s^2)
         self.params = params
+        # Eq. (3)'s Coulomb/Stribeck magnitude Fc + (Fm - Fc) exp(-alpha |v|), per unit mass.
+        self._Fc, self._dF, self._alpha = params.Fc, params.Fm - params.Fc, params.alpha
+        self._inv_M = 1.0 / params.M
         kf.H = np.array([[1.0, 0.0, 0.0]])
         kf.P = np.diag(P0)
         kf.Q = process_noise(q, dt)
@@ -77,7 +80,7 @@ class LinearKF:
     def predict(self, u: float) -> None:
         if self.steady:
             x, v, i = self._x
-            a = -stribeck_force(self.params, v) * math.tanh(v / 1e-3) / self.params.M
+            a = self._friction_acceleration(v)
             (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = self._F
             (b0, e0), (b1, e1), (b2, e2) = self._B
             self._x = (
@@ -86,10 +89,13 @@ class LinearKF:
                 f20 * x + f21 * v + f22 * i + b2 * u + e2 * a,
             )
             return
-        v = float(self.filter.x[1, 0])
         self._u[0, 0] = u
-        self._u[1, 0] = -stribeck_force(self.params, v) * math.tanh(v / 1e-3) / self.params.M
+        self._u[1, 0] = self._friction_acceleration(float(self.filter.x[1, 0]))
         self.filter.predict(u=self._u)
+
+    def _friction_acceleration(self, v: float) -> float:
+        """The filter's second input: ``-Fcm(v) tanh(v / 1 mm/s) / M`` (m/s^2), eq. (3)."""
+        return -(self._Fc + self._dF * math.exp(-self._alpha * abs(v))) * math.tanh(v * 1e3) * self._inv_M
 
     def update(self, z: float) -> None:
         f = self.filter

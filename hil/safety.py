@@ -85,6 +85,8 @@ class Supervisor:
         window = max(2, round(config.stall_time / dt))
         self._stall_z: deque[float] = deque(maxlen=window)
         self._pushing = 0
+        self._ke = params.ke
+        self._current_span = params.R * limits.clutch_current  # |u - ke v| within this: |i| <= limit
         self._soft_min = limits.stroke_min + config.soft_margin
         self._soft_max = limits.stroke_max - config.soft_margin
         self.retreat_until = math.inf
@@ -171,18 +173,21 @@ class Supervisor:
         if not math.isfinite(u):
             self.trip(t, "software", f"the controller produced {u}")
             return 0.0
-        p = self.params
-        back_emf = p.ke * v_hat if math.isfinite(v_hat) else 0.0
-        span = p.R * self.limits.clutch_current
-        low = max(-supply, back_emf - span)
-        high = min(supply, back_emf + span)
-        if x_hat >= self._soft_max:
-            high = min(high, 0.0)
-        if x_hat <= self._soft_min:
-            low = max(low, 0.0)
+        # Conditionals rather than min/max: this runs every period.
+        back_emf = self._ke * v_hat if math.isfinite(v_hat) else 0.0
+        low = back_emf - self._current_span
+        if low < -supply:
+            low = -supply
+        high = back_emf + self._current_span
+        if high > supply:
+            high = supply
+        if x_hat >= self._soft_max and high > 0.0:
+            high = 0.0
+        if x_hat <= self._soft_min and low < 0.0:
+            low = 0.0
         if low > high:
             low = high = 0.0
-        clamped = min(max(u, low), high)
+        clamped = low if u < low else high if u > high else u
         if clamped != u:
             self.envelope_clamps += 1
         return clamped
