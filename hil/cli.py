@@ -27,6 +27,7 @@ from hil.riccati import DesignError, check_weights
 from hil.tomlcheck import Table, load_toml
 
 F = TypeVar("F", bound=Callable[..., Any])
+T = TypeVar("T")
 
 
 def bad_input_exits_2(func: F) -> F:
@@ -155,11 +156,21 @@ def run(
                 bar.update(k - last[0])
                 last[0] = k
 
-            outcome = run_scenario(scen, options, on_progress=progress)
+            outcome = _interruptible(lambda: run_scenario(scen, options, on_progress=progress))
     else:
-        outcome = run_scenario(scen, options)
+        outcome = _interruptible(lambda: run_scenario(scen, options))
     print_summary(outcome.metrics, outcome.out)
     if not outcome.metrics["passed"]:
+        sys.exit(1)
+
+
+def _interruptible(start: Callable[[], T]) -> T:
+    """A run stopped by a signal before its loop began (nothing ran, nothing to keep): one
+    line and exit status 1. Once the loop runs, a signal ends it through its safe stop."""
+    try:
+        return start()
+    except StopRunError as exc:
+        click.echo(f"interrupted ({exc}) before the run started", err=True)
         sys.exit(1)
 
 
@@ -399,7 +410,15 @@ def suite(
                 out=folder / scen.name,
                 record=False,
             )
-            results.append(run_case(scen, options))
+            try:
+                results.append(run_case(scen, options))
+            except StopRunError:  # a signal before that case's loop began
+                break
+            if results[-1].interrupted:
+                break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
+    if not results:
+        click.echo("interrupted before the first run started", err=True)
+        sys.exit(1)
     junit_xml(results, folder / "junit.xml")
     width = max(len(r.scenario) for r in results)
     for r in results:
@@ -408,6 +427,8 @@ def suite(
         click.echo(f"  {r.scenario:<{width}}  {verdict:<5} {r.wall_s:6.2f} s  {detail}")
     failed = sum(not r.passed for r in results)
     click.echo(f"{len(results) - failed} passed, {failed} failed")
+    if len(results) < len(parsed):
+        click.echo(f"interrupted: {len(parsed) - len(results)} of {len(parsed)} scenarios not run", err=True)
     click.echo(f"  junit {folder / 'junit.xml'}")
     if failed:
         sys.exit(1)

@@ -29,8 +29,12 @@ from hil.safety import Supervisor
 from hil.trace import TraceBuffer
 
 
-class StopRunError(Exception):
-    """Raised (by a signal handler) to end a run early; the run stops safely."""
+class StopRunError(BaseException):
+    """Raised (by a signal handler) to end a run early; the run stops safely.
+
+    A ``BaseException``, as ``KeyboardInterrupt`` is: an ``except Exception`` that guards a
+    writer or a sink must not swallow the stop and let the run go on.
+    """
 
 
 @dataclass
@@ -57,12 +61,14 @@ def run_loop(
     *,
     truth: TrueStateSource | None = None,
     on_progress: Callable[[int], None] | None = None,
+    on_stop: Callable[[], None] | None = None,
 ) -> LoopResult:
     """Run ``scenario`` to its end (or to a stop) and leave the drive at 0 V, disabled.
 
     ``make_estimator`` builds the estimator from the drive's first measurement. The
     ``supervisor`` checks every measurement and command (:mod:`hil.safety`); a fault it
-    detects is reacted to in the same period.
+    detects is reacted to in the same period. ``on_stop`` is called first when the run ends
+    (the runner uses it to hold off further signals until the safe stop and outputs are done).
     """
     dt = clock.dt
     u_max = scenario.bench.limits.supply_voltage
@@ -145,7 +151,6 @@ def run_loop(
                     trace.drain()  # virtual time: no deadline, write the chunk now
             if slack is not None:
                 trace.drain(slack)  # real time: recording only in the period's slack
-        k = n_steps
     except (KeyboardInterrupt, StopRunError) as exc:
         result.reason = f"interrupted ({type(exc).__name__})"
     except DriveError as exc:
@@ -156,8 +161,11 @@ def run_loop(
         result.faults.append(result.reason)
         result.error = traceback.format_exc()
     finally:
-        _safe_stop(drive, trace, truth, k * dt, planned, estimator)
-        result.steps = k
+        if on_stop is not None:
+            on_stop()
+        # The periods that ran are those recorded (a stop may land before or after a row).
+        result.steps = trace.rows
+        _safe_stop(drive, trace, truth, result.steps * dt, planned, estimator)
         result.wall_s = time.perf_counter() - wall0
         trace.close()
     result.faults[:0] = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in supervisor.events]

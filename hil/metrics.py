@@ -142,6 +142,7 @@ def compute_metrics(
         "faults": result.faults,
         "error_traceback": result.error,
         "recorder_errors": trace.errors,
+        "recorder_forced_tasks": trace.forced_tasks,  # writes run without slack (backlog bound)
         "wall_s": result.wall_s,
     }
     return metrics

@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping
+from pathlib import Path
 
 #: The line ``hil emulate`` writes to stderr once its drive is on the bus.
 EMULATOR_READY = "emulating node"
@@ -68,14 +69,16 @@ def start_emulator(
     scenario: str | None = None,
     env: Mapping[str, str] | None = None,
     timeout: float = 30.0,
+    bench: Path | None = None,
 ) -> subprocess.Popen[str]:
-    """``hil emulate --bus BUS [--scenario S]`` in its own process, returned once it serves.
-
-    Its stderr stays a pipe (read it with ``communicate`` after :func:`stop_process`).
+    """``hil emulate --bus BUS [--scenario S] [--bench FILE]`` in its own process, returned once
+    it serves. Its stderr stays a pipe (read it with ``communicate`` after :func:`stop_process`).
     """
     args = [sys.executable, "-m", "hil.cli", "emulate", "--bus", bus]
     if scenario is not None:
         args += ["--scenario", scenario]
+    if bench is not None:
+        args += ["--bench", str(bench)]
     proc = subprocess.Popen(
         args,
         env=dict(env) if env is not None else os.environ.copy(),

@@ -99,16 +99,30 @@ def new_run_dir(root: Path, scenario: str) -> Path:
     raise ConfigError(f"{root}: cannot make a new run folder")
 
 
+class SignalGuard:
+    """SIGTERM and SIGINT raise :class:`StopRunError` until :meth:`defer`; after it they are
+    only remembered (``received``), so that the outputs of an ended run are written whole."""
+
+    def __init__(self) -> None:
+        self.deferred = False
+        self.received: str | None = None
+
+    def defer(self) -> None:
+        self.deferred = True
+
+    def handler(self, signum: int, frame: object) -> None:
+        self.received = signal.Signals(signum).name
+        if not self.deferred:
+            raise StopRunError(self.received)
+
+
 @contextmanager
-def stop_on_signals() -> Iterator[None]:
+def stop_on_signals() -> Iterator[SignalGuard]:
     """SIGTERM (and SIGINT) end the run through the loop's safe stop, not mid-step."""
-
-    def handler(signum: int, frame: object) -> None:
-        raise StopRunError(signal.Signals(signum).name)
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    guard = SignalGuard()
+    previous = {s: signal.signal(s, guard.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield guard
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -136,63 +150,63 @@ def run_scenario(
     # A CAN drive runs on its own (real) time: so must the loop.
     realtime = options.realtime or options.drive == "can"
     clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if realtime else VirtualClock(dt)
-    with (
-        threadpool_limits(limits=1),
-        stop_on_signals(),
-        _drive(scenario, options, clock, out) as (drive, plant),
-    ):
-        truth = drive if isinstance(drive, TrueStateSource) else None
-        controller: Controller = build_controller(scenario, options.controller)
-        design = _feasibility_design(scenario, controller)
-        try:
-            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
-        except ValueError as exc:
-            raise ConfigError(f"{scenario.name}: {exc}") from None
-        loop_drive: Drive = FaultyDrive(drive, injector, clock.now) if scenario.faults else drive
-        if scenario.faults:
-            controller = FaultyController(controller, injector)  # type: ignore[assignment]
+    with stop_on_signals() as signals:
+        with threadpool_limits(limits=1), _drive(scenario, options, clock, out) as (drive, plant):
+            truth = drive if isinstance(drive, TrueStateSource) else None
+            controller: Controller = build_controller(scenario, options.controller)
+            design = _feasibility_design(scenario, controller)
+            try:
+                injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
+            except ValueError as exc:
+                raise ConfigError(f"{scenario.name}: {exc}") from None
+            loop_drive: Drive = FaultyDrive(drive, injector, clock.now) if scenario.faults else drive
+            if scenario.faults:
+                controller = FaultyController(controller, injector)  # type: ignore[assignment]
 
-        def estimator_for(m: Measurement) -> Estimator:
-            est = make_estimator(options.estimator, bench, drive, m.position)
-            return FaultyEstimator(est, injector) if scenario.faults else est  # type: ignore[return-value]
+            def estimator_for(m: Measurement) -> Estimator:
+                est = make_estimator(options.estimator, bench, drive, m.position)
+                return FaultyEstimator(est, injector) if scenario.faults else est  # type: ignore[return-value]
 
-        supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
-        # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
-        rows = 250 if realtime else 1000
-        trace = TraceBuffer(chunk_rows=rows)
-        trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=rows // 2 if realtime else rows))
-        rrd = None
-        if options.record:
-            rrd = options.rrd or out / "run.rrd"
-            rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
-            trace.sinks.append(RerunSink(rec))
-        trace.sinks.extend(extra_sinks or [])
-        result = run_loop(
-            scenario,
-            loop_drive,
-            estimator_for,
-            controller,
-            clock,
-            trace,
-            supervisor,
-            truth=truth,
-            on_progress=on_progress,
+            supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
+            # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
+            rows = 250 if realtime else 1000
+            trace = TraceBuffer(chunk_rows=rows)
+            trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=rows // 2 if realtime else rows))
+            rrd = None
+            if options.record:
+                rrd = options.rrd or out / "run.rrd"
+                rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
+                trace.sinks.append(RerunSink(rec))
+            trace.sinks.extend(extra_sinks or [])
+            result = run_loop(
+                scenario,
+                loop_drive,
+                estimator_for,
+                controller,
+                clock,
+                trace,
+                supervisor,
+                truth=truth,
+                on_progress=on_progress,
+                on_stop=signals.defer,  # from the safe stop on, a signal must not cut it short
+            )
+        metrics = compute_metrics(
+            scenario, controller.name, options.estimator, drive.name, trace, result, design
         )
-    metrics = compute_metrics(scenario, controller.name, options.estimator, drive.name, trace, result, design)
-    metrics["safety"] = {
-        "events": [dataclasses.asdict(e) for e in supervisor.events],
-        "rejected_samples": supervisor.rejected_samples,
-        "stale_samples": supervisor.stale_samples,
-        "envelope_clamps": supervisor.envelope_clamps,
-        "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
-    }
-    metrics["criteria"] = evaluate_criteria(scenario, trace, result, supervisor, injector, bool(truth))
-    metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
-    if isinstance(drive, CanDrive):
-        metrics["can"] = {**drive.can_metrics(), "bus_load": bus_load(drive.config, bench.loop.rate_hz)}
-    metrics["notes"] = list(scenario.notes)
-    metrics["recording"] = str(rrd) if rrd is not None else None
-    write_json(out / "metrics.json", metrics)
+        metrics["safety"] = {
+            "events": [dataclasses.asdict(e) for e in supervisor.events],
+            "rejected_samples": supervisor.rejected_samples,
+            "stale_samples": supervisor.stale_samples,
+            "envelope_clamps": supervisor.envelope_clamps,
+            "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
+        }
+        metrics["criteria"] = evaluate_criteria(scenario, trace, result, supervisor, injector, bool(truth))
+        metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
+        if isinstance(drive, CanDrive):
+            metrics["can"] = {**drive.can_metrics(), "bus_load": bus_load(drive.config, bench.loop.rate_hz)}
+        metrics["notes"] = list(scenario.notes)
+        metrics["recording"] = str(rrd) if rrd is not None else None
+        write_json(out / "metrics.json", metrics)
     return RunOutcome(out, metrics, result)
 
 

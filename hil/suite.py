@@ -20,6 +20,7 @@ class CaseResult:
     wall_s: float
     out: Path
     error: str | None = None
+    interrupted: bool = False  # ended by Ctrl-C or SIGTERM
 
 
 def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
@@ -36,7 +37,14 @@ def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
             f"{type(exc).__name__}: {exc}",
         )
     failed = [_describe(c) for c in outcome.metrics["criteria"] if not c["passed"]]
-    return CaseResult(scenario.name, not failed, failed, time.perf_counter() - t0, outcome.out)
+    return CaseResult(
+        scenario.name,
+        not failed,
+        failed,
+        time.perf_counter() - t0,
+        outcome.out,
+        interrupted=outcome.result.reason.startswith("interrupted"),
+    )
 
 
 def _describe(check: dict[str, Any]) -> str:

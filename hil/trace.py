@@ -57,6 +57,9 @@ class TraceBuffer:
         self._n = 0
         self.rows_written = 0
         self._pending: deque[tuple[TraceSink, Callable[[], None]]] = deque()
+        self.max_backlog_chunks = 4
+        self._tasks_per_chunk = 1
+        self.forced_tasks = 0  # tasks run without slack because the backlog was too long
 
     def append(self, row: tuple[float, ...]) -> bool:
         """Add a row of :data:`COLUMNS`; return True when a chunk is full and :meth:`flush` is due."""
@@ -64,16 +67,23 @@ class TraceBuffer:
         self._n += 1
         return self._n == self.chunk_rows
 
+    @property
+    def rows(self) -> int:
+        """Rows appended so far (flushed or not)."""
+        return self.rows_written + self._n
+
     def flush(self) -> None:
         """Queue the filled rows' writing tasks and start a new chunk."""
         if self._n == 0:
             return
         rows = self._chunk[: self._n]
+        queued = len(self._pending)
         for sink in self.sinks:
             try:
                 self._pending.extend((sink, task) for task in sink.tasks(rows))
             except Exception as exc:
                 self._fail(sink, exc)
+        self._tasks_per_chunk = max(1, len(self._pending) - queued)
         self.rows_written += self._n
         if self.keep:
             self._chunks.append(rows)
@@ -82,16 +92,26 @@ class TraceBuffer:
 
     def drain(self, slack: Callable[[], float] | None = None, margin: float = 500e-6) -> None:
         """Run queued writing tasks while ``slack()`` (s to the next tick) exceeds ``margin``;
-        all of them when ``slack`` is ``None``."""
+        all of them when ``slack`` is ``None``.
+
+        If slack stays short (a loaded machine), work queues up; beyond ``max_backlog_chunks``
+        chunks of it, one task a period runs anyway: the files on disk never fall more than
+        that far behind, at the price of a late tick (counted as an overrun), and memory is
+        bounded."""
         pending = self._pending
+        if len(pending) > self.max_backlog_chunks * self._tasks_per_chunk:
+            self.forced_tasks += 1
+            self._run(*pending.popleft())
         while pending and (slack is None or slack() > margin):
-            sink, task = pending.popleft()
-            if sink not in self.sinks:
-                continue
-            try:
-                task()
-            except Exception as exc:
-                self._fail(sink, exc)
+            self._run(*pending.popleft())
+
+    def _run(self, sink: TraceSink, task: Callable[[], None]) -> None:
+        if sink not in self.sinks:
+            return
+        try:
+            task()
+        except Exception as exc:
+            self._fail(sink, exc)
 
     def _fail(self, sink: TraceSink, exc: Exception) -> None:
         self.errors.append(f"{type(sink).__name__}: {exc}")

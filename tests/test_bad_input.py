@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hil.loop import StopRunError
 from hil.trace import TRACE_COLUMNS, read_trace_csv
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -140,3 +142,60 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
 
     _t_u, u = read_rrd(out / "run.rrd")["/control/u"]  # the recording is complete too
     np.testing.assert_array_equal(u, tr["u"])
+
+
+class _SinkInterruptedOnItsThirdChunk:
+    """A trace sink during whose writing a stop signal lands (as SIGTERM may, mid-write)."""
+
+    def __init__(self) -> None:
+        self.chunks = 0
+
+    def tasks(self, rows):
+        def write() -> None:
+            self.chunks += 1
+            if self.chunks == 3:
+                raise StopRunError("SIGTERM")
+
+        return [write]
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_stop_landing_inside_a_writer_stops_the_run(tmp_path):
+    """The stop is not swallowed as a failed sink (it used to be: the run went on to its end)."""
+    from hil.config import load_bench, load_scenario
+    from hil.runner import RunOptions, run_scenario
+
+    scenario = load_scenario("paper-tf3", load_bench(ROOT / "bench.toml"))
+    outcome = run_scenario(
+        scenario, RunOptions(out=tmp_path, record=False), extra_sinks=[_SinkInterruptedOnItsThirdChunk()]
+    )
+    assert outcome.result.reason.startswith("interrupted")
+    assert outcome.metrics["loop"]["steps"] == 3000  # three chunks of 1000 rows, then the stop
+    tr = read_trace_csv(tmp_path / "trace.csv")
+    assert len(tr["t"]) == 3001 and tr["u"][-1] == 0.0
+    assert outcome.metrics["recorder_errors"] == []
+
+
+def test_ctrl_c_stops_the_whole_suite(tmp_path):
+    """SIGINT during a suite's first (real-time, CAN) case: the suite stops there, reports it,
+    and writes its JUnit file for what ran."""
+    out = tmp_path / "suite"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    args = ["suite", "paper-tf3", "paper-tf2", "paper-tf2.5", "--drive", "can", "--bus", "virtual:s"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", *args, "--out", str(out)],
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    trace = out / "paper-tf3" / "trace.csv"
+    while time.monotonic() < deadline and not (trace.exists() and trace.stat().st_size > 20_000):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in stderr, stderr
+    assert "2 of 3 scenarios not run" in stderr
+    cases = ET.parse(out / "junit.xml").getroot().iter("testcase")
+    assert [c.get("name") for c in cases] == ["paper-tf3"]
+    assert not (out / "paper-tf2").exists()

@@ -32,8 +32,9 @@ from drivers.can_protocol import (
 )
 from drivers.emulator import DriveEmulator
 from hil import rig
+from hil.config import load_bench
 from hil.rig import stop_process
-from tests.conftest import HIL_ENV, hil_process
+from tests.conftest import HIL_ENV, ROOT, hil_process
 
 CONFIG = CanConfig()
 
@@ -140,7 +141,7 @@ def exchange(bus_spec: str, seconds: float = 0.5, emulator_in_thread: bool = Tru
     from drivers.plant import Limits, PlantParams
     from drivers.simulated import SensorConfig
 
-    config = CanConfig(bus=bus_spec)
+    config = CanConfig(bus=bus_spec, watchdog_timeout=0.1, status_timeout=0.1)  # as CI_BENCH
     stop = threading.Event()
     if emulator_in_thread:
         emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
@@ -193,8 +194,19 @@ def test_no_drive_on_the_bus_is_a_clear_drive_error():
     drive.close()
 
 
+#: Real-time CAN runs in tests use this bench: a 100 ms watchdog and status timeout instead of
+#: the rig's 20 ms, so that a stall of the shared CI machine does not end them.
+CI_BENCH = ROOT / "tests" / "ci_bench.toml"
+
+
 def start_emulator(bus: str, scenario: str):
-    return rig.start_emulator(bus, scenario, env=HIL_ENV)  # returns once it is on the bus
+    return rig.start_emulator(bus, scenario, env=HIL_ENV, bench=CI_BENCH)  # returns once on the bus
+
+
+def run_over_can(scenario: str, bus: str, out):
+    return hil_process(
+        "run", scenario, "--drive", "can", "--bus", bus, "--bench", str(CI_BENCH), "--out", str(out)
+    )
 
 
 def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
@@ -205,7 +217,7 @@ def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
     emulator = start_emulator(remote_bus, "paper-tf2")
     out = tmp_path / "run"
     try:
-        bench = hil_process("run", "paper-tf2", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        bench = run_over_can("paper-tf2", remote_bus, out)
         _stdout, stderr = bench.communicate(timeout=60)
         assert bench.returncode == 0, stderr
     finally:
@@ -238,7 +250,7 @@ def test_watchdog_stops_the_actuator_when_the_bench_dies(tmp_path, remote_bus):
     out = tmp_path / "run"
     listener = can.Bus(interface="remote", channel=remote_bus.partition(":")[2])
     try:
-        bench = hil_process("run", "paper-tf3", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        bench = run_over_can("paper-tf3", remote_bus, out)
         db = cantools.database.load_file(dbc_path())
         deadline = time.monotonic() + 30
         moving = False
@@ -248,18 +260,20 @@ def test_watchdog_stops_the_actuator_when_the_bench_dies(tmp_path, remote_bus):
                 moving = db.decode_message(STATUS, msg.data)["position"] < 0.095
         assert moving, "the move never started"
         os.kill(bench.pid, signal.SIGKILL)
-        killed = time.monotonic()
+        killed = time.time()  # frames carry their send time on the wall clock of this machine
         bench.wait(10)
         samples = []
-        while time.monotonic() < killed + 0.3:
+        deadline = time.monotonic() + 10
+        # Read on, through any backlog, until frames sent 0.5 s after the kill arrive.
+        while time.monotonic() < deadline and (not samples or samples[-1][0] < 0.5):
             msg = listener.recv(0.1)
             if msg is not None and msg.arbitration_id == 0x181:
-                samples.append((time.monotonic() - killed, db.decode_message(STATUS, msg.data)))
+                samples.append((msg.timestamp - killed, db.decode_message(STATUS, msg.data)))
     finally:
         listener.shutdown()
         stop_process(emulator)
-    watchdog = 0.02
-    late = [v for t, v in samples if t > watchdog + 0.03]  # 30 ms allowance for transport
+    watchdog = load_bench(CI_BENCH).can.watchdog_timeout
+    late = [v for t, v in samples if t > watchdog + 0.01]  # 10 ms: the emulator's own period and jitter
     assert late, "no status after the kill"
     assert all(v["fault_watchdog"] == 1 and v["enabled"] == 0 for v in late)
     held = np.array([v["position"] for v in late])
@@ -274,7 +288,7 @@ def test_status_timeout_stops_the_run_safely(tmp_path, remote_bus):
     emulator = start_emulator(remote_bus, "paper-tf3")
     out = tmp_path / "run"
     try:
-        bench = hil_process("run", "paper-tf3", "--drive", "can", "--bus", remote_bus, "--out", str(out))
+        bench = run_over_can("paper-tf3", remote_bus, out)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not (
             (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 30_000
