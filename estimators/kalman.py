@@ -14,6 +14,7 @@ Our code builds the filters' matrices from the plant model; filterpy does the fi
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -31,17 +32,24 @@ def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarra
 class LinearKF:
     """Linear Kalman filter on the exact discretisation of the paper's linear part.
 
-    The model is time-invariant, so the gain converges (in about 50 periods here). Until it
-    changes by less than ``steady_tol`` (relative) in a period, filterpy's full filter runs
-    (covariance and gain, 30-60 us a period here). Then the filter is the steady-state one,
-    ``x <- F x + B u; x <- x + K (z - H x)`` with filterpy's converged ``K``: what filterpy's
-    ``predict_steadystate``/``update_steadystate`` compute, written out in floats because
-    their numpy calls cost 7 us a period, most of the 10 us that 100x real time allows.
-    From the switch on, :attr:`state` is the estimate (``filter.x`` stays as it was).
+    The model is time-invariant, so its gains do not depend on the data: filterpy's filter
+    computes their sequence at construction (the covariance recursion from ``P0``, one update
+    and one prediction a period, until the gain changes by less than ``steady_tol``, about 45
+    periods here), and every period then costs a few float operations,
+    ``x <- F x + B u; x <- x + K_n (z - H x)``: what filterpy's ``predict``/``update`` compute
+    for x with those gains. filterpy's own calls cost 30-60 us a period before the gain has
+    converged and 7 us after (``predict_steadystate``), most of the 10 us that 100x real time
+    allows.
+
+    If the loop skips an update while the gain is still settling (a rejected or missing
+    sample), the schedule no longer holds: filterpy's full filter takes over from the exact
+    covariance at that point until the gain has converged again. Once converged, a skipped
+    update is a prediction only, as with filterpy's steady-state filter.
     """
 
     name = "kf"
     steady_tol = 1e-9
+    max_schedule = 100_000
 
     def __init__(
         self,
@@ -57,71 +65,116 @@ class LinearKF:
         kf.x = np.asarray(x0, dtype=float).reshape(3, 1)
         kf.F = Ad
         kf.B = np.column_stack([Bd, Ed])  # inputs: voltage (V), friction acceleration (m/s^2)
-        self.params = params
-        # Eq. (3)'s Coulomb/Stribeck magnitude Fc + (Fm - Fc) exp(-alpha |v|), per unit mass.
-        self._Fc, self._dF, self._alpha = params.Fc, params.Fm - params.Fc, params.alpha
-        self._inv_M = 1.0 / params.M
         kf.H = np.array([[1.0, 0.0, 0.0]])
         kf.P = np.diag(P0)
         kf.Q = process_noise(q, dt)
         kf.R = np.array([[r]])
         self.filter = kf
+        self.params = params
+        # Eq. (3)'s Coulomb/Stribeck magnitude Fc + (Fm - Fc) exp(-alpha |v|), per unit mass.
+        self._Fc, self._dF, self._alpha = params.Fc, params.Fm - params.Fc, params.alpha
+        self._inv_M = 1.0 / params.M
+        self._F = tuple(tuple(row) for row in Ad.tolist())
+        self._B = tuple(zip(Bd.tolist(), Ed.tolist(), strict=True))
+        self._x: tuple[float, ...] = tuple(kf.x[:, 0].tolist())
         self._u = np.zeros((2, 1))
-        self._K = np.zeros((3, 1))
+        self._schedule, self._priors = self._gain_schedule()
+        self._gain = self._schedule[0]
+        self._n = 0  # updates so far
+        self._since_update = 1  # predictions since the last update; the schedule starts with one
+        self._full = False  # filterpy's full filter runs (a skipped update broke the schedule)
+        self._K_last = np.zeros(3)
         self.steady = False
         self.steady_after: int | None = None
-        self._updates = 0
-        # The steady-state filter, in floats: F, B (rows), K and x, set at the switch.
-        self._F: tuple[tuple[float, ...], ...] = ()
-        self._B: tuple[tuple[float, ...], ...] = ()
-        self._gain: tuple[float, ...] = ()
-        self._x: tuple[float, ...] = ()
+
+    def _gain_schedule(self) -> tuple[list[tuple[float, float, float]], list[np.ndarray]]:
+        """Gains ``K_n`` and priors ``P_n^-`` (after update n and one prediction) until the gain
+        converges, from filterpy's covariance recursion on a copy of the filter."""
+        kf = copy.deepcopy(self.filter)
+        gains: list[tuple[float, float, float]] = []
+        priors: list[np.ndarray] = []
+        for _ in range(self.max_schedule):
+            kf.update(np.zeros((1, 1)))  # the data do not enter P or K
+            K = kf.K[:, 0].copy()
+            converged = bool(gains) and _relative_change(K, np.array(gains[-1])) < self.steady_tol
+            gains.append((float(K[0]), float(K[1]), float(K[2])))
+            kf.predict(u=np.zeros((2, 1)))
+            priors.append(kf.P.copy())
+            if converged:
+                break
+        return gains, priors
 
     def predict(self, u: float) -> None:
-        if self.steady:
-            x, v, i = self._x
-            a = self._friction_acceleration(v)
-            (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = self._F
-            (b0, e0), (b1, e1), (b2, e2) = self._B
-            self._x = (
-                f00 * x + f01 * v + f02 * i + b0 * u + e0 * a,
-                f10 * x + f11 * v + f12 * i + b1 * u + e1 * a,
-                f20 * x + f21 * v + f22 * i + b2 * u + e2 * a,
-            )
+        if self._full:
+            self._u[0, 0] = u
+            self._u[1, 0] = self._friction_acceleration(float(self.filter.x[1, 0]))
+            self.filter.predict(u=self._u)
             return
-        self._u[0, 0] = u
-        self._u[1, 0] = self._friction_acceleration(float(self.filter.x[1, 0]))
-        self.filter.predict(u=self._u)
+        if self._since_update and not self.steady:
+            self._take_over()  # a skipped update while the gain is still settling
+            self.predict(u)
+            return
+        x, v, i = self._x
+        a = self._friction_acceleration(v)
+        (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = self._F
+        (b0, e0), (b1, e1), (b2, e2) = self._B
+        self._x = (
+            f00 * x + f01 * v + f02 * i + b0 * u + e0 * a,
+            f10 * x + f11 * v + f12 * i + b1 * u + e1 * a,
+            f20 * x + f21 * v + f22 * i + b2 * u + e2 * a,
+        )
+        self._since_update += 1
 
     def _friction_acceleration(self, v: float) -> float:
         """The filter's second input: ``-Fcm(v) tanh(v / 1 mm/s) / M`` (m/s^2), eq. (3)."""
         return -(self._Fc + self._dF * math.exp(-self._alpha * abs(v))) * math.tanh(v * 1e3) * self._inv_M
 
     def update(self, z: float) -> None:
-        f = self.filter
-        if self.steady:
-            x, v, i = self._x
-            k0, k1, k2 = self._gain
-            y = z - x  # H = [1, 0, 0]
-            self._x = (x + k0 * y, v + k1 * y, i + k2 * y)
+        self._since_update = 0
+        if self._full:
+            f = self.filter
+            f.update(z)
+            self._n += 1
+            K = f.K[:, 0].copy()
+            if _relative_change(K, self._K_last) < self.steady_tol:
+                self._full = False
+                self._settle(tuple(K.tolist()), tuple(f.x[:, 0].tolist()))
+            self._K_last = K
             return
-        f.update(z)
-        self._updates += 1
-        change = np.abs(f.K - self._K).max() / max(np.abs(f.K).max(), 1e-300)
-        self._K = f.K.copy()
-        if change < self.steady_tol:
-            self.steady = True
-            self.steady_after = self._updates
-            self._F = tuple(tuple(row) for row in f.F.tolist())
-            self._B = tuple(tuple(row) for row in f.B.tolist())
-            self._gain = tuple(f.K[:, 0].tolist())
-            self._x = tuple(f.x[:, 0].tolist())
+        x, v, i = self._x
+        k0, k1, k2 = self._gain
+        y = z - x  # H = [1, 0, 0]
+        self._x = (x + k0 * y, v + k1 * y, i + k2 * y)
+        self._n += 1
+        if not self.steady:
+            if self._n < len(self._schedule):
+                self._gain = self._schedule[self._n]
+            else:
+                self._settle(self._gain, self._x)
+
+    def _settle(self, gain: tuple[float, ...], x: tuple[float, ...]) -> None:
+        self.steady = True
+        self.steady_after = self._n
+        self._gain = gain  # type: ignore[assignment]
+        self._x = x
+
+    def _take_over(self) -> None:
+        """Hand over to filterpy's full filter with the covariance the schedule had reached."""
+        f = self.filter
+        f.x = np.array(self._x).reshape(3, 1)
+        f.P = self._priors[self._n - 1].copy() if self._n else f.P  # (n = 0: still P0)
+        self._K_last = np.array(self._gain)
+        self._full = True
 
     @property
     def state(self) -> np.ndarray:
-        if self.steady:
-            return np.array(self._x)
-        return self.filter.x[:, 0]
+        if self._full:
+            return self.filter.x[:, 0]
+        return np.array(self._x)
+
+
+def _relative_change(new: np.ndarray, old: np.ndarray) -> float:
+    return float(np.abs(new - old).max() / max(np.abs(new).max(), 1e-300))
 
 
 class NonlinearUKF:
