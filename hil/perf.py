@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import tempfile
 import time
@@ -59,8 +60,15 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
         converged.predict(1.0)
         converged.update(z[n])
     assert isinstance(converged, LinearKF) and converged.steady
-    full = make_estimator("kf", bench, _NoDrive(), 0.1)
-    full.steady_tol = -1.0  # type: ignore[attr-defined] # never switch: filterpy's full filter
+    fresh = make_estimator("kf", bench, _NoDrive(), 0.1)
+    assert isinstance(fresh, LinearKF)
+    filterpy_kf = copy.deepcopy(fresh.filter)  # what each period would cost without the schedule
+    u_in = np.array([[1.0], [0.0]])
+
+    def filterpy_period(n: int) -> None:
+        filterpy_kf.predict(u=u_in)
+        filterpy_kf.update(z[n])
+        fast.command((n % 3000) * dt, filterpy_kf.x[:, 0])
 
     def period(kf: Estimator) -> Callable[[int], None]:
         def one(n: int) -> None:
@@ -75,7 +83,7 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
             "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
             "classic sdre step": lambda n: classic.command(0.0, states[n]),
             "fast-sdre + kf period": period(converged),
-            "  same, first ~50 periods (full filter)": period(full),
+            "  (with filterpy's predict+update)": filterpy_period,
             "fast-sdre plan (re-plan, table hit)": lambda n: fast.plan(move, states[n]),
         },
         repeats,
