@@ -341,17 +341,18 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
         args = viewer_command(str(recording))
     else:
         raise ConfigError(f"{recording}: {NO_DISPLAY}; use --web")
-    try:
-        # Its own process group: ``python -m rerun`` starts the viewer binary as a child of its own.
-        viewer = subprocess.Popen(args, start_new_session=True, stderr=subprocess.PIPE, text=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot start the rerun viewer: {exc}") from None
-    try:
-        with stop_on_signals():
+    with stop_on_signals() as signals:
+        try:
+            # Its own process group: ``python -m rerun`` starts the viewer binary as its child.
+            viewer = subprocess.Popen(args, start_new_session=True, stderr=subprocess.PIPE, text=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot start the rerun viewer: {exc}") from None
+        try:
             _, stderr = viewer.communicate()
-    except StopRunError:
-        stop_process_group(viewer)
-        return
+        except StopRunError:
+            signals.defer()  # a second Ctrl-C must not leave the viewer behind
+            stop_process_group(viewer)
+            return
     if viewer.returncode != 0:
         last = (stderr.strip().splitlines() or ["(no output)"])[-1]
         click.echo(f"error: the rerun viewer exited with status {viewer.returncode}: {last}", err=True)
