@@ -67,7 +67,6 @@ class DriveEmulator:
         self._enable_seen = False  # the previous valid command's enable bit
         self._command_counter = 0
         self._lock = threading.Lock()
-        self.ready = threading.Event()
 
     def _clock(self) -> float:
         return time.monotonic() - self._t0
@@ -103,7 +102,8 @@ class DriveEmulator:
     ) -> None:
         """Run until ``stop`` is set (or ``duration`` s): watchdog, plant, status frames.
 
-        ``on_ready`` is called once the bus is open and the first period is about to start.
+        ``on_ready`` is called once the bus is open and the first period is about to start
+        (``threading.Event.set`` for a caller that waits in another thread).
         """
         bus = open_bus(self.config)
         notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
@@ -112,7 +112,6 @@ class DriveEmulator:
         period = self.config.status_period
         counter = 0
         try:
-            self.ready.set()
             if on_ready is not None:
                 on_ready()
             k = 0

@@ -158,20 +158,14 @@ class SimulatedDrive:
     def faults(self) -> Fault:
         x, _, i = self._x
         limits = self.limits
-        if (
-            abs(i) <= limits.clutch_current
-            and limits.stroke_min < x < limits.stroke_max
-            and limits.supply_voltage >= UNDERVOLTAGE_FRACTION * self.nominal_supply
-        ):
-            return Fault.NONE  # the usual case, without IntFlag arithmetic (microseconds)
-        f = Fault.NONE
+        bits = 0  # plain ints: IntFlag's own "|" costs microseconds, and this runs every read
         if abs(i) > limits.clutch_current:
-            f |= Fault.OVERCURRENT
+            bits |= Fault.OVERCURRENT.value
         if x <= limits.stroke_min or x >= limits.stroke_max:
-            f |= Fault.END_STOP
+            bits |= Fault.END_STOP.value
         if limits.supply_voltage < UNDERVOLTAGE_FRACTION * self.nominal_supply:
-            f |= Fault.UNDERVOLTAGE
-        return f
+            bits |= Fault.UNDERVOLTAGE.value
+        return Fault(bits) if bits else Fault.NONE
 
     def _advance(self) -> None:
         now = self._now()

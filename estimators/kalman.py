@@ -21,7 +21,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from drivers.base import TrueStateSource
-from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
+from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -71,9 +71,6 @@ class LinearKF:
         kf.R = np.array([[r]])
         self.filter = kf
         self.params = params
-        # Eq. (3)'s Coulomb/Stribeck magnitude Fc + (Fm - Fc) exp(-alpha |v|), per unit mass.
-        self._Fc, self._dF, self._alpha = params.Fc, params.Fm - params.Fc, params.alpha
-        self._inv_M = 1.0 / params.M
         self._F = tuple(tuple(row) for row in Ad.tolist())
         self._B = tuple(zip(Bd.tolist(), Ed.tolist(), strict=True))
         self._x: tuple[float, ...] = tuple(kf.x[:, 0].tolist())
@@ -127,7 +124,7 @@ class LinearKF:
 
     def _friction_acceleration(self, v: float) -> float:
         """The filter's second input: ``-Fcm(v) tanh(v / 1 mm/s) / M`` (m/s^2), eq. (3)."""
-        return -(self._Fc + self._dF * math.exp(-self._alpha * abs(v))) * math.tanh(v * 1e3) * self._inv_M
+        return -stribeck_force(self.params, v) * math.tanh(v * 1e3) / self.params.M
 
     def update(self, z: float) -> None:
         self._since_update = 0

@@ -19,7 +19,8 @@ from drivers.simulated import SensorConfig
 from hil.faults import FaultEvent, parse_faults
 from hil.riccati import DesignError, check_controllable, check_weights, input_gain_matrix
 from hil.safety import SafetyConfig
-from hil.tomlcheck import ConfigError, Table, load_toml, resolve_packaged  # noqa: F401 - ConfigError is re-exported
+from hil.tomlcheck import ConfigError as ConfigError  # re-exported: the error of every loader
+from hil.tomlcheck import Table, load_toml, resolve_packaged
 
 CONTROLLERS = ("fast-sdre", "sdre", "lqr", "pid")
 ESTIMATORS = ("kf", "ukf", "none")

@@ -13,7 +13,6 @@ import click
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from estimators.base import Estimator
 from estimators.kalman import LinearKF
 from hil.config import Bench, Move, load_bench, load_scenario
 from hil.controllers import ClassicSDRE, FastSDRE, actuator_sdc
@@ -55,34 +54,31 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
     fast.plan(move, states[0])
     classic.plan(move, states[0])
     z = 0.1 + 1e-5 * rng.standard_normal(max(repeats, 200))
-    converged = make_estimator("kf", bench, _NoDrive(), 0.1)
-    for n in range(200):  # the gain converges in about 50 periods
-        converged.predict(1.0)
-        converged.update(z[n])
-    assert isinstance(converged, LinearKF) and converged.steady
-    fresh = make_estimator("kf", bench, _NoDrive(), 0.1)
-    assert isinstance(fresh, LinearKF)
-    filterpy_kf = copy.deepcopy(fresh.filter)  # what each period would cost without the schedule
+    kf = make_estimator("kf", bench, _NoDrive(), 0.1)
+    assert isinstance(kf, LinearKF)
+    # filterpy's filter as the KF built it (its gain schedule ran on a copy): what each period
+    # would cost if filterpy's predict/update ran in the loop.
+    filterpy_kf = copy.deepcopy(kf.filter)
+    for n in range(200):  # past the gain's convergence (about 45 periods)
+        kf.predict(1.0)
+        kf.update(z[n])
     u_in = np.array([[1.0], [0.0]])
+
+    def kf_period(n: int) -> None:
+        kf.predict(1.0)
+        kf.update(z[n])
+        fast.command((n % 3000) * dt, kf.state)
 
     def filterpy_period(n: int) -> None:
         filterpy_kf.predict(u=u_in)
         filterpy_kf.update(z[n])
         fast.command((n % 3000) * dt, filterpy_kf.x[:, 0])
 
-    def period(kf: Estimator) -> Callable[[int], None]:
-        def one(n: int) -> None:
-            kf.predict(1.0)
-            kf.update(z[n])
-            fast.command((n % 3000) * dt, kf.state)
-
-        return one
-
     return _interleaved(
         {
             "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
             "classic sdre step": lambda n: classic.command(0.0, states[n]),
-            "fast-sdre + kf period": period(converged),
+            "fast-sdre + kf period": kf_period,
             "  (with filterpy's predict+update)": filterpy_period,
             "fast-sdre plan (re-plan, table hit)": lambda n: fast.plan(move, states[n]),
         },

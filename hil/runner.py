@@ -101,19 +101,17 @@ def new_run_dir(root: Path, scenario: str) -> Path:
 
 class SignalGuard:
     """SIGTERM and SIGINT raise :class:`StopRunError` until :meth:`defer`; after it they are
-    only remembered (``received``), so that the outputs of an ended run are written whole."""
+    ignored, so that the safe stop and the outputs of an ended run are finished whole."""
 
     def __init__(self) -> None:
         self.deferred = False
-        self.received: str | None = None
 
     def defer(self) -> None:
         self.deferred = True
 
     def handler(self, signum: int, frame: object) -> None:
-        self.received = signal.Signals(signum).name
         if not self.deferred:
-            raise StopRunError(self.received)
+            raise StopRunError(signal.Signals(signum).name)
 
 
 @contextmanager
@@ -243,9 +241,12 @@ def _drive(
             bench.plant, bench.limits, bench.sensor, config, scenario.initial_state, bench.substeps
         )
         plant = emulator.drive
-        thread = threading.Thread(target=emulator.serve, args=(stop,), name="drive-emulator", daemon=True)
+        ready = threading.Event()
+        thread = threading.Thread(
+            target=emulator.serve, args=(stop, None, ready.set), name="drive-emulator", daemon=True
+        )
         thread.start()
-        emulator.ready.wait(5.0)
+        ready.wait(5.0)
     try:
         yield CanDrive(config, clock.now, out / "can.asc"), plant
     finally:

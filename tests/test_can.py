@@ -145,9 +145,10 @@ def exchange(bus_spec: str, seconds: float = 0.5, emulator_in_thread: bool = Tru
     stop = threading.Event()
     if emulator_in_thread:
         emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
-        thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+        ready = threading.Event()
+        thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
         thread.start()
-        emulator.ready.wait(5)
+        ready.wait(5)
     t0 = time.monotonic()
     drive = CanDrive(config, lambda: time.monotonic() - t0)
     drive.open()
