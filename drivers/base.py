@@ -1,15 +1,38 @@
-"""The device-abstraction layer: what the loop may ask of a drive, and nothing more.
+"""The device-abstraction layer: the drive contract every backend meets, and the backends' registry.
 
-Life cycle, as ros2_control's hardware interface: ``open`` -> ``enable`` -> (``command`` /
-``read``)* -> ``disable`` -> ``close``. A drive that is disabled applies no voltage and its
-brake holds the stroke.
+Life cycle, as ros2_control's hardware components and CiA 402's state machine, written as a
+table (:data:`TRANSITIONS`, in the manner of canopen's ``State402.TRANSITIONTABLE``)::
+
+    UNCONFIGURED --open--> INACTIVE --enable--> ACTIVE --disable--> INACTIVE --close--> FINALIZED
+
+``INACTIVE`` and ``ACTIVE`` are the states in which ``read`` and ``command`` may be called. A
+drive that is not ``ACTIVE`` applies no voltage and its brake holds the stroke; ``close`` from
+``ACTIVE`` disables first. A call in a state that does not allow it raises
+:class:`DriveStateError`. As a context manager a drive opens on entry and on exit, whatever
+ended the block, commands 0, disables and closes.
+
+Command interfaces (:class:`CommandInterface`): what the value of ``command`` means. The
+paper's drive takes the terminal voltage; a drive that closes its own current loop (a CiA 402
+drive in torque mode) takes a current.
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 from collections.abc import Callable
-from typing import NamedTuple, Protocol, runtime_checkable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
+
+from drivers.registry import Registry
+
+if TYPE_CHECKING:
+    from drivers.can_protocol import CanConfig
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
 
 
 class Fault(enum.IntFlag):
@@ -30,11 +53,16 @@ class Measurement(NamedTuple):
 
     Attributes
     ----------
-    t : when the position was sampled, on the loop's clock (s).
-    position : measured stroke position (m).
-    current : measured motor current (A), or ``None`` where the drive does not measure it.
-    faults : active faults.
-    age : how old the sample is when read (s).
+    t : float
+        When the position was sampled, on the loop's clock (s).
+    position : float
+        Measured stroke position (m).
+    current : float or None
+        Measured motor current (A), or ``None`` where the drive does not measure it.
+    faults : Fault
+        Active faults.
+    age : float
+        How old the sample is when read (s).
     """
 
     t: float
@@ -44,29 +72,203 @@ class Measurement(NamedTuple):
     age: float = 0.0
 
 
+class DriveState(enum.Enum):
+    """The life-cycle states of a drive (ros2_control's lifecycle)."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FINALIZED = "finalized"
+
+
+class CommandInterface(enum.Enum):
+    """What a drive's ``command(value)`` sets: the terminal voltage (V) or the current (A)."""
+
+    VOLTAGE = "voltage"
+    CURRENT = "current"
+
+
+S = DriveState
+#: (state, call) -> the state after it. A pair that is not here raises DriveStateError.
+TRANSITIONS: dict[tuple[DriveState, str], DriveState] = {
+    (S.UNCONFIGURED, "open"): S.INACTIVE,
+    (S.UNCONFIGURED, "close"): S.FINALIZED,
+    (S.INACTIVE, "enable"): S.ACTIVE,
+    (S.INACTIVE, "disable"): S.INACTIVE,
+    (S.INACTIVE, "close"): S.FINALIZED,
+    (S.ACTIVE, "enable"): S.ACTIVE,
+    (S.ACTIVE, "disable"): S.INACTIVE,
+    (S.ACTIVE, "close"): S.FINALIZED,
+    (S.FINALIZED, "close"): S.FINALIZED,
+}
+#: The states in which ``read`` and ``command`` may be called.
+READY = frozenset({S.INACTIVE, S.ACTIVE})
+
+
 class DriveError(RuntimeError):
     """A drive cannot go on (lost, bus-off, stale status): the run stops safely."""
 
 
+class DriveStateError(DriveError):
+    """A call the drive's life-cycle state does not allow (``command`` before ``open``)."""
+
+
+class DriveConnectionError(DriveError):
+    """The drive cannot be reached: the bus does not open, or a frame cannot be sent."""
+
+
+class DriveTimeoutError(DriveError):
+    """The drive's status is older than its timeout (or never came)."""
+
+
 @runtime_checkable
 class Drive(Protocol):
-    """A voltage-commanded actuator drive."""
+    """An actuator drive, as the loop sees it.
+
+    Attributes
+    ----------
+    name : str
+        The registered backend name (``sim``, ``can``).
+    interface : CommandInterface
+        What ``command``'s value is.
+    state : DriveState
+        The life-cycle state.
+    """
 
     name: str
+    interface: CommandInterface
 
-    def open(self) -> None: ...
+    @property
+    def state(self) -> DriveState: ...
 
-    def close(self) -> None: ...
+    def open(self) -> None:
+        """Configure: connect, and read a first status. UNCONFIGURED -> INACTIVE.
 
-    def enable(self) -> None: ...
+        :raises DriveStateError: not UNCONFIGURED.
+        :raises DriveConnectionError: the drive cannot be reached.
+        :raises DriveTimeoutError: no first status in time.
+        """
 
-    def disable(self) -> None: ...
+    def close(self) -> None:
+        """Disable if active, then release the connection. Any state -> FINALIZED (idempotent).
 
-    def command(self, voltage: float) -> None:
-        """Apply ``voltage`` (V) from now until the next command (zero-order hold)."""
+        :raises DriveError: never for an already closed drive.
+        """
+
+    def enable(self) -> None:
+        """Release the brake and apply commands from now on. INACTIVE -> ACTIVE.
+
+        :raises DriveStateError: not INACTIVE or ACTIVE.
+        """
+
+    def disable(self) -> None:
+        """Apply 0 and engage the brake. ACTIVE -> INACTIVE (idempotent while INACTIVE).
+
+        :raises DriveStateError: not INACTIVE or ACTIVE.
+        """
+
+    def command(self, value: float) -> None:
+        """Apply ``value`` (V, or A for a current interface) from now until the next command
+        (zero-order hold); ignored (0 applied) while INACTIVE.
+
+        :raises DriveStateError: not INACTIVE or ACTIVE.
+        :raises DriveConnectionError: the command cannot be sent.
+        """
 
     def read(self) -> Measurement:
-        """The latest measurement."""
+        """The latest measurement.
+
+        :raises DriveStateError: not INACTIVE or ACTIVE.
+        :raises DriveTimeoutError: the latest status is older than the drive's timeout.
+        """
+
+
+class DriveBase:
+    """The life cycle of :data:`TRANSITIONS` for a backend, and the context manager.
+
+    A backend subclasses it and implements ``_open``, ``_close``, ``_enable``, ``_disable``,
+    ``command`` and ``read`` (which raise :meth:`_not_ready` unless ``self._ready``).
+    """
+
+    name = "drive"
+    interface = CommandInterface.VOLTAGE
+
+    def __init__(self) -> None:
+        self._state = DriveState.UNCONFIGURED
+        self._ready = False  # state in READY, kept as a bool: read and command check it every period
+
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    def _set_state(self, state: DriveState) -> None:
+        self._state = state
+        self._ready = state in READY
+
+    def _transition(self, call: str) -> DriveState:
+        after = TRANSITIONS.get((self._state, call))
+        if after is None:
+            raise DriveStateError(f"{self.name} drive: cannot {call} while {self._state.value}")
+        return after
+
+    def _not_ready(self, call: str) -> DriveStateError:
+        return DriveStateError(f"{self.name} drive: cannot {call} while {self._state.value}")
+
+    def open(self) -> None:
+        after = self._transition("open")
+        self._open()
+        self._set_state(after)
+
+    def close(self) -> None:
+        after = self._transition("close")
+        if self._state is DriveState.ACTIVE:
+            self.disable()
+        if self._state is not DriveState.FINALIZED:
+            was_open = self._ready
+            self._set_state(after)
+            if was_open:
+                self._close()
+
+    def enable(self) -> None:
+        after = self._transition("enable")
+        self._enable()
+        self._set_state(after)
+
+    def disable(self) -> None:
+        after = self._transition("disable")
+        self._disable()
+        self._set_state(after)
+
+    def _open(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+    def _enable(self) -> None:
+        pass
+
+    def _disable(self) -> None:
+        pass
+
+    def __enter__(self) -> DriveBase:
+        self.open()
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._ready:
+            with contextlib.suppress(DriveError):
+                self.command(0.0)
+        with contextlib.suppress(DriveError):
+            self.close()
+
+    def command(self, value: float) -> None:  # pragma: no cover - every backend overrides it
+        raise NotImplementedError
+
+    def read(self) -> Measurement:  # pragma: no cover - every backend overrides it
+        raise NotImplementedError
 
 
 @runtime_checkable
@@ -78,3 +280,69 @@ class TrueStateSource(Protocol):
 
 
 TimeSource = Callable[[], float]
+
+
+@dataclass(frozen=True)
+class DriveSetup:
+    """What a backend may need to start: the plant (for simulated backends), the bus settings,
+    the loop's period and clock, and where to put its logs.
+
+    Attributes
+    ----------
+    params, limits, sensor : PlantParams, Limits, SensorConfig
+        The simulated actuator.
+    can : CanConfig
+        The ``[can]`` settings, with the run's ``--bus``.
+    dt : float
+        The control period (s).
+    now : TimeSource
+        The loop's clock (s).
+    x0 : (float, float, float)
+        The simulated plant's initial state.
+    substeps : int
+        Plant sub-steps around events.
+    log_dir : Path or None
+        Where a backend writes its logs (``can.asc``).
+    """
+
+    params: PlantParams
+    limits: Limits
+    sensor: SensorConfig
+    can: CanConfig
+    dt: float
+    now: TimeSource
+    x0: tuple[float, float, float]
+    substeps: int
+    log_dir: Path | None = None
+
+
+class DriveHandle(NamedTuple):
+    """A started backend: the drive, and the simulated plant behind it where there is one
+    (for plant faults), else ``None``."""
+
+    drive: Drive
+    plant: object | None
+
+
+@dataclass(frozen=True)
+class DriveKind:
+    """A registered backend.
+
+    Attributes
+    ----------
+    start : callable
+        ``start(setup)`` -> a context manager of a :class:`DriveHandle`; leaving it stops
+        what the backend started (an emulator thread).
+    realtime : bool
+        The backend runs on its own time, so the loop must run in real time.
+    uses_bus : bool
+        It talks over ``--bus``.
+    """
+
+    start: Callable[[DriveSetup], AbstractContextManager[DriveHandle]]
+    realtime: bool = False
+    uses_bus: bool = False
+
+
+#: Drive backends by ``--drive`` name, found in the modules of ``drivers``.
+DRIVES: Registry[DriveKind] = Registry("drive", discover=("drivers",))

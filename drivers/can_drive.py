@@ -11,19 +11,41 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
 
-from drivers.base import DriveError, Measurement, TimeSource
-from drivers.can_protocol import STATUS, CanConfig, Receiver, encode_command, faults_of, open_bus
+from drivers.base import (
+    DRIVES,
+    CommandInterface,
+    DriveBase,
+    DriveConnectionError,
+    DriveHandle,
+    DriveKind,
+    DriveSetup,
+    DriveTimeoutError,
+    Measurement,
+    TimeSource,
+)
+from drivers.can_protocol import (
+    STATUS,
+    CanConfig,
+    Receiver,
+    encode_command,
+    faults_of,
+    open_bus,
+    parse_bus_spec,
+)
+from drivers.emulator import DriveEmulator
 
 _FIRST_STATUS_WAIT = 2.0  # s to wait for the drive's first status on open
 
 
-class CanDrive:
+class CanDrive(DriveBase):
     """A drive on a python-can bus speaking ``actuator.dbc``.
 
     Parameters
@@ -34,8 +56,10 @@ class CanDrive:
     """
 
     name = "can"
+    interface = CommandInterface.VOLTAGE
 
     def __init__(self, config: CanConfig, now: TimeSource, log_path: Path | None = None) -> None:
+        super().__init__()
         self.config = config
         self._now = now
         self._log_path = log_path
@@ -45,7 +69,7 @@ class CanDrive:
         self._log_lock = threading.Lock()
         self._receiver = Receiver(STATUS, config.status_id)
         self._latest: tuple[float, dict[str, float]] | None = None  # (monotonic t_rx, values)
-        self._enable = False
+        self._enabled = False
         self._clear_faults = True  # the first commands clear what a previous run latched
         self._counter = 0
         self._sent_at = np.full(256, np.nan)  # monotonic send time by command counter
@@ -58,23 +82,26 @@ class CanDrive:
         self.bus_errors: list[str] = []
 
     # Drive protocol --------------------------------------------------------------------
-    def open(self) -> None:
+    def _open(self) -> None:
         try:
             self._bus = open_bus(self.config)
         except can.CanError as exc:
-            raise DriveError(str(exc)) from None
+            raise DriveConnectionError(str(exc)) from None
         listeners: list[Any] = [self._on_message]
         if self._log_path is not None:
             self._writer = can.Logger(str(self._log_path))
         self._notifier = can.Notifier(self._bus, listeners, timeout=0.005)
         deadline = time.monotonic() + _FIRST_STATUS_WAIT
         while self._latest is None and time.monotonic() < deadline:
-            self.command(0.0)  # disabled commands keep the drive's watchdog fed while we wait
+            self._send(0.0)  # disabled commands keep the drive's watchdog fed while we wait
             time.sleep(self.config.status_period)
         if self._latest is None:
-            raise DriveError(f"no status from the drive on {self.config.bus} within {_FIRST_STATUS_WAIT:g} s")
+            self._close()
+            raise DriveTimeoutError(
+                f"no status from the drive on {self.config.bus} within {_FIRST_STATUS_WAIT:g} s"
+            )
 
-    def close(self) -> None:
+    def _close(self) -> None:
         if self._notifier is not None:
             self._notifier.stop()
             self._notifier = None
@@ -86,38 +113,44 @@ class CanDrive:
                 self._writer.stop()
             self._writer = None
 
-    def enable(self) -> None:
-        self._enable = True
+    def _enable(self) -> None:
+        self._enabled = True
 
-    def disable(self) -> None:
-        self._enable = False
-        self.command(0.0)
+    def _disable(self) -> None:
+        self._enabled = False
+        self._send(0.0)
 
     def command(self, voltage: float) -> None:
-        if self._bus is None:
-            raise DriveError("the CAN drive is not open")
+        if not self._ready:
+            raise self._not_ready("command")
+        self._send(voltage)
+
+    def _send(self, voltage: float) -> None:
+        assert self._bus is not None
         self._counter = (self._counter + 1) % 256
         msg = encode_command(
-            self.config, voltage if self._enable else 0.0, self._enable, self._clear_faults, self._counter
+            self.config, voltage if self._enabled else 0.0, self._enabled, self._clear_faults, self._counter
         )
         self._clear_faults = False
         try:
             self._bus.send(msg)
         except can.CanError as exc:
             self.bus_errors.append(str(exc))
-            raise DriveError(f"bus error sending a command: {exc}") from None
+            raise DriveConnectionError(f"bus error sending a command: {exc}") from None
         self._sent_at[self._counter] = time.monotonic()
         self.frames_sent += 1
         self._log(msg, rx=False)
 
     def read(self) -> Measurement:
+        if not self._ready:
+            raise self._not_ready("read")
         latest = self._latest
         if latest is None:
-            raise DriveError("no status from the drive")
+            raise DriveTimeoutError("no status from the drive")
         t_rx, values = latest
         age = time.monotonic() - t_rx
         if age > self.config.status_timeout:
-            raise DriveError(f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms")
+            raise DriveTimeoutError(f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms")
         return Measurement(
             t=self._now() - age,
             position=values["position"],
@@ -178,3 +211,35 @@ class CanDrive:
             "latency_us": {"p50": pct[0], "p99": pct[1], "max": float(lat.max()) if lat.size else None},
             "bus_errors": self.bus_errors[:10],
         }
+
+
+@contextmanager
+def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
+    """The CAN drive on ``setup.can.bus``. On a ``virtual`` bus (one process) the drive emulator
+    runs in a thread of this process, and its simulated plant is the handle's plant."""
+    config = setup.can
+    interface, _ = parse_bus_spec(config.bus)
+    stop = threading.Event()
+    thread = None
+    plant = None
+    if interface == "virtual":
+        emulator = DriveEmulator(setup.params, setup.limits, setup.sensor, config, setup.x0, setup.substeps)
+        plant = emulator.drive
+        ready = threading.Event()
+        thread = threading.Thread(
+            target=emulator.serve, args=(stop, None, ready.set), name="drive-emulator", daemon=True
+        )
+        thread.start()
+        ready.wait(5.0)
+    log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
+    try:
+        yield DriveHandle(CanDrive(config, setup.now, log), plant)
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(5.0)
+
+
+DRIVES.register("can", "a drive on a CAN bus speaking actuator.dbc (python-can), in real time")(
+    DriveKind(_start, realtime=True, uses_bus=True)
+)

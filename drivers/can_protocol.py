@@ -21,13 +21,15 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar
 
 import can
 import cantools
 import cantools.database
+from pydantic import BeforeValidator, Field
 
 from drivers.base import Fault
+from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
 COMMAND = "BENCH_COMMAND"
 STATUS = "DRIVE_STATUS"
@@ -39,6 +41,11 @@ FAULT_SIGNALS = {
     "fault_undervoltage": Fault.UNDERVOLTAGE,
     "fault_command_rejected": Fault.COMMAND_REJECTED,
 }
+
+
+def _options(value: Any) -> Any:
+    """``[can.options]`` as a table, kept as sorted pairs (hashable, in a frozen dataclass)."""
+    return tuple(sorted(value.items())) if isinstance(value, dict) else value
 
 
 def dbc_path() -> Path:
@@ -57,26 +64,47 @@ class CanConfig:
 
     Attributes
     ----------
-    bus : ``INTERFACE:CHANNEL``, split at the first colon (``virtual:bench``,
+    bus : str
+        ``INTERFACE:CHANNEL``, split at the first colon (``virtual:bench``,
         ``remote:ws://127.0.0.1:54701/``, ``socketcan:vcan0``).
-    options : further python-can arguments (``bitrate``, ...).
-    node_id : added to both base IDs.
-    command_base_id, status_base_id : arbitration IDs before the node ID.
-    status_period : the drive's status period (s).
-    watchdog_timeout : drive side: no valid command for this long -> 0 V, brake, fault (s).
-    status_timeout : bench side: no fresh status for this long stops the run (s).
-    bitrate : for the bus-load figure (bit/s).
+    options : tuple of (str, value)
+        Further python-can arguments (``[can.options]``: ``bitrate``, ...).
+    node_id : int
+        Added to both base IDs.
+    command_base_id, status_base_id : int
+        Arbitration IDs before the node ID.
+    status_period : float
+        The drive's status period (s).
+    watchdog_timeout : float
+        Drive side: no valid command for this long -> 0 V, brake, fault (s).
+    status_timeout : float
+        Bench side: no fresh status for this long stops the run (s).
+    bitrate : int
+        For the bus-load figure (bit/s).
     """
 
-    bus: str = "virtual:bench"
-    options: tuple[tuple[str, Any], ...] = ()
-    node_id: int = 1
-    command_base_id: int = 0x200
-    status_base_id: int = 0x180
-    status_period: float = 1e-3
-    watchdog_timeout: float = 0.02
-    status_timeout: float = 0.02
-    bitrate: int = 500_000
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    bus: Annotated[str, Field(strict=True)] = "virtual:bench"
+    options: Annotated[tuple[tuple[str, Any], ...], BeforeValidator(_options)] = ()
+    node_id: Annotated[int, count()] = 1
+    command_base_id: Annotated[int, count()] = 0x200
+    status_base_id: Annotated[int, count()] = 0x180
+    status_period: Annotated[float, quantity("s", gt=0)] = 1e-3
+    watchdog_timeout: Annotated[float, quantity("s", gt=0)] = 0.02
+    status_timeout: Annotated[float, quantity("s", gt=0)] = 0.02
+    bitrate: Annotated[int, count(ge=1)] = 500_000
+
+    def __post_init__(self) -> None:
+        try:
+            parse_bus_spec(self.bus)
+        except ValueError as exc:
+            raise FieldError("bus", str(exc)) from None
+        for key, can_id in (("command_base_id", self.command_id), ("status_base_id", self.status_id)):
+            if can_id > 0x7FF:
+                raise FieldError(key, f"ID {can_id:#x} (base + node_id) exceeds 11 bits")
+        if self.command_id == self.status_id:
+            raise FieldError("status_base_id", "command and status frames need different IDs")
 
     @property
     def command_id(self) -> int:

@@ -59,6 +59,7 @@ class DriveEmulator:
         self.config = config
         self._t0 = time.monotonic()
         self.drive = SimulatedDrive(params, limits, sensor, config.status_period, self._clock, x0, substeps)
+        self.drive.open()  # configured from the start: a command may arrive before serve() runs
         self.receiver = Receiver(COMMAND, config.command_id)
         self.stats = EmulatorStats()
         self.faults = Fault.NONE
@@ -106,9 +107,8 @@ class DriveEmulator:
         (``threading.Event.set`` for a caller that waits in another thread).
         """
         bus = open_bus(self.config)
-        notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
         self._t0 = time.monotonic()
-        self.drive.open()
+        notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
         period = self.config.status_period
         counter = 0
         try:

@@ -31,9 +31,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Annotated, ClassVar
 
 import numpy as np
 import scipy.linalg
+
+from drivers.units import FORBID_EXTRA, FieldError, quantity
 
 #: Speed below which the Karnopp switch may stick the mass (m/s).
 V_STICK = 1e-7
@@ -43,74 +46,82 @@ V_STICK = 1e-7
 class PlantParams:
     """Physical parameters of the actuator, named as in the paper (Table 1), SI units.
 
+    ``[plant]`` of ``bench.toml``; each field is the key's one definition (unit, default, bound).
+
     Attributes
     ----------
-    M : moving mass (kg).
-    kf : force constant, F = kf i (N/A), eq. (2).
-    ke : back-EMF constant (V s/m), eq. (4).
-    R : winding resistance (ohm).
-    L : winding inductance (H).
-    beta : viscous friction coefficient (N s/m), eq. (3).
-    Fc : Coulomb friction force (N).
-    Fm : maximum static (breakaway) friction force (N).
-    alpha : Stribeck decay rate (s/m).
+    M : float
+        Moving mass (kg).
+    kf : float
+        Force constant, F = kf i (N/A), eq. (2). Zero is physical (a broken coupling) and is
+        then caught as an uncontrollable pair.
+    ke : float
+        Back-EMF constant (V s/m), eq. (4).
+    R : float
+        Winding resistance (ohm).
+    L : float
+        Winding inductance (H).
+    beta : float
+        Viscous friction coefficient (N s/m), eq. (3).
+    Fc : float
+        Coulomb friction force (N).
+    Fm : float
+        Maximum static (breakaway) friction force (N), at least ``Fc``.
+    alpha : float
+        Stribeck decay rate (s/m).
     """
 
-    M: float = 0.25
-    kf: float = 0.02
-    ke: float = 0.75
-    R: float = 9.75
-    L: float = 2.4e-3
-    beta: float = 1.4
-    Fc: float = 0.005
-    Fm: float = 0.01
-    alpha: float = 2.0
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    M: Annotated[float, quantity("kg", gt=0)] = 0.25
+    kf: Annotated[float, quantity("N/A", ge=0)] = 0.02
+    ke: Annotated[float, quantity("V s/m", gt=0)] = 0.75
+    R: Annotated[float, quantity("ohm", gt=0)] = 9.75
+    L: Annotated[float, quantity("H", gt=0)] = 2.4e-3
+    beta: Annotated[float, quantity("N s/m", gt=0)] = 1.4
+    Fc: Annotated[float, quantity("N", ge=0)] = 0.005
+    Fm: Annotated[float, quantity("N", gt=0)] = 0.01
+    alpha: Annotated[float, quantity("s/m", gt=0)] = 2.0
+
+    def __post_init__(self) -> None:
+        if self.Fm < self.Fc:
+            raise FieldError("Fm", "needs 0 <= Fc <= Fm (breakaway >= Coulomb)")
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
+        """The parameters' names, in Table 1's order."""
         return tuple(f.name for f in fields(cls))
-
-    def screw_efficiency(self) -> float:
-        """Mechanical power out over electrical power converted, ``kf / ke``.
-
-        For an ideal motor and screw ``kf = ke``; Table 1 gives 0.02 / 0.75, about 2.7 %.
-        """
-        return self.kf / self.ke
 
 
 @dataclass(frozen=True, slots=True)
 class Limits:
-    """The physical envelope of the actuator and its drive, SI units.
+    """The physical envelope of the actuator and its drive (``[limits]``), SI units.
 
     Attributes
     ----------
-    stroke_min, stroke_max : end stops (m); the model stops dead at them.
-    supply_voltage : the drive saturates the terminal voltage to +-this (V).
-    clutch_current : the slip clutch transmits at most ``kf * clutch_current`` (A).
+    stroke_min, stroke_max : float
+        End stops (m); the model stops dead at them.
+    supply_voltage : float
+        The drive saturates the terminal voltage to +-this (V).
+    clutch_current : float
+        The slip clutch transmits at most ``kf * clutch_current`` (A).
     """
 
-    stroke_min: float = -0.01
-    stroke_max: float = 0.15
-    supply_voltage: float = 24.0
-    clutch_current: float = 15.0
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    stroke_min: Annotated[float, quantity("m")] = -0.01
+    stroke_max: Annotated[float, quantity("m")] = 0.15
+    supply_voltage: Annotated[float, quantity("V", gt=0)] = 24.0
+    clutch_current: Annotated[float, quantity("A", gt=0)] = 15.0
+
+    def __post_init__(self) -> None:
+        if self.stroke_max <= self.stroke_min:
+            raise FieldError("stroke_max", "must exceed stroke_min")
 
 
 def stribeck_force(p: PlantParams, v: float) -> float:
     """Coulomb plus Stribeck friction magnitude ``Fcm(v) = Fc + (Fm - Fc) exp(-alpha |v|)`` (N)."""
     return p.Fc + (p.Fm - p.Fc) * math.exp(-p.alpha * abs(v))
-
-
-def friction_force(p: PlantParams, v: float) -> float:
-    """Friction force of eq. (3), ``Fcm(v) sign(v) + beta v`` (N); 0 at ``v = 0``."""
-    return (stribeck_force(p, v) * math.copysign(1.0, v) if v != 0.0 else 0.0) + p.beta * v
-
-
-def derivatives(p: PlantParams, x: np.ndarray, u: float, load_force: float = 0.0) -> np.ndarray:
-    """Right-hand side of eq. (5), with an external load force (N) opposing motion in +x."""
-    v, i = x[1], x[2]
-    dv = (p.kf * i - friction_force(p, v) - load_force) / p.M
-    di = (u - p.R * i - p.ke * v) / p.L
-    return np.array([v, dv, di])
 
 
 def linear_matrices(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:

@@ -4,12 +4,27 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 import numpy as np
+from pydantic import Field
 
-from drivers.base import Fault, Measurement, TimeSource
+from drivers.base import (
+    DRIVES,
+    CommandInterface,
+    DriveBase,
+    DriveHandle,
+    DriveKind,
+    DriveSetup,
+    Fault,
+    Measurement,
+    TimeSource,
+)
 from drivers.plant import Limits, PlantIntegrator, PlantParams
+from drivers.units import FORBID_EXTRA, count, quantity
 
 #: The drive reports undervoltage below this fraction of its nominal supply.
 UNDERVOLTAGE_FRACTION = 0.6
@@ -17,27 +32,35 @@ UNDERVOLTAGE_FRACTION = 0.6
 
 @dataclass(frozen=True, slots=True)
 class SensorConfig:
-    """The position sensor (and current sense) of the simulated drive.
+    """The position sensor (and current sense) of the simulated drive (``[sensor]``).
 
     Attributes
     ----------
-    noise_std : white position noise, standard deviation (m).
-    resolution : position quantisation step (m); 0 for none.
-    latency : age of a sample when it is read (s).
-    current_noise_std : current-sense noise (A); ``measure_current = false`` reports none.
-    measure_current : whether the drive reports its current.
-    seed : random seed, so simulated runs repeat exactly.
+    noise_std : float
+        White position noise, standard deviation (m).
+    resolution : float
+        Position quantisation step (m); 0 for none.
+    latency : float
+        Age of a sample when it is read (s).
+    current_noise_std : float
+        Current-sense noise (A).
+    measure_current : bool
+        Whether the drive reports its current.
+    seed : int
+        Random seed, so simulated runs repeat exactly.
     """
 
-    noise_std: float = 10e-6
-    resolution: float = 1e-6
-    latency: float = 0.0
-    current_noise_std: float = 0.01
-    measure_current: bool = True
-    seed: int = 1
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    noise_std: Annotated[float, quantity("m", ge=0)] = 10e-6
+    resolution: Annotated[float, quantity("m", ge=0)] = 1e-6
+    latency: Annotated[float, quantity("s", ge=0)] = 0.0
+    current_noise_std: Annotated[float, quantity("A", ge=0)] = 0.01
+    measure_current: Annotated[bool, Field(strict=True)] = True
+    seed: Annotated[int, count()] = 1
 
 
-class SimulatedDrive:
+class SimulatedDrive(DriveBase):
     """A drive whose actuator is :class:`~drivers.plant.PlantIntegrator`.
 
     The plant advances in whole control periods to the time source's ``now`` whenever the
@@ -56,6 +79,7 @@ class SimulatedDrive:
     """
 
     name = "sim"
+    interface = CommandInterface.VOLTAGE
 
     def __init__(
         self,
@@ -67,6 +91,7 @@ class SimulatedDrive:
         x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
         substeps: int = 20,
     ) -> None:
+        super().__init__()
         self.params = params
         self.limits = limits
         self.sensor = sensor
@@ -89,27 +114,28 @@ class SimulatedDrive:
         )
 
     # Drive protocol --------------------------------------------------------------------
-    def open(self) -> None:
+    def _open(self) -> None:
         self._k = round(self._now() / self.dt)
 
-    def close(self) -> None:
-        self.disable()
-
-    def enable(self) -> None:
+    def _enable(self) -> None:
         self._advance()
         self._enabled = True
 
-    def disable(self) -> None:
+    def _disable(self) -> None:
         self._advance()
         self._u = 0.0
         self._enabled = False
 
     def command(self, voltage: float) -> None:
+        if not self._ready:
+            raise self._not_ready("command")
         self._advance()
         v_max = self.limits.supply_voltage
         self._u = min(max(voltage, -v_max), v_max) if self._enabled else 0.0
 
     def read(self) -> Measurement:
+        if not self._ready:
+            raise self._not_ready("read")
         self._advance()
         t_now = self._k * self.dt
         t_sample = t_now - self.sensor.latency
@@ -174,3 +200,16 @@ class SimulatedDrive:
             self._x = self._plant.step(self._x, self._u, load_force=self.load_force, braked=not self._enabled)
             self._k += 1
             self._history.append((self._k * self.dt, self._x[0], self._x[2]))
+
+
+@contextmanager
+def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
+    sim = SimulatedDrive(
+        setup.params, setup.limits, setup.sensor, setup.dt, setup.now, setup.x0, setup.substeps
+    )
+    yield DriveHandle(sim, sim)
+
+
+DRIVES.register("sim", "the simulated actuator: the paper's model integrated between commands")(
+    DriveKind(_start)
+)

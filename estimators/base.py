@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+from drivers.registry import Registry
+
+if TYPE_CHECKING:
+    from drivers.base import TrueStateSource
+    from drivers.plant import Limits, PlantParams
 
 
 @runtime_checkable
@@ -26,3 +33,48 @@ class Estimator(Protocol):
     @property
     def state(self) -> np.ndarray:
         """The current estimate ``[x (m), v (m/s), i (A)]``."""
+
+
+@dataclass(frozen=True)
+class EstimatorSetup:
+    """What an estimator is built from.
+
+    Attributes
+    ----------
+    params, limits : PlantParams, Limits
+        The plant model.
+    dt : float
+        The control period (s).
+    x0 : ndarray
+        Initial estimate ``[x, v, i]``.
+    P0 : (float, float, float)
+        Initial covariance diagonal (m^2, (m/s)^2, A^2).
+    q : (float, float, float)
+        Continuous process-noise intensities of ``x, v, i`` (per second).
+    r : float
+        Position measurement variance (m^2).
+    substeps : int
+        Plant sub-steps around events (for a model that integrates the full plant).
+    truth : TrueStateSource or None
+        The simulated drive's true state, where there is one.
+    """
+
+    params: PlantParams
+    limits: Limits
+    dt: float
+    x0: np.ndarray
+    P0: tuple[float, float, float]
+    q: tuple[float, float, float]
+    r: float
+    substeps: int = 20
+    truth: TrueStateSource | None = None
+
+
+class EstimatorFactory(Protocol):
+    """Builds an estimator; raises ``ValueError`` when the setup cannot serve it."""
+
+    def __call__(self, setup: EstimatorSetup) -> Estimator: ...
+
+
+#: Estimators by ``--estimator`` name, found in the modules of ``estimators``.
+ESTIMATORS: Registry[EstimatorFactory] = Registry("estimator", discover=("estimators",))

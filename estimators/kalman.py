@@ -9,7 +9,6 @@ Our code builds the filters' matrices from the plant model; filterpy does the fi
   dead-reckon through a sensor dropout.
 - ``ukf``: unscented Kalman filter whose process model is the full nonlinear plant
   (:class:`drivers.plant.PlantIntegrator`, stick-slip included).
-- ``none``: the true state of a simulated drive (simulation only).
 """
 
 from __future__ import annotations
@@ -20,8 +19,8 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from drivers.base import TrueStateSource
 from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
+from estimators.base import ESTIMATORS, EstimatorSetup
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -217,20 +216,17 @@ class NonlinearUKF:
         return self.filter.x
 
 
-class TrueState:
-    """No estimator: the simulated drive's true state (``--estimator none``)."""
+@ESTIMATORS.register(
+    "kf", "linear Kalman filter (filterpy) on the exact ZOH model, friction as a known input"
+)
+def linear_kf(setup: EstimatorSetup) -> LinearKF:
+    """The linear KF on the setup's plant."""
+    return LinearKF(setup.params, setup.dt, setup.x0, setup.P0, setup.q, setup.r)
 
-    name = "none"
 
-    def __init__(self, source: TrueStateSource) -> None:
-        self._source = source
-
-    def predict(self, u: float) -> None:
-        pass
-
-    def update(self, z: float) -> None:
-        pass
-
-    @property
-    def state(self) -> np.ndarray:
-        return np.array(self._source.true_state())
+@ESTIMATORS.register("ukf", "unscented Kalman filter (filterpy) on the full nonlinear plant")
+def nonlinear_ukf(setup: EstimatorSetup) -> NonlinearUKF:
+    """The UKF with the plant integrator as its process model."""
+    return NonlinearUKF(
+        setup.params, setup.limits, setup.dt, setup.x0, setup.P0, setup.q, setup.r, setup.substeps
+    )

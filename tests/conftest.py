@@ -1,8 +1,6 @@
 from __future__ import annotations
 
 import os
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -10,15 +8,14 @@ import pytest
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from helpers import BENCH_FILE
 
 
 @pytest.fixture
 def bench():
     from hil.config import load_bench
 
-    return load_bench(ROOT / "bench.toml")
+    return load_bench(BENCH_FILE)
 
 
 @pytest.fixture
@@ -34,28 +31,10 @@ def quiet_bench(bench):
 @pytest.fixture
 def remote_bus():
     """python-can-remote serving a virtual bus on 127.0.0.1, in its own process."""
-    from hil.rig import start_remote_bus, stop_process
+    from hil.bench.rig import start_remote_bus, stop_process
 
     proc, spec = start_remote_bus("bench")  # its own server process: the name is private
     try:
         yield spec
     finally:
         stop_process(proc)
-
-
-#: The environment of a ``hil`` process started by a test: this checkout first on the path.
-HIL_ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-
-
-def hil_process(*args: str, env: dict[str, str] | None = None, **kwargs):
-    """``hil ...`` in its own OS process, as a user would start it."""
-    import subprocess
-
-    return subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", *args],
-        env=env if env is not None else HIL_ENV,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        **kwargs,
-    )

@@ -3,30 +3,28 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import HIL, HIL_ENV, ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.loop import StopRunError
-from hil.trace import TRACE_COLUMNS, read_trace_csv
+from hil.bench.signals import StopRunError
+from hil.data.trace import TRACE_COLUMNS, read_trace_csv
 
-ROOT = Path(__file__).resolve().parent.parent
 BENCH = (ROOT / "bench.toml").read_text()
 
 
 def hil(*args: str, cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = HIL_ENV
     return subprocess.run(
-        [sys.executable, "-m", "hil.cli", *args],
+        [*HIL, *args],
         cwd=cwd,
         capture_output=True,
         text=True,
@@ -99,13 +97,12 @@ def test_bad_scenario_is_one_line_exit_2(tmp_path, text, message):
 @given(st.text(max_size=200))
 def test_random_scenario_text_never_raises(tmp_path, text):
     """Any text as a scenario: a ConfigError or a parsed scenario, never another exception."""
-    from hil.config import ConfigError, load_bench, parse_scenario
-    from hil.tomlcheck import Table, load_toml
+    from hil.config import ConfigError, load_bench, load_scenario
 
     path = tmp_path / "fuzz.toml"
     path.write_bytes(text.encode("utf-8", "surrogatepass"))  # invalid UTF-8 included
     try:
-        parse_scenario(Table(load_toml(path), path), "fuzz", load_bench(ROOT / "bench.toml"))
+        load_scenario(str(path), load_bench(ROOT / "bench.toml"))
     except ConfigError as exc:
         assert str(exc).startswith(str(path))
 
@@ -114,9 +111,9 @@ def test_random_scenario_text_never_raises(tmp_path, text):
 def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     """Kill a real-time run mid-move: the drive ends at 0 V and the files are complete."""
     out = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = HIL_ENV
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "run", "paper-tf3", "--realtime", "--out", str(out)],
+        [*HIL, "run", "paper-tf3", "--realtime", "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.monotonic() + 30
@@ -138,7 +135,7 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     assert n == metrics["loop"]["steps"] + 1 < 4001
     assert tr["u"][-1] == 0.0  # the final 0 V command
     assert not np.any(np.isnan(tr["x"]))  # every row complete
-    from hil.recording import read_rrd
+    from hil.data.recording import read_rrd
 
     _t_u, u = read_rrd(out / "run.rrd")["/control/u"]  # the recording is complete too
     np.testing.assert_array_equal(u, tr["u"])
@@ -164,8 +161,8 @@ class _SinkInterruptedOnItsThirdChunk:
 
 def test_a_stop_landing_inside_a_writer_stops_the_run(tmp_path):
     """The stop is not swallowed as a failed sink (it used to be: the run went on to its end)."""
+    from hil.bench.runner import RunOptions, run_scenario
     from hil.config import load_bench, load_scenario
-    from hil.runner import RunOptions, run_scenario
 
     scenario = load_scenario("paper-tf3", load_bench(ROOT / "bench.toml"))
     outcome = run_scenario(
@@ -182,10 +179,10 @@ def test_ctrl_c_stops_the_whole_suite(tmp_path):
     """SIGINT during a suite's first (real-time, CAN) case: the suite stops there, reports it,
     and writes its JUnit file for what ran."""
     out = tmp_path / "suite"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = HIL_ENV
     args = ["suite", "paper-tf3", "paper-tf2", "paper-tf2.5", "--drive", "can", "--bus", "virtual:s"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", *args, "--out", str(out)],
+        [*HIL, *args, "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.monotonic() + 60

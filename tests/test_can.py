@@ -13,6 +13,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from helpers import HIL_ENV, ROOT, hil_process
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,10 +32,9 @@ from drivers.can_protocol import (
     parse_bus_spec,
 )
 from drivers.emulator import DriveEmulator
-from hil import rig
+from hil.bench import rig
+from hil.bench.rig import stop_process
 from hil.config import load_bench
-from hil.rig import stop_process
-from tests.conftest import HIL_ENV, ROOT, hil_process
 
 CONFIG = CanConfig()
 

@@ -7,14 +7,13 @@ import dataclasses
 import json
 import math
 
+from helpers import ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.config import BENCH_TABLES, ConfigError, load_bench, parse_bench, parse_scenario
-from hil.riccati import DesignError
-from hil.runner import RunOptions, run_scenario
-from hil.tomlcheck import Table, load_toml
-from tests.conftest import ROOT
+from hil.bench.runner import RunOptions, run_scenario
+from hil.config import BENCH_TABLES, ConfigError, load_bench, load_scenario, load_toml, parse_bench
+from hil.control.riccati import DesignError
 
 KEYS = {
     "": [
@@ -98,7 +97,7 @@ def test_random_scenarios_error_clearly_or_run(tmp_path, text):
     path = tmp_path / "random.toml"
     path.write_text(text)
     try:
-        scenario = parse_scenario(Table(load_toml(path), path), "random", BENCH)
+        scenario = load_scenario(str(path), BENCH)
     except (ConfigError, DesignError) as exc:
         message = str(exc)
         assert ("\n" not in message and message.startswith(str(path))) or isinstance(exc, DesignError)
@@ -114,9 +113,8 @@ def test_random_benches_error_clearly_or_load(tmp_path, text):
     path = tmp_path / "bench.toml"
     path.write_text(text)
     try:
-        top = Table(load_toml(path), path)
-        for key in [k for k in top.data if k not in BENCH_TABLES]:
-            top.raw(key)  # scenario-only keys are not the bench's business here
-        parse_bench(top, BENCH)
+        document = load_toml(path)
+        # scenario-only keys are not the bench's business here
+        parse_bench({k: v for k, v in document.items() if k in BENCH_TABLES}, path, BENCH)
     except ConfigError as exc:
         assert "\n" not in str(exc) and str(exc).startswith(str(path))

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference import TABLE1, open_loop_step
 from scipy.integrate import solve_ivp
 
 from drivers.plant import Limits, PlantIntegrator, PlantParams
 from drivers.simulated import SimulatedDrive
-from hil.clock import VirtualClock
-from tests.reference import TABLE1, open_loop_step
+from hil.bench.clock import VirtualClock
 
 DT = 1e-3
 

@@ -6,8 +6,8 @@ import numpy as np
 from click.testing import CliRunner
 
 from hil.cli import main
-from hil.recording import ENTITIES, read_rrd
-from hil.trace import read_trace_csv
+from hil.data.recording import ENTITIES, read_rrd
+from hil.data.trace import read_trace_csv
 
 
 def test_recording_holds_every_trace_signal(tmp_path):
@@ -76,8 +76,9 @@ def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
     import time
     import urllib.request
 
-    from hil.rig import free_port, wait_for_port
-    from tests.conftest import HIL_ENV, hil_process
+    from helpers import HIL_ENV, hil_process
+
+    from hil.bench.rig import free_port, wait_for_port
 
     out = tmp_path / "r"
     assert CliRunner().invoke(main, ["run", "paper-open-loop", "--out", str(out)]).exit_code == 0
@@ -115,7 +116,7 @@ def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
 def test_recording_backlog_is_bounded_when_the_loop_has_no_slack(tmp_path):
     """With never any slack, writing still keeps up to within the backlog bound, and every row
     reaches the file in the end."""
-    from hil.trace import CsvSink, TraceBuffer
+    from hil.data.trace import CsvSink, TraceBuffer
 
     trace = TraceBuffer(chunk_rows=50)
     trace.sinks.append(CsvSink(tmp_path / "trace.csv", rows_per_task=25))

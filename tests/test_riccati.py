@@ -9,8 +9,8 @@ from scipy.integrate import solve_ivp
 
 from drivers.plant import PlantParams, linear_matrices
 from hil.config import Move, Weights
-from hil.controllers import FastSDRE, FiniteHorizonLQR, SDCModel, actuator_sdc, linear_sdc
-from hil.riccati import (
+from hil.control import FastSDRE, FiniteHorizonLQR, SDCModel, actuator_sdc, linear_sdc
+from hil.control.riccati import (
     DesignError,
     care,
     check_controllable,

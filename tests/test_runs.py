@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from reference import open_loop_step
 
 from hil.cli import main
-from hil.trace import TRACE_COLUMNS, read_trace_csv
-from tests.reference import open_loop_step
+from hil.data.trace import TRACE_COLUMNS, read_trace_csv
 
 
 def run(tmp_path, *args: str, expect: int = 0):

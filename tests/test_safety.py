@@ -10,16 +10,16 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import ROOT
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.plant import Limits, PlantParams
+from hil.bench.runner import RunOptions, run_scenario
+from hil.bench.safety import Supervisor
 from hil.cli import main
-from hil.config import load_bench, load_scenario, scenario_names
-from hil.runner import RunOptions, run_scenario
-from hil.safety import SafetyConfig, Supervisor
-from hil.trace import read_trace_csv
-from tests.conftest import ROOT
+from hil.config import SafetyConfig, load_bench, load_scenario, scenario_names
+from hil.data.trace import read_trace_csv
 
 FAULT_SCENARIOS = [n for n in scenario_names() if n.startswith("fault-")] + ["passing-car-sensor-dropout"]
 
@@ -104,9 +104,9 @@ class WildController:
 
 
 def test_a_wild_controller_stays_inside_voltage_current_and_stroke(tmp_path, monkeypatch):
-    import hil.runner
+    import hil.bench.runner
 
-    monkeypatch.setattr(hil.runner, "build_controller", lambda scenario, name: WildController())
+    monkeypatch.setattr(hil.bench.runner, "build_controller", lambda scenario, name: WildController())
     scenario, m, tr = run(tmp_path, "paper-tf3")
     b = scenario.bench
     u, v_hat = tr["u"], tr["v_hat"]

@@ -13,8 +13,8 @@ from click.testing import CliRunner
 from scipy.integrate import solve_ivp
 
 from hil.cli import main
-from hil.experiment import experiment_dir, load_experiment
-from hil.tomlcheck import ConfigError
+from hil.config.toml import ConfigError
+from hil.ident.experiment import experiment_dir, load_experiment
 
 # The EMPS benchmark's published figures (README of the data set).
 PUBLISHED = {"M": 95.1089, "beta": 203.5034, "Fc": 20.3935, "offset": -3.1648}
@@ -50,7 +50,7 @@ def test_emps_identify_recovers_the_published_parameters(tmp_path):
     for name, published in PUBLISHED_REL_ERROR.items():
         assert signals[name]["relative_error_percent"] <= published, name
     assert (val / "validation.png").stat().st_size > 10_000
-    from hil.recording import read_rrd
+    from hil.data.recording import read_rrd
 
     series = read_rrd(val / "validation.rrd")
     assert len(series["/validation/position/measured"][0]) == 24841

@@ -1,0 +1,137 @@
+"""Registries of pluggable parts: a name maps to a factory, declared next to its implementation.
+
+Every pluggable kind of ``hil`` (drives, estimators, controllers, fault kinds, scenario kinds,
+experiment data readers) has one :class:`Registry`. An implementation registers itself where
+it is defined::
+
+    @CONTROLLERS.register("fast-sdre", "the paper's fast finite-time SDRE")
+    def make_fast_sdre(...): ...
+
+and the command line's choices, the configuration's validation and ``hil list`` read the
+registry. As python-can's ``can.interfaces.BACKENDS`` does, a registry knows the packages
+that hold its implementations and imports them on first use (``discover``), and it loads
+third-party implementations from an entry-point group (``hil.<kind>``), so a plug-in is one
+module and one registration. It lives in ``drivers/`` because that is the bottom layer:
+every other package may import it.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import importlib.metadata
+import pkgutil
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+
+class UnknownNameError(KeyError):
+    """A name that no implementation registered; ``str()`` is one line with a did-you-mean."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass(frozen=True, slots=True)
+class Entry(Generic[T]):
+    """One registered implementation.
+
+    Attributes
+    ----------
+    name : str
+        The name users give (``--controller fast-sdre``).
+    factory : T
+        What builds it (a class or a function).
+    summary : str
+        One line for ``hil list``.
+    """
+
+    name: str
+    factory: T
+    summary: str
+
+
+class Registry(Generic[T]):
+    """Names to factories of one pluggable kind.
+
+    Parameters
+    ----------
+    kind : str
+        What is registered, for messages (``"controller"``).
+    discover : tuple of str
+        Packages whose modules register implementations; imported on first lookup.
+    entry_point_group : str or None
+        Entry-point group of third-party implementations (default ``hil.<kind>``, spaces as
+        underscores).
+    """
+
+    def __init__(
+        self, kind: str, discover: tuple[str, ...] = (), entry_point_group: str | None = None
+    ) -> None:
+        self.kind = kind
+        self._discover = discover
+        self._group = entry_point_group or "hil." + kind.replace(" ", "_")
+        self._entries: dict[str, Entry[T]] = {}
+        self._loaded = False
+
+    def register(self, name: str, summary: str = "") -> Callable[[T], T]:
+        """Decorator: register ``factory`` under ``name``.
+
+        Raises
+        ------
+        ValueError
+            When ``name`` is taken by another factory.
+        """
+
+        def decorate(factory: T) -> T:
+            known = self._entries.get(name)
+            if known is not None and known.factory is not factory:
+                raise ValueError(f"{self.kind} {name!r} is registered twice")
+            doc = (getattr(factory, "__doc__", None) or "").strip().splitlines()
+            self._entries[name] = Entry(name, factory, summary or (doc[0] if doc else ""))
+            return factory
+
+        return decorate
+
+    def _load(self) -> None:
+        if self._loaded:
+            return
+        self._loaded = True
+        for package in self._discover:
+            module = importlib.import_module(package)
+            for info in pkgutil.iter_modules(module.__path__, package + "."):
+                importlib.import_module(info.name)
+        for point in importlib.metadata.entry_points(group=self._group):
+            point.load()
+
+    def get(self, name: str) -> T:
+        """The factory registered as ``name``.
+
+        Raises
+        ------
+        UnknownNameError
+            With the known names and the closest one.
+        """
+        self._load()
+        entry = self._entries.get(name)
+        if entry is None:
+            close = difflib.get_close_matches(name, self._entries, n=1, cutoff=0.5)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise UnknownNameError(f"unknown {self.kind} {name!r}{hint} (known: {', '.join(self.names())})")
+        return entry.factory
+
+    def names(self) -> tuple[str, ...]:
+        """The registered names, in registration order."""
+        self._load()
+        return tuple(self._entries)
+
+    def entries(self) -> Iterator[Entry[T]]:
+        self._load()
+        return iter(tuple(self._entries.values()))
+
+    def __contains__(self, name: object) -> bool:
+        self._load()
+        return name in self._entries

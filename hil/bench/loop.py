@@ -1,0 +1,180 @@
+"""The fixed-rate control loop: measurement -> estimator -> controller -> command.
+
+One period ``k`` at ``t_k = k dt``::
+
+    wait for tick k (clock) -> read measurement -> predict(u_{k-1}); update(z_k) -> x_hat
+    -> (re-)plan if a new move starts -> u_k = clamp(command(t_k, x_hat)) -> drive.command(u_k)
+    -> record row k (state at t_k, command held over [t_k, t_k+1)) -> hand full chunks to sinks
+
+Whatever ends the run (its end, an exception, Ctrl-C, SIGTERM), the ``finally`` commands
+0 V, disables the drive (its brake holds) and records that final 0 V command as the last
+row before the sinks close.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import traceback
+from collections.abc import Callable
+
+from drivers.base import Drive, DriveError, Measurement, TrueStateSource
+from estimators.base import Estimator
+from hil.bench.clock import Clock
+from hil.bench.safety import Supervisor
+from hil.bench.signals import StopRunError
+from hil.config import Move, Scenario
+from hil.control import Controller
+from hil.data.outcome import LoopResult
+from hil.data.trace import TraceBuffer
+
+
+def run_loop(
+    scenario: Scenario,
+    drive: Drive,
+    make_estimator: Callable[[Measurement], Estimator],
+    controller: Controller,
+    clock: Clock,
+    trace: TraceBuffer,
+    supervisor: Supervisor,
+    *,
+    truth: TrueStateSource | None = None,
+    on_progress: Callable[[int], None] | None = None,
+    on_stop: Callable[[], None] | None = None,
+) -> LoopResult:
+    """Run ``scenario`` to its end (or to a stop) and leave the drive at 0 V, disabled.
+
+    ``make_estimator`` builds the estimator from the drive's first measurement. The
+    ``supervisor`` checks every measurement and command (:mod:`hil.bench.safety`); a fault it
+    detects is reacted to in the same period. ``on_stop`` is called first when the run ends
+    (the runner uses it to hold off further signals until the safe stop and outputs are done).
+    """
+    dt = clock.dt
+    u_max = scenario.bench.limits.supply_voltage
+    n_steps = round(scenario.duration / dt)
+    result = LoopResult()
+    perf = time.perf_counter_ns
+    slack = clock.slack if clock.realtime else None
+    planned: Move | None = None
+    u = 0.0
+    k = 0
+    wall0 = time.perf_counter()
+    nan = math.nan
+    moves = scenario.moves
+    next_move = 0
+    target = nan
+    estimator: Estimator | None = None
+    braked = False
+    retreating = False
+    try:
+        drive.open()
+        estimator = make_estimator(drive.read())
+        drive.enable()
+        clock.start()
+        for k in range(n_steps):
+            lateness = clock.wait_tick(k)
+            if lateness > dt:
+                result.overruns += 1
+            t = k * dt
+            t0 = perf()
+            m = drive.read()
+            t1 = perf()
+            if k:
+                estimator.predict(u)
+            if supervisor.use_measurement(t, m, float(estimator.state[0])):
+                estimator.update(m.position)
+            x_hat = estimator.state
+            xh, vh, ih = x_hat.tolist()  # floats for the loop's own checks (numpy scalars are slow)
+            t2 = perf()
+            while next_move < len(moves) and moves[next_move].t_start <= t + 1e-12:
+                # A move that starts before the last one ended re-plans it, within this period.
+                planned = moves[next_move]
+                next_move += 1
+                if supervisor.state == "normal":
+                    tp = perf()
+                    controller.plan(planned, x_hat)
+                    result.planning_us.append((perf() - tp) * 1e-3)
+                    target = planned.target
+            if supervisor.state == "retreat" and not retreating:
+                retreating = True
+                target = supervisor.config.retreat_position
+                controller.plan(Move(t, target, supervisor.config.retreat_tf), x_hat)  # type: ignore[arg-type]
+            if not braked:
+                supervisor.check_plant(t, m, u, u_max)  # u: what was applied up to now
+            if not (math.isfinite(xh) and math.isfinite(vh) and math.isfinite(ih)):
+                supervisor.trip(t, "software", f"the estimator produced {[xh, vh, ih]}")
+            if supervisor.state == "retreat" and t >= supervisor.retreat_until:
+                supervisor.trip(t, "retreat-done", "the retreat time is over")
+            if supervisor.state == "braked":
+                u = u_demand = 0.0
+            else:
+                u_demand = controller.command(t, x_hat)
+                u = supervisor.envelope(t, u_demand, vh, xh, u_max)
+            if supervisor.state == "braked" and not braked:
+                braked = True
+                drive.command(0.0)
+                drive.disable()  # the brake holds; the run records the safe state to its end
+            t3 = perf()
+            drive.command(u)
+            t4 = perf()
+            x, v, i = truth.true_state() if truth is not None else (nan, nan, nan)
+            i_meas = nan if m.current is None else m.current
+            if trace.append(
+                (t, x, v, i, u, target, m.position, xh, vh, ih, i_meas,
+                 lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, u_demand)
+            ):  # fmt: skip
+                trace.flush()
+                if on_progress is not None:
+                    on_progress(k + 1)
+                if slack is None:
+                    trace.drain()  # virtual time: no deadline, write the chunk now
+            if slack is not None:
+                trace.drain(slack)  # real time: recording only in the period's slack
+    except (KeyboardInterrupt, StopRunError) as exc:
+        result.reason = f"interrupted ({type(exc).__name__})"
+    except DriveError as exc:
+        result.reason = f"drive fault: {exc}"
+        result.faults.append(str(exc))
+    except Exception as exc:  # a bug anywhere in the loop still ends in the safe stop
+        result.reason = f"error: {type(exc).__name__}: {exc}"
+        result.faults.append(result.reason)
+        result.error = traceback.format_exc()
+    finally:
+        if on_stop is not None:
+            on_stop()
+        # The periods that ran are those recorded (a stop may land before or after a row).
+        result.steps = trace.rows
+        _safe_stop(drive, trace, truth, result.steps * dt, planned, estimator)
+        result.wall_s = time.perf_counter() - wall0
+        trace.close()
+    result.faults[:0] = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in supervisor.events]
+    if supervisor.events and result.reason == "completed":
+        first = supervisor.events[0]
+        result.reason = f"safe stop: {first.kind} at {first.t:.3f} s"
+    return result
+
+
+def _safe_stop(
+    drive: Drive,
+    trace: TraceBuffer,
+    truth: TrueStateSource | None,
+    t: float,
+    planned: Move | None,
+    estimator: Estimator | None,
+) -> None:
+    """0 V, disable, close; then record the final row. Each part runs even if one fails."""
+    for action in (lambda: drive.command(0.0), drive.disable, drive.close):
+        with contextlib.suppress(Exception):
+            action()
+    nan = math.nan
+    x = x_hat = (nan, nan, nan)
+    try:
+        if truth is not None:
+            x = truth.true_state()
+        if estimator is not None:
+            x_hat = tuple(float(v) for v in estimator.state)
+    except Exception:
+        pass
+    target = planned.target if planned is not None else nan
+    trace.append((t, *x, 0.0, target, nan, *x_hat, nan, nan, nan, nan, nan, 0.0))

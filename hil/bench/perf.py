@@ -1,0 +1,203 @@
+"""``hil perf``: the benchmarks, measured side by side in one run on this machine."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import click
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from estimators.kalman import LinearKF
+from hil.bench.runner import RunOptions, make_estimator, run_scenario
+from hil.config import Bench, Move, load_bench, load_scenario
+from hil.control import ClassicSDRE, FastSDRE, actuator_sdc
+
+
+def _stats(samples_ns: list[int]) -> tuple[float, float]:
+    a = np.asarray(samples_ns) * 1e-3
+    return float(np.median(a)), float(np.percentile(a, 99))
+
+
+def _interleaved(
+    cases: dict[str, Callable[[int], None]], repeats: int, block: int = 50
+) -> dict[str, tuple[float, float]]:
+    """Time each case ``repeats`` times, in alternating blocks of ``block`` calls: load on the
+    shared machine affects all cases alike, and each case runs with its own code and data in
+    cache (a 1 ms LAPACK call just before a microsecond step made that step 2-4x slower)."""
+    samples: dict[str, list[int]] = {name: [] for name in cases}
+    perf = time.perf_counter_ns
+    for start in range(0, repeats, block):
+        for name, case in cases.items():
+            for n in range(start, min(start + block, repeats)):
+                t0 = perf()
+                case(n)
+                samples[name].append(perf() - t0)
+    return {name: _stats(s) for name, s in samples.items()}
+
+
+def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]]:
+    """Controller steps (fast vs classic SDRE) and the fast-SDRE + KF period, interleaved."""
+    dt = bench.loop.dt
+    sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
+    w = bench.controller.weights
+    fast = FastSDRE(sdc, w, dt, 3.0)
+    classic = ClassicSDRE(sdc, w, bench.controller.sdre_position_weight)
+    move = Move(0.0, 0.0, 3.0)
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(repeats, 3)) * [0.05, 0.05, 2.0]
+    fast.plan(move, states[0])
+    classic.plan(move, states[0])
+    z = 0.1 + 1e-5 * rng.standard_normal(max(repeats, 200))
+    kf = make_estimator("kf", bench, None, 0.1)
+    assert isinstance(kf, LinearKF)
+    # filterpy's filter as the KF built it (its gain schedule ran on a copy): what each period
+    # would cost if filterpy's predict/update ran in the loop.
+    filterpy_kf = copy.deepcopy(kf.filter)
+    for n in range(200):  # past the gain's convergence (about 45 periods)
+        kf.predict(1.0)
+        kf.update(z[n])
+    u_in = np.array([[1.0], [0.0]])
+
+    def kf_period(n: int) -> None:
+        kf.predict(1.0)
+        kf.update(z[n])
+        fast.command((n % 3000) * dt, kf.state)
+
+    def filterpy_period(n: int) -> None:
+        filterpy_kf.predict(u=u_in)
+        filterpy_kf.update(z[n])
+        fast.command((n % 3000) * dt, filterpy_kf.x[:, 0])
+
+    return _interleaved(
+        {
+            "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
+            "classic sdre step": lambda n: classic.command(0.0, states[n]),
+            "fast-sdre + kf period": kf_period,
+            "  (with filterpy's predict+update)": filterpy_period,
+            "fast-sdre plan (re-plan, table hit)": lambda n: fast.plan(move, states[n]),
+        },
+        repeats,
+    )
+
+
+def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, float]]:
+    """Virtual-time ``paper-tf3`` at 1 kHz on the accurate plant: real-time factor per run,
+    with and without the rerun recording."""
+    scenario = load_scenario("paper-tf3", bench)
+    out: dict[str, tuple[float, float]] = {}
+    cases = {"kf": ("kf", False), "none": ("none", False), "kf + rerun": ("kf", True)}
+    with tempfile.TemporaryDirectory() as tmp:
+        factors: dict[str, list[float]] = {name: [] for name in cases}
+        for _ in range(runs):
+            for name, (est, record) in cases.items():
+                options = RunOptions(estimator=est, record=record, out=Path(tmp) / est)
+                outcome = run_scenario(scenario, options)
+                factors[name].append(scenario.duration / outcome.metrics["wall_s"])
+    for name, f in factors.items():
+        a = np.asarray(f)
+        out[f"paper-tf3 virtual time, {name}"] = (float(np.median(a)), float(np.percentile(a, 1)))
+    return out
+
+
+def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dict[str, float]:
+    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive (with or without rerun)."""
+    from hil.config import Scenario
+
+    scenario = Scenario(
+        name="perf-realtime",
+        description="real-time loop benchmark",
+        duration=seconds,
+        initial_state=(0.1, 0.0, 0.0),
+        moves=tuple(
+            Move(t, 0.02 if n % 2 == 0 else 0.1, 1.5) for n, t in enumerate(np.arange(0.0, seconds, 2.0))
+        ),
+        open_loop=(),
+        bench=bench.replace(limits=dataclasses.replace(bench.limits, supply_voltage=100.0)),
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        m = run_scenario(scenario, RunOptions(realtime=True, record=record, out=Path(tmp))).metrics
+    loop, steps = m["loop"], m["step_time_us"]
+    return {
+        "steps": loop["steps"],
+        "overruns": loop["overruns"],
+        "jitter_p50_us": loop["jitter_p50_us"],
+        "jitter_p99_us": loop["jitter_p99_us"],
+        "jitter_max_us": loop["jitter_max_us"],
+        "controller_p99_us": steps["controller_p99"],
+        "estimator_p99_us": steps["estimator_p99"],
+        "step_p99_us": m["loop"]["step_p99_us"],
+    }
+
+
+def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7) -> None:
+    bench = load_bench()
+    with threadpool_limits(limits=1):
+        click.echo(f"micro-benchmarks, {repeats} samples each, interleaved (median / p99, us):")
+        steps = step_benchmarks(bench, repeats)
+        for name, (med, p99) in steps.items():
+            click.echo(f"  {name:<38} {med:9.2f} / {p99:9.2f}")
+        ratio_med = steps["classic sdre step"][0] / steps["fast-sdre step"][0]
+        ratio_p99 = steps["classic sdre step"][1] / steps["fast-sdre step"][1]
+        click.echo(f"  classic / fast step time: {ratio_med:.0f}x at the median, {ratio_p99:.0f}x at p99")
+        click.echo(f"virtual-time simulation, {sim_runs} runs each (real-time factor: median / worst 1 %):")
+        for name, (med, low) in simulation_benchmark(bench, sim_runs).items():
+            click.echo(f"  {name:<38} {med:9.0f}x / {low:7.0f}x")
+    click.echo(
+        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each (fast-sdre + kf, simulated drive):"
+    )
+    with_rr = realtime_benchmark(bench, seconds, record=True)
+    without = realtime_benchmark(bench, seconds, record=False)
+    click.echo(f"  {'':<38} {'with rerun':>11} {'without':>11}")
+    for key in with_rr:
+        click.echo(f"  {key:<38} {with_rr[key]:11.2f} {without[key]:11.2f}")
+
+
+def can_benchmark(seconds: float) -> dict[str, object]:
+    """A 1 kHz cyclic exchange over ``remote`` between two OS processes.
+
+    Starts python-can-remote (a virtual bus on 127.0.0.1) and ``hil emulate`` as separate
+    processes, drives the emulator from this one with a :class:`CanDrive` for ``seconds``,
+    then stops both.
+    """
+    from drivers.can_drive import CanDrive
+    from drivers.can_protocol import bus_load
+    from hil.bench.clock import RealTimeClock
+    from hil.bench.rig import start_emulator, start_remote_bus, stop_process
+
+    server, spec = start_remote_bus("perf")
+    emulator = None
+    try:
+        emulator = start_emulator(spec)
+        bench = load_bench()
+        # A stall of the shared machine is measured (status_gap_max_ms), not a reason to stop.
+        config = dataclasses.replace(bench.can.with_bus(spec), status_timeout=1.0)
+        clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
+        drive = CanDrive(config, clock.now)
+        drive.open()
+        drive.enable()
+        clock.start()
+        overruns = 0
+        try:
+            for k in range(round(seconds / bench.loop.dt)):
+                if clock.wait_tick(k) > bench.loop.dt:
+                    overruns += 1
+                drive.read()
+                drive.command(6.0 if (k // 2000) % 2 == 0 else -6.0)  # back and forth
+        finally:
+            drive.disable()
+            drive.close()
+        return {
+            **drive.can_metrics(),
+            "bench_overruns": overruns,
+            "bus_load": bus_load(config, bench.loop.rate_hz),
+        }
+    finally:
+        for proc in (emulator, server):
+            if proc is not None:
+                stop_process(proc)

@@ -1,0 +1,124 @@
+"""A CAN rig on one machine, in separate OS processes: a python-can-remote bus server and the
+drive emulator. Used by ``hil perf --can`` and by the tests, started as a user would start them.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+from hil.net import free_port, wait_for_port
+
+#: The line ``hil emulate`` writes to stderr once its drive is on the bus.
+EMULATOR_READY = "emulating node"
+
+
+def start_remote_bus(channel: str, timeout: float = 10.0) -> tuple[subprocess.Popen[bytes], str]:
+    """python-can-remote serving a ``virtual`` bus on 127.0.0.1 only; returns it and its bus spec."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "-i",
+            "virtual",
+            "-c",
+            channel,
+            "-H",
+            "127.0.0.1",
+            "-p",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        wait_for_port(port, timeout)
+    except TimeoutError:
+        stop_process(proc)
+        raise
+    return proc, f"remote:ws://127.0.0.1:{port}/"
+
+
+def start_emulator(
+    bus: str,
+    scenario: str | None = None,
+    env: Mapping[str, str] | None = None,
+    timeout: float = 30.0,
+    bench: Path | None = None,
+) -> subprocess.Popen[str]:
+    """``hil emulate --bus BUS [--scenario S] [--bench FILE]`` in its own process, returned once
+    it serves. Its stderr stays a pipe (read it with ``communicate`` after :func:`stop_process`).
+    """
+    args = [sys.executable, "-P", "-m", "hil.cli", "emulate", "--bus", bus]  # -P: the installed hil
+    if scenario is not None:
+        args += ["--scenario", scenario]
+    if bench is not None:
+        args += ["--bench", str(bench)]
+    proc = subprocess.Popen(
+        args,
+        env=dict(env) if env is not None else os.environ.copy(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready = threading.Event()
+    seen: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            seen.append(line)
+            if EMULATOR_READY in line:
+                ready.set()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    if not ready.wait(timeout):
+        stop_process(proc)
+        raise TimeoutError(f"hil emulate did not come up on {bus} in {timeout:g} s: {''.join(seen)[-500:]}")
+    watcher.join()
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL after ``timeout``; always reaped."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+
+
+def stop_process_group(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM to the process group ``proc`` leads (started with ``start_new_session``), then
+    SIGKILL to what is left of it after ``timeout``: its children go too, not just ``proc``."""
+
+    def group_alive() -> bool:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        if not group_alive():
+            break
+        os.killpg(proc.pid, sig)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            proc.poll()  # reap the leader; the group lives on while any member does
+            if not group_alive():
+                break
+            time.sleep(0.05)
+    proc.wait(timeout)

@@ -1,0 +1,335 @@
+"""Assemble a bench from its configuration, run a scenario and write the run folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drivers.base import DRIVES, Drive, DriveKind, DriveSetup, Measurement, TrueStateSource
+from drivers.can_drive import CanDrive
+from drivers.can_protocol import bus_load
+from drivers.registry import UnknownNameError
+from estimators.base import ESTIMATORS, Estimator, EstimatorSetup
+from hil.bench.clock import Clock, RealTimeClock, VirtualClock
+from hil.bench.faults import FaultInjector, FaultyController, FaultyDrive, FaultyEstimator
+from hil.bench.loop import run_loop
+from hil.bench.safety import Supervisor
+from hil.bench.signals import stop_on_signals
+from hil.config import Bench, ConfigError, Scenario
+from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.data.criteria import evaluate_criteria
+from hil.data.metrics import compute_metrics
+from hil.data.outcome import LoopResult
+from hil.data.recording import RerunSink, open_recording
+from hil.data.trace import CsvSink, TraceBuffer, TraceSink
+
+
+@dataclass
+class RunOptions:
+    """What ``hil run`` was asked for."""
+
+    controller: str = "fast-sdre"
+    estimator: str = "kf"
+    realtime: bool = False
+    out: Path | None = None
+    drive: str = "sim"
+    bus: str | None = None
+    rrd: Path | None = None  # default: run.rrd in the run folder
+    spawn: bool = False
+    connect: str | None = None
+    record: bool = True
+
+
+@dataclass
+class RunOutcome:
+    out: Path
+    metrics: dict[str, Any]
+    result: LoopResult
+
+
+def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> Estimator:
+    """Build the estimator registered as ``name``; its initial state from ``bench.toml`` or the
+    first measured position (at rest).
+
+    Raises
+    ------
+    ConfigError
+        An unknown name, or one the drive cannot serve (``none`` without a simulated drive).
+    """
+    e = bench.estimator
+    s = bench.sensor
+    setup = EstimatorSetup(
+        params=bench.plant,
+        limits=bench.limits,
+        dt=bench.loop.dt,
+        x0=np.array(e.initial_state if e.initial_state is not None else (x0_measured, 0.0, 0.0)),
+        P0=e.P0,
+        q=e.process_noise,
+        r=e.measurement_noise or max(s.noise_std**2 + s.resolution**2 / 12.0, 1e-14),
+        substeps=bench.substeps,
+        truth=truth,
+    )
+    try:
+        return ESTIMATORS.get(name)(setup)
+    except (UnknownNameError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def horizon_for(scenario: Scenario) -> float:
+    """The longest t_f of the scenario's moves (s), the horizon finite-time designs tabulate."""
+    return max((m.tf for m in scenario.moves), default=1.0)
+
+
+def build_controller(scenario: Scenario, name: str) -> Controller:
+    """The run's controller: the open-loop steps, or the registered controller ``name``.
+
+    Raises
+    ------
+    ConfigError
+        An unknown name.
+    """
+    bench = scenario.bench
+    if scenario.is_open_loop:
+        return OpenLoop(scenario.open_loop)
+    try:
+        return make_controller(
+            name,
+            bench.plant,
+            bench.controller,
+            bench.loop.dt,
+            horizon_for(scenario),
+            bench.limits.supply_voltage,
+        )
+    except UnknownNameError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def new_run_dir(root: Path, scenario: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for n in range(1000):
+        path = root / (f"{stamp}-{scenario}" + (f"-{n}" if n else ""))
+        if not path.exists():
+            return path
+    raise ConfigError(f"{root}: cannot make a new run folder")
+
+
+@dataclass
+class Assembly:
+    """A bench put together for one scenario: what :func:`~hil.bench.loop.run_loop` needs.
+
+    Attributes
+    ----------
+    drive : Drive
+        What the loop talks to (the backend, with the scenario's faults in front of it).
+    backend : Drive
+        The backend itself.
+    truth : TrueStateSource or None
+        The true state, in simulation.
+    controller : Controller
+        The run's controller (faults in front of it, if any).
+    estimator_for : callable
+        Builds the estimator from the first measurement.
+    supervisor : Supervisor
+        The run's safety supervisor.
+    injector : FaultInjector
+        The scenario's faults.
+    clock : Clock
+        Virtual or real time.
+    design : FastSDRE or None
+        The fast-SDRE design that feasibility is judged on (none in open loop).
+    """
+
+    drive: Drive
+    backend: Drive
+    truth: TrueStateSource | None
+    controller: Controller
+    estimator_for: Callable[[Measurement], Estimator]
+    supervisor: Supervisor
+    injector: FaultInjector
+    clock: Clock
+    design: FastSDRE | None
+
+
+def drive_kind(name: str) -> DriveKind:
+    """The registered drive backend ``name``.
+
+    Raises
+    ------
+    ConfigError
+        No backend of that name.
+    """
+    try:
+        return DRIVES.get(name)
+    except UnknownNameError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+@contextmanager
+def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Iterator[Assembly]:
+    """Start the backend and build controller, estimator, supervisor and faults for ``scenario``;
+    leaving the context stops what the backend started.
+
+    Raises
+    ------
+    ConfigError
+        An option or a fault the bench cannot serve.
+    """
+    bench = scenario.bench
+    dt = bench.loop.dt
+    kind = drive_kind(options.drive)
+    # A drive on its own (real) time needs a real-time loop.
+    realtime = options.realtime or kind.realtime
+    clock: Clock = RealTimeClock(dt, bench.loop.spin_s) if realtime else VirtualClock(dt)
+    try:
+        can = bench.can.with_bus(options.bus)
+    except ValueError as exc:
+        raise ConfigError(f"--bus: {exc}") from None
+    setup = DriveSetup(
+        bench.plant,
+        bench.limits,
+        bench.sensor,
+        can,
+        dt,
+        clock.now,
+        scenario.initial_state,
+        bench.substeps,
+        out,
+    )
+    with kind.start(setup) as (backend, plant):
+        truth = backend if isinstance(backend, TrueStateSource) else None
+        if options.estimator == "none" and truth is None:
+            raise ConfigError(
+                f"--estimator none needs the simulated drive (the true state), not --drive {options.drive}"
+            )
+        controller = build_controller(scenario, options.controller)
+        design = _feasibility_design(scenario, controller)
+        try:
+            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)  # type: ignore[arg-type]
+        except ValueError as exc:
+            raise ConfigError(f"{scenario.name}: {exc}") from None
+        drive: Drive = FaultyDrive(backend, injector, clock.now) if scenario.faults else backend
+        if scenario.faults:
+            controller = FaultyController(controller, injector)
+
+        def estimator_for(m: Measurement) -> Estimator:
+            est = make_estimator(options.estimator, bench, truth, m.position)
+            return FaultyEstimator(est, injector) if scenario.faults else est
+
+        supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
+        yield Assembly(drive, backend, truth, controller, estimator_for, supervisor, injector, clock, design)
+
+
+def run_scenario(
+    scenario: Scenario,
+    options: RunOptions,
+    *,
+    extra_sinks: list[TraceSink] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> RunOutcome:
+    """Run one scenario and write ``trace.csv``, ``metrics.json`` and ``run.rrd`` (and ``can.asc``).
+
+    Raises
+    ------
+    ConfigError
+        Bad options (checked before anything starts).
+    StopRunError
+        A signal before the loop began.
+    """
+    bench = scenario.bench
+    out = options.out or new_run_dir(Path("runs"), scenario.name)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{out}: cannot create the run folder: {exc}") from None
+    with stop_on_signals() as signals:
+        with threadpool_limits(limits=1), assemble(scenario, options, out) as rig:
+            realtime = rig.clock.realtime
+            # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
+            rows = 250 if realtime else 1000
+            trace = TraceBuffer(chunk_rows=rows)
+            trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=rows // 2 if realtime else rows))
+            rrd = None
+            if options.record:
+                rrd = options.rrd or out / "run.rrd"
+                rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
+                trace.sinks.append(RerunSink(rec))
+            trace.sinks.extend(extra_sinks or [])
+            result = run_loop(
+                scenario,
+                rig.drive,
+                rig.estimator_for,
+                rig.controller,
+                rig.clock,
+                trace,
+                rig.supervisor,
+                truth=rig.truth,
+                on_progress=on_progress,
+                on_stop=signals.defer,  # from the safe stop on, a signal must not cut it short
+            )
+        supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
+        metrics = compute_metrics(
+            scenario, rig.controller.name, options.estimator, backend.name, trace, result, rig.design
+        )
+        metrics["safety"] = {
+            "events": [dataclasses.asdict(e) for e in supervisor.events],
+            "rejected_samples": supervisor.rejected_samples,
+            "stale_samples": supervisor.stale_samples,
+            "envelope_clamps": supervisor.envelope_clamps,
+            "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
+        }
+        metrics["criteria"] = evaluate_criteria(
+            scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
+        )
+        metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
+        if isinstance(backend, CanDrive):
+            metrics["can"] = {
+                **backend.can_metrics(),
+                "bus_load": bus_load(backend.config, bench.loop.rate_hz),
+            }
+        metrics["notes"] = list(scenario.notes)
+        metrics["recording"] = str(rrd) if rrd is not None else None
+        write_json(out / "metrics.json", metrics)
+    return RunOutcome(out, metrics, result)
+
+
+def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
+    """The fast-SDRE design used for feasibility (shares tables with the run's, if it is one)."""
+    if scenario.is_open_loop:
+        return None
+    bench = scenario.bench
+    if isinstance(controller, FastSDRE):
+        design = FastSDRE(controller.sdc, controller.weights, controller.dt, controller.horizon)
+        design._tables = controller._tables  # one backward solve serves both
+        return design
+    sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
+    return FastSDRE(sdc, bench.controller.weights, bench.loop.dt, horizon_for(scenario))
+
+
+def _clean(value: Any) -> Any:
+    """JSON has no NaN: write ``null`` for a value that is not a number."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write atomically: a reader never sees half a file."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    tmp.replace(path)

@@ -1,0 +1,164 @@
+"""The bench's safety supervisor: the command envelope, fault detection and reactions.
+
+Every period, between the drive and the controller:
+
+- **measurement checks** (before the estimator's update): a sample that is not new (dropout,
+  lost status) or implausible (farther than ``spike_gate`` from the estimator's prediction)
+  is not used; the estimator runs on its prediction. More than ``dropout_periods`` stale or
+  ``implausible_periods`` rejected samples in a row is a fault.
+- **command envelope** (after the controller, always): the voltage within the supply; the
+  voltage within the current limit (``|u - ke v_hat| <= R clutch_current``, the steady-state
+  current bound); and inside ``soft_margin`` of an end stop no voltage that pushes outward.
+  A command that is not a finite number is a fault.
+- **plant checks**: the drive's fault bits (overcurrent, watchdog, undervoltage, end stop), a
+  measured current beyond the clutch limit, and a stall (pushing with at least
+  ``stall_voltage_fraction`` of the supply for ``stall_time`` while the measured position
+  moves less than ``stall_motion``: an obstruction, an early end stop, a stuck sensor or a
+  slipping clutch).
+
+A fault is reacted to in the period it is detected, and recorded with its time and cause.
+The reactions (``[safety]`` of the bench, overridable per scenario):
+
+- ``brake`` (every fault; sensor loss by default): 0 V, the drive disabled, its brake holds;
+  the run goes on recording the safe state to its end.
+- ``retreat`` (sensor loss only, ``on_sensor_loss = "retreat"``): the controller drives to
+  ``retreat_position`` in ``retreat_tf`` on the estimator's prediction alone (dead
+  reckoning), then brakes. For a passing car: better a retracted chute than a stopped one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+from drivers.base import Fault, Measurement
+from drivers.plant import Limits, PlantParams
+from hil.config import SafetyConfig
+from hil.data.outcome import SafetyEvent
+
+#: Drive fault bits that trip the supervisor.
+TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP
+_TRIPPING_MASK = int(TRIPPING)
+
+
+class Supervisor:
+    """Watches one run. ``state`` is ``"normal"``, ``"retreat"`` or ``"braked"``."""
+
+    def __init__(self, config: SafetyConfig, params: PlantParams, limits: Limits, dt: float) -> None:
+        self.config = config
+        self.params = params
+        self.limits = limits
+        self.dt = dt
+        self.state = "normal"
+        self.events: list[SafetyEvent] = []
+        self.rejected_samples = 0
+        self.stale_samples = 0
+        self.envelope_clamps = 0
+        self._last_t: float | None = None
+        self._stale = 0
+        self._implausible = 0
+        window = max(2, round(config.stall_time / dt))
+        self._stall_z: deque[float] = deque(maxlen=window)
+        self._pushing = 0
+        self._ke = params.ke
+        self._current_span = params.R * limits.clutch_current  # |u - ke v| within this: |i| <= limit
+        self._soft_min = limits.stroke_min + config.soft_margin
+        self._soft_max = limits.stroke_max - config.soft_margin
+        self.retreat_until = math.inf
+
+    def trip(self, t: float, kind: str, cause: str, sensor_loss: bool = False) -> str:
+        """Record a fault and choose the reaction; returns it."""
+        reaction = "brake"
+        if (
+            sensor_loss
+            and self.state == "normal"
+            and self.config.on_sensor_loss == "retreat"
+            and self.config.retreat_position is not None
+        ):
+            reaction = "retreat"
+            self.state = "retreat"
+            self.retreat_until = t + self.config.retreat_tf
+        elif self.state != "braked":
+            self.state = "braked"
+        else:
+            return "brake"
+        self.events.append(SafetyEvent(t, kind, cause, reaction))
+        return reaction
+
+    def use_measurement(self, t: float, m: Measurement, x_pred: float) -> bool:
+        """Checks a sample before the estimator's update; ``False``: do not use it."""
+        if self._last_t is not None and m.t <= self._last_t:
+            self._stale += 1
+            self.stale_samples += 1
+            if self._stale > self.config.dropout_periods and self.state == "normal":
+                self.trip(t, "sensor-dropout", f"no new position sample for {self._stale} periods", True)
+            return False
+        self._last_t = m.t
+        self._stale = 0
+        if not math.isfinite(m.position) or abs(m.position - x_pred) > self.config.spike_gate:
+            self._implausible += 1
+            self.rejected_samples += 1
+            if self._implausible > self.config.implausible_periods and self.state == "normal":
+                self.trip(
+                    t,
+                    "sensor-implausible",
+                    f"{self._implausible} samples in a row farther than {self.config.spike_gate * 1e3:g} mm "
+                    "from the prediction",
+                    True,
+                )
+            return False
+        self._implausible = 0
+        self._stall_z.append(m.position)
+        return True
+
+    def check_plant(self, t: float, m: Measurement, u_applied: float, supply: float) -> None:
+        """Drive fault bits, overcurrent, stall. Call once per period while normal."""
+        if self.state == "braked":
+            return
+        if int(m.faults) & _TRIPPING_MASK:  # int: IntFlag's own "&" costs microseconds
+            self.trip(t, "drive-fault", f"the drive reports {m.faults & TRIPPING!r}")
+            return
+        if m.current is not None and abs(m.current) > self.limits.clutch_current:
+            self.trip(
+                t,
+                "overcurrent",
+                f"measured current {m.current:.2f} A beyond {self.limits.clutch_current:g} A",
+            )
+            return
+        if abs(u_applied) >= self.config.stall_voltage_fraction * supply:
+            self._pushing += 1
+        else:
+            self._pushing = 0
+        z = self._stall_z
+        if self._pushing >= z.maxlen and len(z) == z.maxlen and max(z) - min(z) < self.config.stall_motion:
+            self.trip(
+                t,
+                "stall",
+                f"|u| >= {self.config.stall_voltage_fraction * supply:.0f} V for {self.config.stall_time:g} s"
+                f" and the stroke moved {1e3 * (max(z) - min(z)):.3f} mm"
+                " (obstruction, end stop, stuck sensor or clutch)",
+            )
+
+    def envelope(self, t: float, u: float, v_hat: float, x_hat: float, supply: float) -> float:
+        """The command the drive may get: within supply, current limit and stroke."""
+        if not math.isfinite(u):
+            self.trip(t, "software", f"the controller produced {u}")
+            return 0.0
+        # Conditionals rather than min/max: this runs every period.
+        back_emf = self._ke * v_hat if math.isfinite(v_hat) else 0.0
+        low = back_emf - self._current_span
+        if low < -supply:
+            low = -supply
+        high = back_emf + self._current_span
+        if high > supply:
+            high = supply
+        if x_hat >= self._soft_max and high > 0.0:
+            high = 0.0
+        if x_hat <= self._soft_min and low < 0.0:
+            low = 0.0
+        if low > high:
+            low = high = 0.0
+        clamped = low if u < low else high if u > high else u
+        if clamped != u:
+            self.envelope_clamps += 1
+        return clamped

@@ -1,0 +1,76 @@
+"""``hil suite``: many scenarios, one run folder each, a summary and JUnit XML for CI systems."""
+
+from __future__ import annotations
+
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil.bench.runner import RunOptions, run_scenario
+from hil.config import Scenario
+from hil.data.criteria import describe
+
+
+@dataclass
+class CaseResult:
+    scenario: str
+    passed: bool
+    failed: list[str]
+    wall_s: float
+    out: Path
+    error: str | None = None
+    interrupted: bool = False  # ended by Ctrl-C or SIGTERM
+
+
+def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
+    t0 = time.perf_counter()
+    try:
+        outcome = run_scenario(scenario, options)
+    except Exception as exc:
+        return CaseResult(
+            scenario.name,
+            False,
+            [],
+            time.perf_counter() - t0,
+            options.out or Path(),
+            f"{type(exc).__name__}: {exc}",
+        )
+    failed = [describe(c) for c in outcome.metrics["criteria"] if not c["passed"]]
+    return CaseResult(
+        scenario.name,
+        not failed,
+        failed,
+        time.perf_counter() - t0,
+        outcome.out,
+        interrupted=outcome.result.reason.startswith("interrupted"),
+    )
+
+
+def junit_xml(results: list[CaseResult], path: Path, suite_name: str = "hil") -> None:
+    """One ``testcase`` per scenario; failed criteria as ``failure``, exceptions as ``error``."""
+    failures = sum(1 for r in results if not r.passed and r.error is None)
+    errors = sum(1 for r in results if r.error is not None)
+    root = ET.Element(
+        "testsuites", name=suite_name, tests=str(len(results)), failures=str(failures), errors=str(errors)
+    )
+    suite = ET.SubElement(
+        root,
+        "testsuite",
+        name=suite_name,
+        tests=str(len(results)),
+        failures=str(failures),
+        errors=str(errors),
+        time=f"{sum(r.wall_s for r in results):.3f}",
+    )
+    for r in results:
+        case = ET.SubElement(
+            suite, "testcase", classname=f"{suite_name}.scenarios", name=r.scenario, time=f"{r.wall_s:.3f}"
+        )
+        if r.error is not None:
+            ET.SubElement(case, "error", message=r.error).text = r.error
+        elif not r.passed:
+            ET.SubElement(case, "failure", message="; ".join(r.failed)).text = "\n".join(r.failed)
+        ET.SubElement(case, "system-out").text = f"run folder: {r.out}"
+    ET.indent(root)
+    ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)

@@ -1,0 +1,230 @@
+"""``hil run``, ``hil suite``, ``hil soak``: scenarios on the bench."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import click
+
+from hil.bench.signals import StopRunError
+from hil.cli.options import (
+    bad_input_exits_2,
+    bench_option,
+    bus_option,
+    check_bus,
+    controller_option,
+    drive_option,
+    estimator_option,
+    main,
+    out_dir,
+    out_option,
+)
+from hil.config import Bench, ConfigError, Scenario, load_bench, load_scenario, scenario_names
+from hil.control import check_design
+
+T = TypeVar("T")
+
+
+def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list[Scenario], list[str]]:
+    """The bench and the scenarios, parsed and design-checked before anything runs; returns the
+    design warnings too (an indefinite weight).
+
+    Raises
+    ------
+    ConfigError, DesignError
+        One line naming the file and the key.
+    """
+    bench = load_bench(bench_file)
+    warnings = check_design(bench)
+    scenarios = [load_scenario(name, bench) for name in names]
+    for scen in scenarios:
+        if scen.bench is not bench:
+            warnings = check_design(scen.bench)
+    return bench, scenarios, warnings
+
+
+@main.command()
+@click.argument("scenario")
+@bench_option
+@controller_option
+@estimator_option
+@click.option("--realtime", is_flag=True, help="Run on the wall clock instead of virtual time.")
+@drive_option
+@bus_option
+@click.option("--spawn", is_flag=True, help="Open the rerun viewer and stream the run to it live.")
+@click.option(
+    "--connect", default=None, metavar="URL", help="Stream to a running rerun viewer (rerun+http://...)."
+)
+@click.option(
+    "--rrd",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Save the recording here (default: run.rrd in the run folder).",
+)
+@out_option("Run folder")
+@bad_input_exits_2
+def run(
+    scenario: str,
+    bench_file: Path | None,
+    controller: str,
+    estimator: str,
+    realtime: bool,
+    drive: str,
+    bus: str | None,
+    spawn: bool,
+    connect: str | None,
+    rrd: Path | None,
+    out: Path | None,
+) -> None:
+    """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
+    from hil.bench.runner import RunOptions, drive_kind, run_scenario
+    from hil.data.recording import NO_DISPLAY, has_display
+    from hil.data.summary import print_summary
+
+    if spawn and not has_display():
+        raise ConfigError(
+            f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
+        )
+    _, (scen,), warnings = load_checked(bench_file, [scenario])
+    for note in scen.notes:
+        click.echo(f"note: {note}")
+    for warning in warnings:
+        click.echo(f"warning: {warning}")
+    options = RunOptions(
+        controller=controller,
+        estimator=estimator,
+        realtime=realtime,
+        out=out,
+        drive=drive,
+        bus=bus,
+        rrd=rrd,
+        spawn=spawn,
+        connect=connect,
+    )
+    kind = drive_kind(drive)
+    realtime = realtime or kind.realtime
+    if kind.uses_bus:
+        check_bus(bus or scen.bench.can.bus)
+    n_steps = round(scen.duration * scen.bench.loop.rate_hz)
+    if realtime:
+        with click.progressbar(length=n_steps, label=f"{scen.name} (real time)", file=sys.stderr) as bar:
+            last = [0]
+
+            def progress(k: int) -> None:
+                bar.update(k - last[0])
+                last[0] = k
+
+            outcome = _interruptible(lambda: run_scenario(scen, options, on_progress=progress))
+    else:
+        outcome = _interruptible(lambda: run_scenario(scen, options))
+    print_summary(outcome.metrics, outcome.out)
+    if not outcome.metrics["passed"]:
+        sys.exit(1)
+
+
+def _interruptible(start: Callable[[], T]) -> T:
+    """A run stopped by a signal before its loop began (nothing ran, nothing to keep): one
+    line and exit status 1. Once the loop runs, a signal ends it through its safe stop."""
+    try:
+        return start()
+    except StopRunError as exc:
+        click.echo(f"interrupted ({exc}) before the run started", err=True)
+        sys.exit(1)
+
+
+@main.command()
+@click.argument("scenarios", nargs=-1)
+@bench_option
+@drive_option
+@bus_option
+@controller_option
+@estimator_option
+@out_option("Suite folder")
+@bad_input_exits_2
+def suite(
+    scenarios: tuple[str, ...],
+    bench_file: Path | None,
+    drive: str,
+    bus: str | None,
+    controller: str,
+    estimator: str,
+    out: Path | None,
+) -> None:
+    """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
+    from hil.bench.runner import RunOptions, drive_kind
+    from hil.bench.suite import junit_xml, run_case
+
+    # bad input stops here, before any run
+    bench, parsed, _ = load_checked(bench_file, list(scenarios) or scenario_names())
+    if drive_kind(drive).uses_bus:
+        check_bus(bus or bench.can.bus)
+    folder = out_dir(out, "suite")
+    results = []
+    with click.progressbar(
+        parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
+    ) as bar:
+        for scen in bar:
+            options = RunOptions(
+                controller=controller,
+                estimator=estimator,
+                drive=drive,
+                bus=bus,
+                out=folder / scen.name,
+                record=False,
+            )
+            try:
+                results.append(run_case(scen, options))
+            except StopRunError:  # a signal before that case's loop began
+                break
+            if results[-1].interrupted:
+                break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
+    if not results:
+        click.echo("interrupted before the first run started", err=True)
+        sys.exit(1)
+    junit_xml(results, folder / "junit.xml")
+    width = max(len(r.scenario) for r in results)
+    for r in results:
+        verdict = "pass" if r.passed else ("ERROR" if r.error else "FAIL")
+        detail = r.error or "; ".join(r.failed)
+        click.echo(f"  {r.scenario:<{width}}  {verdict:<5} {r.wall_s:6.2f} s  {detail}")
+    failed = sum(not r.passed for r in results)
+    click.echo(f"{len(results) - failed} passed, {failed} failed")
+    if len(results) < len(parsed):
+        click.echo(f"interrupted: {len(parsed) - len(results)} of {len(parsed)} scenarios not run", err=True)
+    click.echo(f"  junit {folder / 'junit.xml'}")
+    if failed:
+        sys.exit(1)
+
+
+@main.command()
+@bench_option
+@click.option(
+    "--hours", type=float, default=1.0, show_default=True, help="Simulated operation (virtual time)."
+)
+@click.option("--no-trace", is_flag=True, help="Do not write trace.csv (about 630 MB per simulated hour).")
+@click.option(
+    "--memory-bound-mb", type=float, default=50.0, show_default=True, help="Allowed RSS growth after warm-up."
+)
+@out_option()
+@bad_input_exits_2
+def soak(
+    bench_file: Path | None, hours: float, no_trace: bool, memory_bound_mb: float, out: Path | None
+) -> None:
+    """Hours of simulated operation with a random set-point every few seconds."""
+    from hil.bench.runner import write_json
+    from hil.bench.soak import soak as run_soak
+    from hil.bench.soak import soak_passed
+
+    bench = load_bench(bench_file)
+    folder = out_dir(out, "soak")
+    report = run_soak(bench, hours * 3600.0, folder, write_trace=not no_trace)
+    report["memory_bound_mb"] = memory_bound_mb
+    report["passed"] = soak_passed(report, memory_bound_mb)
+    write_json(folder / "soak.json", report)
+    for key, value in report.items():
+        click.echo(f"  {key:<28} {value:.4g}" if isinstance(value, float) else f"  {key:<28} {value}")
+    if not report["passed"]:
+        sys.exit(1)

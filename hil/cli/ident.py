@@ -1,0 +1,123 @@
+"""``hil validate`` and ``hil identify``: the model against measured data."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from hil.cli.options import bad_input_exits_2, main, out_dir, out_option
+from hil.config import ConfigError
+
+
+def _values(identified: Path | None, settings: tuple[str, ...]) -> dict[str, float]:
+    """Parameter values from an ``identified.json`` and ``--set NAME=VALUE`` options."""
+    import json
+
+    from hil.ident.experiment import MODEL_PARAMETERS
+
+    values: dict[str, float] = {}
+    if identified is not None:
+        try:
+            values.update(json.loads(identified.read_text())["parameters"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{identified}: not an identified.json: {exc}") from None
+    for item in settings:
+        name, sep, number = item.partition("=")
+        if not sep or name not in MODEL_PARAMETERS:
+            raise ConfigError(
+                f"--set {item}: expected NAME=VALUE with NAME one of {', '.join(MODEL_PARAMETERS)}"
+            )
+        try:
+            values[name] = float(number)
+        except ValueError:
+            raise ConfigError(f"--set {item}: {number!r} is not a number") from None
+    return values
+
+
+def _print_scores(scores: dict[str, dict[str, float]]) -> None:
+    click.echo(f"  {'signal':<10} {'fit %':>10} {'rel. error %':>14}")
+    for name, s in scores.items():
+        click.echo(f"  {name:<10} {s['fit_percent']:>10.3f} {s['relative_error_percent']:>14.4g}")
+
+
+@main.command()
+@click.argument("experiment")
+@click.option(
+    "--identified",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Use the parameters of an identified.json.",
+)
+@click.option(
+    "--set", "settings", multiple=True, metavar="NAME=VALUE", help="Set a model parameter (repeatable)."
+)
+@out_option()
+@bad_input_exits_2
+def validate(experiment: str, identified: Path | None, settings: tuple[str, ...], out: Path | None) -> None:
+    """Simulate the model through a measured EXPERIMENT and score it (fit %, relative error %)."""
+    from hil.bench.runner import write_json
+    from hil.ident.experiment import load_experiment
+    from hil.ident.validation import log_validation, plot_validation, score, simulate
+
+    exp = load_experiment(experiment)
+    values = _values(identified, settings)
+    folder = out_dir(out, f"validate-{exp.name}")
+    sim = simulate(exp, values)
+    scores = score(exp, sim)
+    write_json(
+        folder / "validation.json",
+        {"experiment": exp.source, "parameters": {**exp.model, **values}, "signals": scores},
+    )
+    log_validation(folder / "validation.rrd", exp, sim)
+    plot_validation(folder / "validation.png", exp, sim, scores)
+    click.echo(f"{exp.name}: {exp.description}")
+    _print_scores(scores)
+    click.echo(f"  output folder {folder}")
+
+
+@main.command()
+@click.argument("experiment")
+@click.option("--params", default=None, help="Comma-separated parameters to fit (default: the experiment's).")
+@click.option("--method", type=click.Choice(["inverse", "output-error"]), default=None)
+@click.option(
+    "--holdout", default=None, help="A second experiment to validate the fit on (data it did not fit)."
+)
+@out_option()
+@bad_input_exits_2
+def identify(
+    experiment: str, params: str | None, method: str | None, holdout: str | None, out: Path | None
+) -> None:
+    """Fit model parameters to a measured EXPERIMENT; write identified.json and a bench fragment."""
+    from hil.bench.runner import write_json
+    from hil.ident.experiment import MODEL_PARAMETERS, load_experiment
+    from hil.ident.identify import bench_fragment, report_of
+    from hil.ident.identify import identify as run_identify
+
+    exp = load_experiment(experiment)
+    chosen = tuple(p.strip() for p in params.split(",")) if params else None
+    for p in chosen or ():
+        if p not in MODEL_PARAMETERS:
+            raise ConfigError(f"--params: unknown parameter {p!r} (known: {', '.join(MODEL_PARAMETERS)})")
+    held = load_experiment(holdout) if holdout else None
+    folder = out_dir(out, f"identify-{exp.name}")
+    result = run_identify(exp, chosen, method)
+    report = report_of(exp, result, held)
+    if not result.converged:
+        write_json(folder / "identified.json", report)
+        click.echo(
+            f"identification did not converge: {result.message}; stopped at {result.parameters}", err=True
+        )
+        click.echo(f"  no bench fragment written; see {folder / 'identified.json'}", err=True)
+        sys.exit(1)
+    write_json(folder / "identified.json", report)
+    (folder / "bench-fragment.toml").write_text(bench_fragment(result))
+    click.echo(f"{exp.name}: {result.method}, {result.message}")
+    for name, value in result.parameters.items():
+        std = result.std[name]
+        relative = 100 * std / abs(value) if value else float("nan")
+        click.echo(f"  {name:<8} {value:12.6g}  +- {std:.3g} ({relative:.2f} %)")
+    for label, per_signal in report["fit_percent"].items():
+        click.echo(f"  fit % {label:<8} " + ", ".join(f"{k} {v:.3f}" for k, v in per_signal.items()))
+    click.echo(f"  output folder {folder}")

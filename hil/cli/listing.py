@@ -1,0 +1,43 @@
+"""``hil list``: the packaged scenarios, and what each registry holds."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+
+from drivers.base import DRIVES
+from drivers.registry import Registry
+from estimators.base import ESTIMATORS
+from hil.cli.options import bad_input_exits_2, main
+from hil.config import FAULT_KINDS, SCENARIO_KINDS, load_toml, resolve_scenario, scenario_names
+from hil.control import CONTROLLERS
+from hil.data.readers import READERS
+
+#: What ``hil list KIND`` shows: every pluggable kind's registry.
+REGISTRIES: dict[str, Registry[Any]] = {
+    "controllers": CONTROLLERS,
+    "estimators": ESTIMATORS,
+    "drives": DRIVES,
+    "faults": FAULT_KINDS,
+    "scenario-kinds": SCENARIO_KINDS,
+    "data-formats": READERS,
+}
+
+
+@main.command("list")
+@click.argument("kind", type=click.Choice(["scenarios", *REGISTRIES]), default="scenarios")
+@bad_input_exits_2
+def list_things(kind: str) -> None:
+    """List the packaged scenarios, or the registered KIND (controllers, drives, ...)."""
+    if kind == "scenarios":
+        rows = []
+        for name in scenario_names():
+            path = resolve_scenario(name)
+            description = load_toml(path).get("description", "")
+            rows.append((name, str(description)))
+    else:
+        rows = [(e.name, e.summary) for e in REGISTRIES[kind].entries()]
+    width = max(len(name) for name, _ in rows)
+    for name, summary in rows:
+        click.echo(f"{name:<{width}}  {summary}")

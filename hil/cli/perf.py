@@ -1,0 +1,38 @@
+"""``hil perf``: the benchmarks, side by side in one run."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from drivers.base import DriveError
+from hil.cli.options import main
+
+
+@main.command()
+@click.option("--seconds", default=10.0, show_default=True, help="Length of the real-time loop run.")
+@click.option("--repeats", default=2000, show_default=True, help="Samples per micro-benchmark.")
+@click.option("--runs", default=7, show_default=True, help="Simulation runs per case.")
+@click.option(
+    "--can",
+    "can_seconds",
+    type=float,
+    default=None,
+    help="Instead: a CAN exchange over remote for this long.",
+)
+def perf(seconds: float, repeats: int, runs: int, can_seconds: float | None) -> None:
+    """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
+    from hil.bench.perf import can_benchmark, run_benchmarks
+
+    if can_seconds is None:
+        run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs)
+        return
+    click.echo(f"1 kHz cyclic exchange over remote (python-can-remote), two processes, {can_seconds:g} s:")
+    try:
+        figures = can_benchmark(can_seconds)
+    except (DriveError, TimeoutError) as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    for key, value in figures.items():
+        click.echo(f"  {key:<20} {value}")

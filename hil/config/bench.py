@@ -1,0 +1,111 @@
+"""Bench files (``bench.toml``): the tables of :data:`~hil.config.schema.BENCH_TABLES`."""
+
+from __future__ import annotations
+
+import difflib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from drivers.can_protocol import CanConfig
+from drivers.plant import Limits, PlantParams
+from drivers.simulated import SensorConfig
+from hil.config.schema import (
+    BENCH_TABLES,
+    Bench,
+    ControllerConfig,
+    EstimatorConfig,
+    LoopConfig,
+    SafetyConfig,
+    SimulationConfig,
+    paper_controller,
+)
+from hil.config.toml import ConfigError, load_toml, validate
+
+
+def default_bench_path() -> Path:
+    """``bench.toml`` of the current folder, else the packaged default."""
+    local = Path("bench.toml")
+    if local.is_file():
+        return local
+    packaged = Path(str(resources.files("hil").joinpath("default_bench.toml")))
+    if packaged.is_file():
+        return packaged
+    return Path(__file__).resolve().parents[2] / "bench.toml"  # an editable install
+
+
+def load_bench(path: Path | None = None) -> Bench:
+    """Parse and validate a bench file (default: :func:`default_bench_path`).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the key.
+    """
+    path = path or default_bench_path()
+    return parse_bench(load_toml(path), path)
+
+
+def builtin_bench() -> Bench:
+    """Table 1 of the paper with the defaults of every table, as if from an empty file."""
+    p = PlantParams()
+    return Bench(
+        source="(built-in)",
+        plant=p,
+        limits=Limits(),
+        sensor=SensorConfig(),
+        loop=LoopConfig(),
+        estimator=EstimatorConfig(),
+        controller=paper_controller(p),
+    )
+
+
+def check_tables(document: dict[str, Any], file: Path | str, allowed: tuple[str, ...]) -> None:
+    """Refuse a top-level key that is not in ``allowed`` (a misspelt ``[safty]`` would run on
+    the defaults), with a did-you-mean."""
+    for key in document:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
+            hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(allowed)})"
+            raise ConfigError(f"{file}: {key}: unknown table or key{hint}")
+
+
+def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None = None) -> Bench:
+    """The bench tables of ``document`` over ``base`` (a scenario overrides only some keys).
+
+    Parameters
+    ----------
+    document : dict
+        Parsed TOML with only bench tables (:data:`BENCH_TABLES`).
+    file : Path or str
+        Where it came from, for messages and ``Bench.source``.
+    base : Bench, optional
+        The bench whose values the document's keys override (default: the built-in one).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the key.
+    """
+    check_tables(document, file, BENCH_TABLES)
+    base_doc = (base or builtin_bench()).document()
+    merged: dict[str, dict[str, Any]] = {}
+    for table in BENCH_TABLES:
+        given = document.get(table, {})
+        if not isinstance(given, dict):
+            raise ConfigError(f"{file}: {table}: must be a table")
+        merged[table] = {**base_doc[table], **given}
+    plant = validate(PlantParams, merged["plant"], file, "plant")
+    symbols = {n: getattr(plant, n) for n in PlantParams.names()}
+    return Bench(
+        source=str(file),
+        plant=plant,
+        limits=validate(Limits, merged["limits"], file, "limits"),
+        sensor=validate(SensorConfig, merged["sensor"], file, "sensor"),
+        loop=validate(LoopConfig, merged["loop"], file, "loop"),
+        estimator=validate(EstimatorConfig, merged["estimator"], file, "estimator"),
+        controller=validate(ControllerConfig, merged["controller"], file, "controller", {"symbols": symbols}),
+        can=validate(CanConfig, merged["can"], file, "can"),
+        safety=validate(SafetyConfig, merged["safety"], file, "safety"),
+        substeps=validate(SimulationConfig, merged["simulation"], file, "simulation").substeps,
+    )

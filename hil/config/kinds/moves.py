@@ -1,0 +1,43 @@
+"""``[[moves]]``: set-points, each reached ``tf`` seconds after it starts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+from drivers.plant import Limits
+from drivers.units import FORBID_EXTRA, quantity
+from hil.config.scenario import SCENARIO_KINDS, Plan, check_target
+from hil.config.schema import Move
+from hil.config.toml import ConfigError, validate
+
+
+@dataclass(frozen=True, slots=True)
+class MoveTable:
+    """One ``[[moves]]`` entry: go to ``target`` (m), starting at ``t`` (s), in ``tf`` (s)."""
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    target: Annotated[float, quantity("m")]
+    tf: Annotated[float, quantity("s", gt=0)]
+    t: Annotated[float, quantity("s", ge=0)] = 0.0
+
+
+@SCENARIO_KINDS.register("moves", "set-points with their t_f")
+class Moves:
+    """Set-points, each reached ``tf`` after its start ``t``; a move that starts before the
+    previous one ended re-plans it."""
+
+    table: ClassVar[str] = "[[moves]]"
+
+    @classmethod
+    def parse(cls, data: Any, file: Path | str, limits: Limits) -> Plan:
+        if not isinstance(data, list):
+            raise ConfigError(f"{file}: moves: must be an array of tables ([[moves]])")
+        plan = Plan()
+        for n, entry in enumerate(data):
+            m = validate(MoveTable, entry, file, f"moves[{n}]")
+            check_target(file, f"moves[{n}].target", m.target, limits)
+            plan.moves.append(Move(m.t, m.target, m.tf))
+        return plan

@@ -1,0 +1,140 @@
+"""Scenario files: what a run does, on which bench, and what it must achieve.
+
+A scenario has ``description``, ``duration`` (s), ``initial_state`` ``[x, v, i]``, ``notes``,
+one table of a registered scenario kind (:data:`SCENARIO_KINDS`: ``[[moves]]``,
+``[passing_car]``, ``[open_loop]``), ``[[faults]]``, ``[criteria]``, and overrides of any bench
+table (``[limits]``, ``[controller]``, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Protocol
+
+from pydantic import Field
+
+from drivers.plant import Limits
+from drivers.registry import Registry
+from drivers.units import FORBID_EXTRA, quantity
+from hil.config.bench import check_tables, parse_bench
+from hil.config.faults import parse_faults
+from hil.config.schema import BENCH_TABLES, Bench, Criteria, Move, Real, Scenario
+from hil.config.toml import ConfigError, load_toml, notes, resolve_packaged, validate
+
+
+@dataclass
+class Plan:
+    """What a scenario kind's table asks for: moves, or open-loop voltage steps ``(t, u)``."""
+
+    moves: list[Move] = field(default_factory=list)
+    open_loop: list[tuple[float, float]] = field(default_factory=list)
+
+
+class ScenarioKind(Protocol):
+    """A scenario kind: the table it reads and how it becomes a :class:`Plan`."""
+
+    #: The table as written in a file (``"[[moves]]"``).
+    table: ClassVar[str]
+
+    @classmethod
+    def parse(cls, data: Any, file: Path | str, limits: Limits) -> Plan:
+        """The plan of table ``data`` (from ``file``), set-points within the stroke ``limits``.
+
+        Raises
+        ------
+        ConfigError
+            One line naming the file and the key.
+        """
+        ...
+
+
+SCENARIO_KINDS: Registry[type[ScenarioKind]] = Registry("scenario kind", discover=("hil.config.kinds",))
+
+
+@dataclass(frozen=True, slots=True)
+class _Header:
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    duration: Annotated[float, quantity("s", gt=0)]
+    description: Annotated[str, Field(strict=True)] = ""
+    initial_state: tuple[Real, Real, Real] = (0.0, 0.0, 0.0)
+
+
+def check_target(file: Path | str, key: str, target: float, lim: Limits) -> None:
+    """A set-point strictly inside the stroke, else a :class:`ConfigError` naming ``key``."""
+    if not lim.stroke_min < target < lim.stroke_max:
+        stroke = f"({lim.stroke_min:g}, {lim.stroke_max:g})"
+        raise ConfigError(f"{file}: {key}: target {target:g} m is outside the stroke {stroke}")
+
+
+def scenario_dir() -> Path:
+    """Where the packaged scenarios are."""
+    return Path(str(resources.files("scenarios")))
+
+
+def scenario_names() -> list[str]:
+    """The packaged scenarios' names."""
+    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
+
+
+def resolve_scenario(name_or_path: str) -> Path:
+    """A scenario by packaged name (``paper-tf2``) or by file path."""
+    return resolve_packaged(name_or_path, scenario_dir(), "scenario")
+
+
+def load_scenario(name_or_path: str, bench: Bench) -> Scenario:
+    """Parse a scenario, applying its bench overrides (``[plant]``, ``[limits]``, ...).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the key.
+    """
+    path = resolve_scenario(name_or_path)
+    return parse_scenario(load_toml(path), path, bench)
+
+
+HEADER_KEYS = ("description", "duration", "initial_state", "notes", "faults", "criteria")
+
+
+def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str | None = None) -> Scenario:
+    """A parsed scenario file as a :class:`Scenario` (named after the file unless ``name``)."""
+    kinds = SCENARIO_KINDS.names()
+    check_tables(document, file, (*HEADER_KEYS, *kinds, *BENCH_TABLES))
+    overrides = {k: document[k] for k in BENCH_TABLES if k in document}
+    scenario_bench = parse_bench(overrides, file, bench) if overrides else bench
+    header = validate(
+        _Header, {k: document[k] for k in ("description", "duration", "initial_state") if k in document}, file
+    )
+    lim = scenario_bench.limits
+    if not lim.stroke_min <= header.initial_state[0] <= lim.stroke_max:
+        raise ConfigError(
+            f"{file}: initial_state: position {header.initial_state[0]:g} m is outside the stroke"
+        )
+    plan = Plan()
+    given = [k for k in kinds if k in document]
+    for kind in given:
+        part = SCENARIO_KINDS.get(kind).parse(document[kind], file, lim)
+        plan.moves.extend(part.moves)
+        plan.open_loop.extend(part.open_loop)
+    if not given:
+        tables = " or ".join(k.factory.table for k in SCENARIO_KINDS.entries())
+        raise ConfigError(f"{file}: moves: a scenario needs {tables}")
+    if plan.open_loop and plan.moves:
+        raise ConfigError(f"{file}: open_loop: a scenario is open loop or has moves, not both")
+    plan.moves.sort(key=lambda m: m.t_start)
+    return Scenario(
+        name=name or file.stem,
+        description=header.description,
+        duration=header.duration,
+        initial_state=header.initial_state,
+        moves=tuple(plan.moves),
+        open_loop=tuple(sorted(plan.open_loop)),
+        bench=scenario_bench,
+        notes=notes(document, file),
+        faults=parse_faults(document.get("faults", []), file),
+        criteria=validate(Criteria, document.get("criteria", {}), file, "criteria"),
+        source=str(file),
+    )

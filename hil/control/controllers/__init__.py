@@ -1,0 +1,1 @@
+"""The controllers, one module each, registered in :data:`hil.control.base.CONTROLLERS`."""

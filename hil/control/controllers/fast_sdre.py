@@ -1,0 +1,119 @@
+"""``fast-sdre``: the paper's fast finite-time SDRE (eq. 14, 23, 24), and ``lqr``, its linear part."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.plant import PlantParams
+from hil.config import ControllerConfig, Move, Weights
+from hil.control.base import CONTROLLERS, SDCModel, actuator_sdc, linear_sdc
+from hil.control.riccati import care, check_controllable, dre_backward, input_gain_matrix
+
+
+class FastSDRE:
+    """The paper's fast finite-time SDRE: ``u = -R^-1 B^T (K1(t) + K2(x)) e`` (14).
+
+    ``K1`` solves the differential Riccati equation (23) backwards from
+    ``K1(t_f) = S - G^+ A2(x_ref)`` (one solve per terminal condition; the equation is
+    time-invariant, so its table, indexed by time-to-go, serves every move and every re-plan
+    with ``t_f`` up to ``horizon``). ``K2(x) = G^+ A2(x)`` (24). After ``t_f`` the reached
+    target is held by the infinite-horizon gain of ``Q + diag(hold_position_weight, 0, 0)``.
+
+    Parameters
+    ----------
+    sdc : the plant in SDC form.
+    weights : ``Q``, ``R``, ``S`` of cost (7) and the holding weight.
+    dt : control period (s).
+    horizon : longest ``t_f`` (s) to tabulate up front.
+    """
+
+    name = "fast-sdre"
+
+    def __init__(self, sdc: SDCModel, weights: Weights, dt: float, horizon: float) -> None:
+        check_controllable(sdc.A1, sdc.B)  # eq. (12)
+        self.sdc = sdc
+        self.weights = weights
+        self.dt = dt
+        self.horizon = horizon
+        self.G = input_gain_matrix(sdc.B, weights.R)
+        self.G_pinv = np.linalg.pinv(self.G)
+        self.Rinv_BT = np.linalg.solve(weights.R, sdc.B.T)  # (1, n)
+        # u_K2 = -Rinv_BT G^+ A2(x) e: only rows of A2 where this row vector is non-zero count.
+        self._k2_row = (self.Rinv_BT @ self.G_pinv)[0]
+        self.k2_active = any(abs(self._k2_row[r]) > 0.0 for r in sdc.a2_rows)
+        Q_hold = weights.Q + np.diag([weights.hold_position_weight, 0.0, 0.0])
+        self.hold_gain = (self.Rinv_BT @ care(sdc.A1, sdc.B, Q_hold, weights.R))[0]
+        self._tables: dict[bytes, list[tuple[float, float, float]]] = {}
+        self._move: Move | None = None
+        self._x_ref = np.zeros(3)
+        self._target = 0.0
+        self._gains: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
+        self._hold = tuple(float(g) for g in self.hold_gain)
+        # The backward solve happens here, at design time, not in the loop's first period. A
+        # target-dependent terminal condition (A2 depending on position) would be solved at
+        # its first plan instead.
+        self.gain_table(self.terminal_condition(np.zeros(3)), horizon)
+
+    def gain_table(self, K_final: np.ndarray, horizon: float) -> list[tuple[float, float, float]]:
+        """Gains ``R^-1 B^T K1`` by time-to-go, from one backward DRE solve (cached).
+
+        Rows are plain tuples: indexing them in the loop is several times cheaper than numpy.
+        """
+        key = np.asarray(K_final, dtype=float).tobytes()
+        rows = self._tables.get(key)
+        if rows is None or (len(rows) - 1) * self.dt < horizon - 1e-9:
+            K = dre_backward(self.sdc.A1, self.G, self.weights.Q, K_final, horizon, self.dt)
+            rows = [tuple(g) for g in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
+            self._tables[key] = rows
+        return rows
+
+    def terminal_condition(self, x_ref: np.ndarray) -> np.ndarray:
+        """``K1(t_f) = S - G^+ A2(x(t_f))`` (text after eq. 24), at the target state."""
+        return self.weights.S - self.G_pinv @ self.sdc.A2(x_ref)
+
+    def plan(self, move: Move, x_hat: np.ndarray) -> None:
+        self._move = move
+        self._target = move.target
+        self._x_ref = np.array([move.target, 0.0, 0.0])
+        self._gains = self.gain_table(self.terminal_condition(self._x_ref), max(move.tf, self.horizon))
+
+    def command(self, t: float, x_hat: np.ndarray) -> float:
+        move = self._move
+        if move is None:
+            return 0.0
+        to_go = move.t_end - t
+        if to_go > -0.5 * self.dt:
+            g = self._gains[min(round(to_go / self.dt), len(self._gains) - 1)]
+        else:
+            g = self._hold
+        x, v, i = x_hat.tolist()
+        u = -(g[0] * (x - self._target) + g[1] * v + g[2] * i)
+        if self.k2_active:
+            u -= float(self._k2_row @ (self.sdc.A2(x_hat) @ (x_hat - self._x_ref)))
+        return u
+
+
+class FiniteHorizonLQR(FastSDRE):
+    """Finite-horizon LQR on ``A1``: the fast SDRE with ``A2 = 0``.
+
+    For this actuator it coincides with ``fast-sdre``: the friction is unmatched, so ``K2 = 0``
+    and ``G^+ A2 = 0`` in the terminal condition.
+    """
+
+    name = "lqr"
+
+
+@CONTROLLERS.register("fast-sdre", "the paper's fast finite-time SDRE: K1(t) from one DRE solve, K2 = G+ A2")
+def fast_sdre(
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+) -> FastSDRE:
+    """The fast SDRE on the actuator's SDC form (friction in ``A2``)."""
+    return FastSDRE(actuator_sdc(params, config.sdc_v_min), config.weights, dt, horizon)
+
+
+@CONTROLLERS.register("lqr", "finite-horizon LQR on A1 (the fast SDRE with A2 = 0)")
+def lqr(
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+) -> FiniteHorizonLQR:
+    """Finite-horizon LQR on the linear part."""
+    return FiniteHorizonLQR(linear_sdc(params), config.weights, dt, horizon)

@@ -1,0 +1,155 @@
+"""Figures of merit of a run, computed from its trace after the loop has finished."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hil.config import Move, Scenario
+from hil.control import FastSDRE
+from hil.control.feasibility import fastest_feasible_tf, nominal_move
+from hil.data.outcome import LoopResult
+from hil.data.trace import COLUMNS, TraceBuffer
+
+
+def _percentiles(values: np.ndarray) -> tuple[float, float, float]:
+    if values.size == 0:
+        return (float("nan"),) * 3
+    p50, p99 = np.percentile(values, [50, 99])
+    return float(p50), float(p99), float(values.max())
+
+
+def _integral(f: np.ndarray, dt: float) -> float:
+    """Integral of a zero-order-held signal sampled at ``t_k`` (row k holds over a period)."""
+    return float(np.nansum(f) * dt)
+
+
+def move_cost(
+    t: np.ndarray,
+    x: np.ndarray,
+    u: np.ndarray,
+    move: Move,
+    Q: np.ndarray,
+    R: np.ndarray,
+    S: np.ndarray,
+    dt: float,
+) -> float:
+    """The paper's cost J (7) over one move, in error coordinates, J in the weights' units."""
+    in_move = (t >= move.t_start - 1e-12) & (t < move.t_end - 1e-12)
+    e = x[in_move] - np.array([move.target, 0.0, 0.0])
+    running = np.einsum("ki,ij,kj->k", e, Q, e) + R[0, 0] * u[in_move] ** 2
+    end = int(np.argmin(np.abs(t - move.t_end)))
+    e_f = x[end] - np.array([move.target, 0.0, 0.0])
+    return float(0.5 * e_f @ S @ e_f + 0.5 * np.sum(running) * dt)
+
+
+def compute_metrics(
+    scenario: Scenario,
+    controller_name: str,
+    estimator_name: str,
+    drive_name: str,
+    trace: TraceBuffer,
+    result: LoopResult,
+    design: FastSDRE | None,
+) -> dict[str, Any]:
+    """``metrics.json`` content. True state where the drive knows it, measured otherwise."""
+    bench = scenario.bench
+    dt = bench.loop.dt
+    data = trace.table()
+    col = {name: data[:, n] for n, name in enumerate(COLUMNS)}
+    t, u = col["t"], col["u"]
+    has_truth = not np.all(np.isnan(col["x"]))
+    pos = col["x"] if has_truth else col["x_meas"]
+    cur = col["i"] if has_truth else col["i_meas"]
+    w = bench.controller.weights
+
+    moves = []
+    for m in scenario.moves:
+        if m.t_start > t[-1]:
+            break
+        end = int(np.argmin(np.abs(t - m.t_end)))
+        entry: dict[str, Any] = {
+            "t_start_s": m.t_start,
+            "tf_s": m.tf,
+            "target_m": m.target,
+            "final_position_error_m": float(abs(pos[end] - m.target)),
+        }
+        if has_truth:
+            x = np.column_stack([col["x"], col["v"], col["i"]])
+            entry["cost_j"] = move_cost(t, x, u, m, w.Q, w.R, w.S, dt)
+        if design is not None:
+            start = int(np.argmin(np.abs(t - m.t_start)))
+            src = ("x", "v", "i") if has_truth else ("x_hat", "v_hat", "i_hat")
+            x0 = (float(col[src[0]][start]), float(col[src[1]][start]), float(col[src[2]][start]))
+            tol = bench.controller.arrival_tolerance
+            nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
+            entry["nominal_peak_voltage_v"] = nominal.peak_voltage
+            entry["nominal_final_error_m"] = nominal.final_error
+            entry["tf_feasible"] = nominal.feasible(bench.limits, tol)
+            entry["min_feasible_tf_s"] = fastest_feasible_tf(
+                design, bench.plant, bench.limits, x0, m.target, m.tf, tol, bench.substeps
+            )
+        moves.append(entry)
+
+    last = moves[-1] if moves else None
+    if scenario.is_open_loop:
+        tf = scenario.duration
+        final_error = None
+    else:
+        tf = scenario.moves[0].tf
+        final_error = last["final_position_error_m"] if last else None
+    body = slice(0, max(len(t) - 1, 0))  # the final row is the stop, not a period
+    jit = _percentiles(col["jitter_us"][body])
+    est_p = _percentiles(col["estimator_us"][body])
+    ctl_p = _percentiles(col["controller_us"][body])
+    metrics: dict[str, Any] = {
+        "scenario": scenario.name,
+        "controller": controller_name,
+        "estimator": estimator_name,
+        "drive": drive_name,
+        "end_reason": result.reason,
+        "tf_s": tf,
+        "final_position_error_m": final_error,
+        "max_abs_voltage_v": float(np.nanmax(np.abs(u))),
+        "max_abs_demand_v": float(np.nanmax(np.abs(col["u_demand"]))),
+        "max_abs_current_a": float(np.nanmax(np.abs(cur))) if not np.all(np.isnan(cur)) else None,
+        "energy_delivered_j": _integral(u * cur, dt),
+        "copper_loss_j": _integral(bench.plant.R * cur**2, dt),
+        "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
+        "tf_feasible": all(m["tf_feasible"] for m in moves) if moves and design else None,
+        "min_feasible_tf_s": moves[0].get("min_feasible_tf_s") if moves else None,
+        "supply_voltage_v": bench.limits.supply_voltage,
+        "estimation_rms": _estimation_rms(col) if has_truth else None,
+        "loop": {
+            "rate_hz": bench.loop.rate_hz,
+            "steps": result.steps,
+            "overruns": result.overruns,
+            "jitter_p50_us": jit[0],
+            "jitter_p99_us": jit[1],
+            "jitter_max_us": jit[2],
+            "step_p50_us": _percentiles(col["step_us"][body])[0],
+            "step_p99_us": _percentiles(col["step_us"][body])[1],
+        },
+        "step_time_us": {
+            "controller_p50": ctl_p[0],
+            "controller_p99": ctl_p[1],
+            "estimator_p50": est_p[0],
+            "estimator_p99": est_p[1],
+        },
+        "planning_us_max": max(result.planning_us) if result.planning_us else None,
+        "moves": moves,
+        "faults": result.faults,
+        "error_traceback": result.error,
+        "recorder_errors": trace.errors,
+        "recorder_forced_tasks": trace.forced_tasks,  # writes run without slack (backlog bound)
+        "wall_s": result.wall_s,
+    }
+    return metrics
+
+
+def _estimation_rms(col: dict[str, np.ndarray]) -> dict[str, float]:
+    body = slice(0, -1)  # the final row is the stop, not an estimate
+    return {
+        q: float(np.sqrt(np.nanmean((col[f"{q}_hat"][body] - col[q][body]) ** 2))) for q in ("x", "v", "i")
+    }

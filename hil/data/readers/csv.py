@@ -1,0 +1,31 @@
+"""CSV with a header of column names (``trace.csv`` among them), read by pyarrow; empty cells are NaN."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+
+from hil.config.toml import ConfigError
+from hil.data.readers import READERS, Table
+
+
+@READERS.register(".csv", "CSV with named columns")
+def read_csv(path: Path) -> Table:
+    """Columns of a CSV file as float arrays."""
+    try:
+        table = pa_csv.read_csv(path, convert_options=pa_csv.ConvertOptions(strings_can_be_null=True))
+    except pa.ArrowInvalid as exc:
+        detail = str(exc).splitlines()[0]
+        if "columns" in detail:
+            raise ConfigError(f"{path}: cannot read: rows of different lengths ({detail})") from None
+        raise ConfigError(f"{path}: cannot read: {detail}") from None
+    out = {}
+    for name, column in zip(table.column_names, table.columns, strict=True):
+        try:
+            values = column.cast(pa.float64())
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            raise ConfigError(f"{path}: cannot read: column {name!r} is not numeric") from None
+        out[name.strip()] = values.to_numpy(zero_copy_only=False).astype(float)
+    return out

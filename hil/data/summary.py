@@ -1,0 +1,78 @@
+"""The table ``hil run`` prints at the end of a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+
+from hil.data.criteria import describe
+
+
+def _fmt(value: Any, unit: str = "", scale: float = 1.0, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "NO"
+    if isinstance(value, float | int):
+        return f"{value * scale:.{digits}g} {unit}".rstrip()
+    return str(value)
+
+
+def _triple(*values: Any) -> str:
+    return "/".join(_fmt(v, digits=3) for v in values) + " us"
+
+
+def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
+    loop, steps = m["loop"], m["step_time_us"]
+    rows = [
+        ("scenario", f"{m['scenario']}  ({m['controller']} + {m['estimator']}, drive {m['drive']})"),
+        ("ended", m["end_reason"]),
+        ("t_f", _fmt(m["tf_s"], "s")),
+        ("final position error", _fmt(m["final_position_error_m"], "mm", 1e3)),
+        ("max |u|", _fmt(m["max_abs_voltage_v"], "V") + f"  (supply {m['supply_voltage_v']:g} V)"),
+        ("max |i|", _fmt(m["max_abs_current_a"], "A")),
+        ("energy delivered", _fmt(m["energy_delivered_j"], "J")),
+        ("copper loss", _fmt(m["copper_loss_j"], "J")),
+        ("cost J (7)", _fmt(m["cost_j"])),
+        (
+            "t_f feasible",
+            _fmt(m["tf_feasible"]) + f"  (fastest feasible {_fmt(m['min_feasible_tf_s'], 's', digits=3)})",
+        ),
+    ]
+    if m["estimation_rms"]:
+        e = m["estimation_rms"]
+        rows.append(
+            ("estimation rms", f"x {e['x'] * 1e6:.3g} um, v {e['v'] * 1e3:.3g} mm/s, i {e['i']:.3g} A")
+        )
+    rows += [
+        (
+            "loop",
+            f"{loop['steps']} steps at {loop['rate_hz']:g} Hz, {loop['overruns']} overruns, jitter "
+            + _triple(loop["jitter_p50_us"], loop["jitter_p99_us"], loop["jitter_max_us"]),
+        ),
+        (
+            "step time p50/p99",
+            "controller "
+            + _triple(steps["controller_p50"], steps["controller_p99"])
+            + ", estimator "
+            + _triple(steps["estimator_p50"], steps["estimator_p99"]),
+        ),
+        ("wall time", _fmt(m["wall_s"], "s", digits=3)),
+    ]
+    for fault in m["faults"]:
+        rows.append(("FAULT", fault))
+    for c in m.get("criteria", []):
+        rows.append(("PASS" if c["passed"] else "FAIL", describe(c)))
+    for err in m["recorder_errors"]:
+        rows.append(("recorder error", err))
+    return rows
+
+
+def print_summary(metrics: dict[str, Any], out: Path) -> None:
+    rows = summary_rows(metrics)
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        click.echo(f"  {key:<{width}}  {value}")
+    click.echo(f"  {'run folder':<{width}}  {out}")

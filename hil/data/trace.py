@@ -1,0 +1,168 @@
+"""The run's trace: a chunked in-memory table the loop fills, and the sinks that drain it.
+
+The loop writes one row per period into preallocated numpy chunks (a few array stores). A
+full chunk becomes small writing tasks (a CSV slice, one rerun entity), and the loop runs them
+*after* the period's command has been sent, only while the period has slack left
+(:meth:`TraceBuffer.drain`): recording is never on the path from measurement to command and
+never makes a tick late. In virtual time everything is written at once. A sink that fails is
+reported and dropped; it never stops the actuator's safe stop.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+
+#: Columns of ``trace.csv`` (SI units: s, m, m/s, A, V, m, m, m, m/s, A).
+TRACE_COLUMNS = ("t", "x", "v", "i", "u", "target", "x_meas", "x_hat", "v_hat", "i_hat")
+#: Extra per-period columns kept for metrics and the recording.
+EXTRA_COLUMNS = ("i_meas", "jitter_us", "step_us", "estimator_us", "controller_us", "u_demand")
+COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS
+INDEX = {name: n for n, name in enumerate(COLUMNS)}
+
+
+class TraceSink(Protocol):
+    """Receives full chunks of rows, ``(rows, len(COLUMNS))`` arrays, in order."""
+
+    def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
+        """The writing of ``rows``, cut into pieces of a few hundred microseconds each."""
+
+    def close(self) -> None: ...
+
+
+class TraceBuffer:
+    """Rows of :data:`COLUMNS`; ``NaN`` marks a value the drive does not know.
+
+    Parameters
+    ----------
+    chunk_rows : rows per chunk handed to the sinks.
+    keep : keep all rows in memory for metrics (the soak run turns it off).
+    """
+
+    def __init__(self, chunk_rows: int = 250, keep: bool = True) -> None:
+        self.chunk_rows = chunk_rows
+        self.keep = keep
+        self.sinks: list[TraceSink] = []
+        self.errors: list[str] = []
+        self._chunks: list[np.ndarray] = []
+        self._chunk = np.full((chunk_rows, len(COLUMNS)), np.nan)
+        self._n = 0
+        self.rows_written = 0
+        self._pending: deque[tuple[TraceSink, Callable[[], None]]] = deque()
+        self.max_backlog_chunks = 4
+        self._tasks_per_chunk = 1
+        self.forced_tasks = 0  # tasks run without slack because the backlog was too long
+
+    def append(self, row: tuple[float, ...]) -> bool:
+        """Add a row of :data:`COLUMNS`; return True when a chunk is full and :meth:`flush` is due."""
+        self._chunk[self._n] = row
+        self._n += 1
+        return self._n == self.chunk_rows
+
+    @property
+    def rows(self) -> int:
+        """Rows appended so far (flushed or not)."""
+        return self.rows_written + self._n
+
+    def flush(self) -> None:
+        """Queue the filled rows' writing tasks and start a new chunk."""
+        if self._n == 0:
+            return
+        rows = self._chunk[: self._n]
+        queued = len(self._pending)
+        for sink in self.sinks:
+            try:
+                self._pending.extend((sink, task) for task in sink.tasks(rows))
+            except Exception as exc:
+                self._fail(sink, exc)
+        self._tasks_per_chunk = max(1, len(self._pending) - queued)
+        self.rows_written += self._n
+        if self.keep:
+            self._chunks.append(rows)
+        self._chunk = np.full((self.chunk_rows, len(COLUMNS)), np.nan)
+        self._n = 0
+
+    def drain(self, slack: Callable[[], float] | None = None, margin: float = 500e-6) -> None:
+        """Run queued writing tasks while ``slack()`` (s to the next tick) exceeds ``margin``;
+        all of them when ``slack`` is ``None``.
+
+        If slack stays short (a loaded machine), work queues up; beyond ``max_backlog_chunks``
+        chunks of it, one task a period runs anyway: the files on disk never fall more than
+        that far behind, at the price of a late tick (counted as an overrun), and memory is
+        bounded."""
+        pending = self._pending
+        if len(pending) > self.max_backlog_chunks * self._tasks_per_chunk:
+            self.forced_tasks += 1
+            self._run(*pending.popleft())
+        while pending and (slack is None or slack() > margin):
+            self._run(*pending.popleft())
+
+    def _run(self, sink: TraceSink, task: Callable[[], None]) -> None:
+        if sink not in self.sinks:
+            return
+        try:
+            task()
+        except Exception as exc:
+            self._fail(sink, exc)
+
+    def _fail(self, sink: TraceSink, exc: Exception) -> None:
+        self.errors.append(f"{type(sink).__name__}: {exc}")
+        if sink in self.sinks:
+            self.sinks.remove(sink)
+
+    def close(self) -> None:
+        self.flush()
+        self.drain()
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:
+                self.errors.append(f"{type(sink).__name__}: {exc}")
+
+    def table(self) -> np.ndarray:
+        """All committed rows as one array (flushed ones and the open chunk)."""
+        parts = [*self._chunks, self._chunk[: self._n]]
+        return np.vstack(parts) if parts else np.empty((0, len(COLUMNS)))
+
+
+class CsvSink:
+    """Writes ``trace.csv`` as chunks arrive; every row on disk is complete.
+
+    pyarrow formats the numbers (shortest round-trip form, NaN as an empty cell), about 5x
+    faster than Python's ``repr`` per value.
+    """
+
+    def __init__(self, path: Path, rows_per_task: int = 125) -> None:
+        self.path = path
+        self.rows_per_task = rows_per_task  # 125 rows: about 0.5 ms of formatting
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._file.write((",".join(TRACE_COLUMNS) + "\n").encode())
+        self._n = len(TRACE_COLUMNS)
+        self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
+
+    def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
+        n = self.rows_per_task
+        return [lambda part=rows[s : s + n]: self._write(part) for s in range(0, len(rows), n)]
+
+    def _write(self, rows: np.ndarray) -> None:
+        table = pa.table(
+            {name: pa.array(rows[:, n], from_pandas=True) for n, name in enumerate(TRACE_COLUMNS)}
+        )
+        pa_csv.write_csv(table, self._file, self._options)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_trace_csv(path: Path) -> dict[str, np.ndarray]:
+    """Read a ``trace.csv`` back into columns (empty cells become NaN)."""
+    from hil.data.readers.csv import read_csv
+
+    return read_csv(path)

@@ -1,0 +1,156 @@
+"""Model validation: simulate a measured experiment and score the model against it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.plant import Limits, PlantIntegrator
+from hil.ident.experiment import Experiment
+
+
+@dataclass(frozen=True)
+class Simulated:
+    """The model's response on the experiment's time grid (SI units)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    u: np.ndarray
+    current: np.ndarray
+    force: np.ndarray  # force applied by the drive (N)
+
+
+def simulate(exp: Experiment, values: dict[str, float] | None = None, substeps: int = 20) -> Simulated:
+    """Run the model through the experiment.
+
+    Open loop: the measured input drives the model. Closed loop: the measured reference drives
+    the model through the experiment's controller (its gains, its 2-tap FIR speed, its
+    saturation), as the real loop ran. No end stops or supply limit beyond the controller's.
+    """
+    params, offset = exp.plant(values or {})
+    dt = exp.dt
+    plant = PlantIntegrator(params, Limits(-1e9, 1e9, np.inf, np.inf), dt, substeps)
+    n = len(exp.t)
+    q0 = float(exp.position[0])
+    # Initial speed: a quadratic through the first 20 samples, robust to sensor noise and to
+    # a start under acceleration.
+    head = min(20, n)
+    v0 = float(np.polyfit(exp.t[:head] - exp.t[0], exp.position[:head], 2)[1])
+    i0 = float(exp.current[0]) if exp.current is not None else 0.0
+    x = (q0, v0, i0)
+    pos = np.empty(n)
+    cur = np.empty(n)
+    us = np.empty(n)
+    pd = exp.closed_loop
+    q_prev = q0 - v0 * dt  # the controller's FIR has seen the motion before t0
+    for k in range(n):
+        pos[k], cur[k] = x[0], x[2]
+        if pd is None:
+            u = float(exp.u[k])
+        else:
+            q_dot = (x[0] - q_prev) / dt
+            u = pd.kp * pd.kv * (float(exp.reference[k]) - x[0]) - pd.kv * q_dot  # type: ignore[index]
+            u = min(max(u, -pd.saturation), pd.saturation)
+        q_prev = x[0]
+        us[k] = u
+        x = plant.step(x, u, load_force=offset)
+    force = params.kf * (us / params.R if exp.drive_mode == "force" else cur)
+    return Simulated(pos, np.gradient(pos, dt), us, cur, force)
+
+
+def fit_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """``100 (1 - ||y - y_hat|| / ||y - mean y||)`` (100 is a perfect fit)."""
+    return float(100.0 * (1.0 - np.linalg.norm(y - y_hat) / np.linalg.norm(y - np.mean(y))))
+
+
+def relative_error_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """``100 ||y - y_hat|| / ||y||``, the EMPS benchmark's figure."""
+    return float(100.0 * np.linalg.norm(y - y_hat) / np.linalg.norm(y))
+
+
+def score(exp: Experiment, sim: Simulated) -> dict[str, dict[str, float]]:
+    """Fit and relative error per signal the data allow: position, velocity, force or current.
+
+    Velocity is the same numerical derivative (``np.gradient``) of measured and simulated
+    position. Force is compared in closed loop (the controller's output is a model output);
+    in open loop a force-mode drive's force is its input, and nothing is scored for it.
+    """
+    signals = {
+        "position": (exp.position, sim.position),
+        "velocity": (np.gradient(exp.position, exp.dt), sim.velocity),
+    }
+    measured_force = exp.measured_force()
+    if exp.current is not None and exp.drive_mode == "voltage":
+        signals["current"] = (exp.current, sim.current)
+    elif measured_force is not None and exp.closed_loop is not None:
+        signals["force"] = (measured_force, sim.force)
+    return {
+        name: {
+            "fit_percent": fit_percent(y, y_hat),
+            "relative_error_percent": relative_error_percent(y, y_hat),
+        }
+        for name, (y, y_hat) in signals.items()
+    }
+
+
+def log_validation(rrd: Path, exp: Experiment, sim: Simulated) -> None:
+    """Measured and simulated signals overlaid in a recording (``/validation/...``)."""
+    import rerun.blueprint as rrb
+
+    from hil.data.recording import log_series, open_recording
+
+    rec = open_recording(f"validate {exp.name}", rrd)
+    t = exp.t - exp.t[0]
+    pairs = {
+        "position": (exp.position, sim.position),
+        "velocity": (np.gradient(exp.position, exp.dt), sim.velocity),
+        "input": (exp.u, sim.u),
+    }
+    force = exp.measured_force()
+    if force is not None:
+        pairs["force"] = (force, sim.force)
+    for name, (measured, model) in pairs.items():
+        log_series(rec, f"/validation/{name}/measured", t, measured)
+        log_series(rec, f"/validation/{name}/model", t, model)
+    rec.send_blueprint(
+        rrb.Blueprint(rrb.Vertical(*(rrb.TimeSeriesView(name=n, origin=f"/validation/{n}") for n in pairs)))
+    )
+    rec.flush()
+    rec.disconnect()
+
+
+def plot_validation(png: Path, exp: Experiment, sim: Simulated, scores: dict[str, dict[str, float]]) -> None:
+    """A PNG of measured against simulated signals, for people who would rather look."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = exp.t - exp.t[0]
+    rows = [
+        ("position", "m", exp.position, sim.position),
+        ("velocity", "m/s", np.gradient(exp.position, exp.dt), sim.velocity),
+    ]
+    force = exp.measured_force()
+    if force is not None:
+        rows.append(("force", "N", force, sim.force))
+    fig, axes = plt.subplots(len(rows), 1, sharex=True, figsize=(10, 2.6 * len(rows)))
+    for ax, (name, unit, measured, model) in zip(np.atleast_1d(axes), rows, strict=True):
+        ax.plot(t, measured, lw=0.8, label="measured")
+        ax.plot(t, model, lw=0.8, ls="--", label="model")
+        s = scores.get(name)
+        title = (
+            f"{name}: fit {s['fit_percent']:.2f} %, rel. error {s['relative_error_percent']:.3g} %"
+            if s
+            else name
+        )
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel(unit)
+        ax.legend(fontsize=8, loc="upper right")
+    np.atleast_1d(axes)[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{exp.name}: {exp.description}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
