@@ -316,12 +316,24 @@ class DriveSetup:
     log_dir: Path | None = None
 
 
+class PlantHandle(Protocol):
+    """A simulated plant that faults may change (friction, end stops, clutch, supply, load)."""
+
+    params: PlantParams
+    limits: Limits
+    load_force: float
+
+    def set_plant(self, params: PlantParams | None = None, limits: Limits | None = None) -> None: ...
+
+    def true_state(self) -> tuple[float, float, float]: ...
+
+
 class DriveHandle(NamedTuple):
     """A started backend: the drive, and the simulated plant behind it where there is one
     (for plant faults), else ``None``."""
 
     drive: Drive
-    plant: object | None
+    plant: PlantHandle | None
 
 
 @dataclass(frozen=True)

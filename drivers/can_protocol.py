@@ -16,12 +16,13 @@ the frame it rejected, so one lost frame costs one frame, not the link.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, cast
 
 import can
 import cantools
@@ -49,13 +50,29 @@ def _options(value: Any) -> Any:
 
 
 def dbc_path() -> Path:
+    """The packaged ``actuator.dbc``."""
     return Path(str(resources.files("drivers").joinpath("actuator.dbc")))
+
+
+def decode(message: cantools.database.can.Message, data: bytes) -> dict[str, float]:
+    """The signals of one frame as numbers (choices not applied).
+
+    :raises cantools.database.errors.DecodeError: the bytes are not this message.
+    """
+    return cast(dict[str, float], message.decode(data, decode_choices=False))
+
+
+def signal_range(message: cantools.database.can.Message, name: str) -> tuple[float, float]:
+    """The DBC's ``[minimum, maximum]`` of a signal (unbounded where the DBC gives none)."""
+    sig = message.get_signal_by_name(name)
+    low = -math.inf if sig.minimum is None else float(sig.minimum)
+    return low, math.inf if sig.maximum is None else float(sig.maximum)
 
 
 @cache
 def database() -> cantools.database.can.Database:
     """The protocol, parsed once."""
-    return cantools.database.load_file(dbc_path())  # type: ignore[return-value]
+    return cast(cantools.database.can.Database, cantools.database.load_file(dbc_path()))
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,7 +201,7 @@ class Receiver:
 
     def __post_init__(self) -> None:
         self.message = database().get_message_by_name(self.message_name)
-        self._ranges = [(s.name, s.minimum, s.maximum) for s in self.message.signals]
+        self._ranges = [(s.name, *signal_range(self.message, s.name)) for s in self.message.signals]
 
     def accept(self, msg: can.Message) -> dict[str, float] | None:
         """The decoded signals of a valid frame, else ``None`` (and the reason counted)."""
@@ -199,13 +216,13 @@ class Receiver:
             self.rejected["length"] += 1
             return None
         try:
-            values = self.message.decode(bytes(msg.data), decode_choices=False)
+            values = decode(self.message, bytes(msg.data))
         except (cantools.database.errors.DecodeError, ValueError):
             self.rejected["undecodable"] += 1
             return None
         for name, low, high in self._ranges:
             v = values[name]
-            if (low is not None and v < low) or (high is not None and v > high):
+            if v < low or v > high:
                 self.rejected["range"] += 1
                 return None
         counter = int(values["counter"])
@@ -221,7 +238,7 @@ class Receiver:
                 self.rejected["skipped_counter"] += 1
                 return None
         self.accepted += 1
-        return values  # type: ignore[return-value]
+        return values
 
     def reset(self) -> None:
         self._last_counter = None
@@ -232,8 +249,8 @@ def encode_command(
 ) -> can.Message:
     """A ``BENCH_COMMAND`` frame; the voltage is limited to the DBC's range first."""
     msg = database().get_message_by_name(COMMAND)
-    sig = msg.get_signal_by_name("voltage_setpoint")
-    volts = min(max(voltage, sig.minimum), sig.maximum)
+    low, high = signal_range(msg, "voltage_setpoint")
+    volts = min(max(voltage, low), high)
     data = msg.encode(
         {
             "voltage_setpoint": volts,
@@ -258,13 +275,14 @@ def encode_status(
     msg = database().get_message_by_name(STATUS)
     values: dict[str, float] = {name: int(bool(faults & bit)) for name, bit in FAULT_SIGNALS.items()}
     for name, value in (("position", position), ("current", current)):
-        sig = msg.get_signal_by_name(name)
-        values[name] = min(max(value, sig.minimum), sig.maximum)
+        low, high = signal_range(msg, name)
+        values[name] = min(max(value, low), high)
     values.update(enabled=int(enabled), counter=counter % 256, command_counter=command_counter % 256)
     return can.Message(arbitration_id=config.status_id, data=msg.encode(values), is_extended_id=False)
 
 
 def faults_of(values: dict[str, float]) -> Fault:
+    """The fault bits of a decoded status frame."""
     f = Fault.NONE
     for name, bit in FAULT_SIGNALS.items():
         if values[name]:

@@ -134,7 +134,7 @@ class LinearKF:
             K = f.K[:, 0].copy()
             if _relative_change(K, self._K_last) < self.steady_tol:
                 self._full = False
-                self._settle(tuple(K.tolist()), tuple(f.x[:, 0].tolist()))
+                self._settle((float(K[0]), float(K[1]), float(K[2])), tuple(f.x[:, 0].tolist()))
             self._K_last = K
             return
         x, v, i = self._x
@@ -148,10 +148,10 @@ class LinearKF:
             else:
                 self._settle(self._gain, self._x)
 
-    def _settle(self, gain: tuple[float, ...], x: tuple[float, ...]) -> None:
+    def _settle(self, gain: tuple[float, float, float], x: tuple[float, ...]) -> None:
         self.steady = True
         self.steady_after = self._n
-        self._gain = gain  # type: ignore[assignment]
+        self._gain = gain
         self._x = x
 
     def _take_over(self) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Protocol
 
@@ -19,8 +20,8 @@ class Clock(Protocol):
     def wait_tick(self, k: int) -> float:
         """Block until tick ``k`` (time ``k dt``); return the lateness (s) with which it came."""
 
-    def slack(self) -> float | None:
-        """Seconds left before the next tick (``None``: no deadline, virtual time)."""
+    def slack(self) -> float:
+        """Seconds left before the next tick (``inf`` in virtual time: no deadline)."""
 
 
 class VirtualClock:
@@ -42,8 +43,8 @@ class VirtualClock:
         self._k = k
         return 0.0
 
-    def slack(self) -> float | None:
-        return None
+    def slack(self) -> float:
+        return math.inf
 
 
 class RealTimeClock:
@@ -78,5 +79,5 @@ class RealTimeClock:
             pass
         return (now - deadline) * 1e-9
 
-    def slack(self) -> float | None:
+    def slack(self) -> float:
         return (self._next - time.monotonic_ns()) * 1e-9

@@ -98,8 +98,9 @@ def run_loop(
                     target = planned.target
             if supervisor.state == "retreat" and not retreating:
                 retreating = True
-                target = supervisor.config.retreat_position
-                controller.plan(Move(t, target, supervisor.config.retreat_tf), x_hat)  # type: ignore[arg-type]
+                retreat = supervisor.retreat_move(t)
+                target = retreat.target
+                controller.plan(retreat, x_hat)
             if not braked:
                 supervisor.check_plant(t, m, u, u_max)  # u: what was applied up to now
             if not (math.isfinite(xh) and math.isfinite(vh) and math.isfinite(ih)):
@@ -168,7 +169,8 @@ def _safe_stop(
         with contextlib.suppress(Exception):
             action()
     nan = math.nan
-    x = x_hat = (nan, nan, nan)
+    x: tuple[float, ...] = (nan, nan, nan)
+    x_hat: tuple[float, ...] = (nan, nan, nan)
     try:
         if truth is not None:
             x = truth.true_state()

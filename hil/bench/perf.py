@@ -25,7 +25,7 @@ def _stats(samples_ns: list[int]) -> tuple[float, float]:
 
 
 def _interleaved(
-    cases: dict[str, Callable[[int], None]], repeats: int, block: int = 50
+    cases: dict[str, Callable[[int], object]], repeats: int, block: int = 50
 ) -> dict[str, tuple[float, float]]:
     """Time each case ``repeats`` times, in alternating blocks of ``block`` calls: load on the
     shared machine affects all cases alike, and each case runs with its own code and data in
@@ -136,6 +136,7 @@ def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dic
 
 
 def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7) -> None:
+    """Print every benchmark of ``hil perf``, measured side by side in this one run."""
     bench = load_bench()
     with threadpool_limits(limits=1):
         click.echo(f"micro-benchmarks, {repeats} samples each, interleaved (median / p99, us):")

@@ -115,6 +115,7 @@ def build_controller(scenario: Scenario, name: str) -> Controller:
 
 
 def new_run_dir(root: Path, scenario: str) -> Path:
+    """A run folder under ``root`` named after the time and the scenario, not yet existing."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     for n in range(1000):
         path = root / (f"{stamp}-{scenario}" + (f"-{n}" if n else ""))
@@ -214,7 +215,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
         controller = build_controller(scenario, options.controller)
         design = _feasibility_design(scenario, controller)
         try:
-            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)  # type: ignore[arg-type]
+            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
         except ValueError as exc:
             raise ConfigError(f"{scenario.name}: {exc}") from None
         drive: Drive = FaultyDrive(backend, injector, clock.now) if scenario.faults else backend

@@ -33,7 +33,7 @@ from collections import deque
 
 from drivers.base import Fault, Measurement
 from drivers.plant import Limits, PlantParams
-from hil.config import SafetyConfig
+from hil.config import Move, SafetyConfig
 from hil.data.outcome import SafetyEvent
 
 #: Drive fault bits that trip the supervisor.
@@ -58,6 +58,7 @@ class Supervisor:
         self._stale = 0
         self._implausible = 0
         window = max(2, round(config.stall_time / dt))
+        self._stall_window = window
         self._stall_z: deque[float] = deque(maxlen=window)
         self._pushing = 0
         self._ke = params.ke
@@ -65,6 +66,11 @@ class Supervisor:
         self._soft_min = limits.stroke_min + config.soft_margin
         self._soft_max = limits.stroke_max - config.soft_margin
         self.retreat_until = math.inf
+
+    def retreat_move(self, t: float) -> Move:
+        """The dead-reckoned move of the ``retreat`` reaction, starting at ``t`` (s)."""
+        assert self.config.retreat_position is not None  # the schema requires it with "retreat"
+        return Move(t, self.config.retreat_position, self.config.retreat_tf)
 
     def trip(self, t: float, kind: str, cause: str, sensor_loss: bool = False) -> str:
         """Record a fault and choose the reaction; returns it."""
@@ -130,7 +136,8 @@ class Supervisor:
         else:
             self._pushing = 0
         z = self._stall_z
-        if self._pushing >= z.maxlen and len(z) == z.maxlen and max(z) - min(z) < self.config.stall_motion:
+        n = self._stall_window
+        if self._pushing >= n and len(z) == n and max(z) - min(z) < self.config.stall_motion:
             self.trip(
                 t,
                 "stall",

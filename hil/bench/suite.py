@@ -24,6 +24,7 @@ class CaseResult:
 
 
 def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
+    """Run one scenario of a suite; an exception becomes the case's error, not the suite's end."""
     t0 = time.perf_counter()
     try:
         outcome = run_scenario(scenario, options)

@@ -6,7 +6,7 @@ import functools
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import click
 
@@ -31,20 +31,26 @@ def bad_input_exits_2(func: F) -> F:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
 
-    return wrapper  # type: ignore[return-value]
+    return cast(F, wrapper)
 
 
-class RegistryChoice(click.Choice):  # type: ignore[type-arg]
+class RegistryChoice(click.ParamType):
     """A choice among a registry's names, looked up when first needed (the registry imports its
     implementations, which a command that does not use them should not pay for)."""
 
+    name = "choice"
+
     def __init__(self, registry: Registry[Any]) -> None:
         self.registry = registry
-        self.case_sensitive = True
 
-    @property  # type: ignore[override]
-    def choices(self) -> tuple[str, ...]:
-        return self.registry.names()
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
+        return "[" + "|".join(self.registry.names()) + "]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
+        if value in self.registry:
+            return str(value)
+        known = ", ".join(repr(n) for n in self.registry.names())
+        self.fail(f"{value!r} is not one of {known}.", param, ctx)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -13,24 +13,32 @@ import difflib
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol
 
 from drivers.registry import Registry, UnknownNameError
 from drivers.units import FORBID_EXTRA, quantity
 from hil.config.schema import FaultEvent
 from hil.config.toml import ConfigError, key_path, validate
 
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
 
 class FaultSpec(Protocol):
-    """What the configuration needs of a registered fault kind."""
+    """What the configuration needs of a registered fault kind (its class)."""
 
-    #: ``"sensor"``, ``"timing"``, ``"plant"`` or ``"software"``.
-    category: ClassVar[str]
-    #: The kind's parameters: a dataclass of pydantic-annotated fields.
-    Params: ClassVar[type]
+    @property
+    def category(self) -> str:
+        """``"sensor"``, ``"timing"``, ``"plant"`` or ``"software"``."""
+        ...
+
+    @property
+    def Params(self) -> type[DataclassInstance]:
+        """The kind's parameters: a dataclass of pydantic-annotated fields."""
+        ...
 
 
-FAULT_KINDS: Registry[type[FaultSpec]] = Registry("fault kind", discover=("hil.bench.faults",))
+FAULT_KINDS: Registry[FaultSpec] = Registry("fault kind", discover=("hil.bench.faults",))
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,7 +79,7 @@ def parse_faults(tables: Any, file: Path | str) -> tuple[FaultEvent, ...]:
             spec = FAULT_KINDS.get(kind)
         except UnknownNameError as exc:
             raise ConfigError(f"{file}: {where}.kind: {exc}") from None
-        names = tuple(f.name for f in dataclasses.fields(spec.Params))  # type: ignore[arg-type]
+        names = tuple(f.name for f in dataclasses.fields(spec.Params))
         for key in table:
             if key not in _TIMING_KEYS and key not in names:
                 known = (*_TIMING_KEYS, *names)
@@ -79,7 +87,7 @@ def parse_faults(tables: Any, file: Path | str) -> tuple[FaultEvent, ...]:
                 hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
                 raise ConfigError(f"{file}: {key_path(where, (key,))}: unknown key{hint}")
         timing = validate(FaultTiming, {k: v for k, v in table.items() if k in _TIMING_KEYS}, file, where)
-        params = validate(spec.Params, {k: v for k, v in table.items() if k in names}, file, where)
+        params: Any = validate(spec.Params, {k: v for k, v in table.items() if k in names}, file, where)
         triggered = timing.when_position_below is not None or timing.when_position_above is not None
         if triggered and "t" in table:
             raise ConfigError(f"{file}: {where}.t: give t or a when_position_* trigger, not both")
@@ -88,7 +96,7 @@ def parse_faults(tables: Any, file: Path | str) -> tuple[FaultEvent, ...]:
                 kind=kind,
                 t=timing.t,
                 duration=math.inf if timing.duration is None else timing.duration,
-                params=dataclasses.asdict(params),  # type: ignore[call-overload]
+                params=dataclasses.asdict(params),
                 when_position_below=timing.when_position_below,
                 when_position_above=timing.when_position_above,
             )

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import functools
 import tomllib
 import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from pydantic import Field, TypeAdapter, ValidationError
 
@@ -50,23 +49,29 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
-@functools.cache
+_ADAPTERS: dict[type, TypeAdapter[Any]] = {}
+
+
 def _adapter(cls: type) -> TypeAdapter[Any]:
-    return TypeAdapter(cls)
+    """One pydantic adapter per dataclass (building one costs milliseconds)."""
+    adapter = _ADAPTERS.get(cls)
+    if adapter is None:
+        adapter = _ADAPTERS[cls] = TypeAdapter(cls)
+    return adapter
 
 
 def validate(
-    cls: type[T],
+    schema: type[T],
     data: Any,
     file: Path | str,
     prefix: str = "",
     context: Mapping[str, Any] | None = None,
 ) -> T:
-    """``data`` (a TOML table) as an instance of the dataclass ``cls``.
+    """``data`` (a TOML table) as an instance of the dataclass ``schema``.
 
     Parameters
     ----------
-    cls : type
+    schema : type
         A dataclass whose fields are the table's keys.
     data : Any
         The parsed table.
@@ -85,9 +90,9 @@ def validate(
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: {prefix or '(top level)'}: must be a table")
     try:
-        return _adapter(cls).validate_python(data, context=dict(context or {}))
+        return cast(T, _adapter(schema).validate_python(data, context=dict(context or {})))
     except ValidationError as exc:
-        raise ConfigError(describe(exc, cls, file, prefix)) from None
+        raise ConfigError(describe(exc, schema, file, prefix)) from None
 
 
 def key_path(prefix: str, loc: tuple[int | str, ...]) -> str:

@@ -32,6 +32,12 @@ def evaluate_criteria(
 
     Parameters
     ----------
+    scenario : Scenario
+        The scenario and its ``[criteria]``.
+    trace : TraceBuffer
+        The run's rows.
+    result : LoopResult
+        How the run ended.
     events : list of SafetyEvent
         The faults the supervisor detected.
     injected : list of (float, str, str)

@@ -20,6 +20,7 @@ loop its period.
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -149,7 +150,7 @@ class RerunSink:
         # One entity per task: a send_columns call costs ~0.2 ms here, whatever its length.
         t = rows[:, INDEX["t"]]
         return [
-            lambda e=entity, c=column: log_series(self.rec, e, t, rows[:, INDEX[c]])
+            functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]])
             for entity, column in ENTITIES.items()
         ]
 

@@ -25,6 +25,7 @@ def _triple(*values: Any) -> str:
 
 
 def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
+    """The summary of a run's ``metrics.json`` as (label, text) rows."""
     loop, steps = m["loop"], m["step_time_us"]
     rows = [
         ("scenario", f"{m['scenario']}  ({m['controller']} + {m['estimator']}, drive {m['drive']})"),
@@ -71,6 +72,7 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def print_summary(metrics: dict[str, Any], out: Path) -> None:
+    """Print the summary table of a run and where its folder is."""
     rows = summary_rows(metrics)
     width = max(len(k) for k, _ in rows)
     for key, value in rows:

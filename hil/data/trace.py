@@ -10,6 +10,7 @@ reported and dropped; it never stops the actuator's safe stop.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
@@ -148,7 +149,7 @@ class CsvSink:
 
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         n = self.rows_per_task
-        return [lambda part=rows[s : s + n]: self._write(part) for s in range(0, len(rows), n)]
+        return [functools.partial(self._write, rows[s : s + n]) for s in range(0, len(rows), n)]
 
     def _write(self, rows: np.ndarray) -> None:
         table = pa.table(

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, ClassVar, Literal, cast
 
 import numpy as np
 from pydantic import Field
@@ -121,10 +121,12 @@ class Experiment:
 
 
 def experiment_dir() -> Path:
+    """Where the packaged experiments are."""
     return Path(str(resources.files("scenarios").joinpath("experiments")))
 
 
 def resolve_experiment(name_or_path: str) -> Path:
+    """An experiment by packaged name (``emps``) or by file path."""
     return resolve_packaged(name_or_path, experiment_dir(), "experiment")
 
 
@@ -276,7 +278,7 @@ def load_experiment(name_or_path: str) -> Experiment:
     data_file = (path.parent / data.file).resolve()
     columns = {k: getattr(data, k) for k in SIGNAL_QUANTITY if getattr(data, k) is not None}
     table = read_data(data_file, columns, path)
-    scalars: dict[str, float] = table.pop("__scalars__", {})  # type: ignore[assignment]
+    scalars = cast(dict[str, float], table.pop("__scalars__", {}))
     signals = {k: np.asarray(table[v]) * UNITS[getattr(doc.units, k)][1] for k, v in columns.items()}
     _check_signals(data_file, signals, columns)
     t = signals["time"]

@@ -42,6 +42,7 @@ class Identified:
 
 
 def identify(exp: Experiment, params: tuple[str, ...] | None = None, method: str | None = None) -> Identified:
+    """Fit ``params`` (default: the experiment's) by ``method`` (default: the experiment's)."""
     params = params or exp.identify.params
     method = method or exp.identify.method
     if method == "inverse":

@@ -44,6 +44,7 @@ def simulate(exp: Experiment, values: dict[str, float] | None = None, substeps: 
     cur = np.empty(n)
     us = np.empty(n)
     pd = exp.closed_loop
+    reference = exp.reference if exp.reference is not None else exp.position  # (closed loop has one)
     q_prev = q0 - v0 * dt  # the controller's FIR has seen the motion before t0
     for k in range(n):
         pos[k], cur[k] = x[0], x[2]
@@ -51,7 +52,7 @@ def simulate(exp: Experiment, values: dict[str, float] | None = None, substeps: 
             u = float(exp.u[k])
         else:
             q_dot = (x[0] - q_prev) / dt
-            u = pd.kp * pd.kv * (float(exp.reference[k]) - x[0]) - pd.kv * q_dot  # type: ignore[index]
+            u = pd.kp * pd.kv * (float(reference[k]) - x[0]) - pd.kv * q_dot
             u = min(max(u, -pd.saturation), pd.saturation)
         q_prev = x[0]
         us[k] = u

@@ -16,27 +16,18 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, cast
 
 import numpy as np
 
-from drivers.base import Drive, DriveState, Measurement, TrueStateSource
+from drivers.base import Drive, DriveState, Measurement, PlantHandle, TrueStateSource
 from drivers.plant import Limits, PlantParams
 from estimators.base import Estimator
 from hil.config import FAULT_KINDS, FaultEvent, Move
 from hil.control import Controller
 
-
-class PlantHandle(Protocol):
-    """What plant faults need of a simulated plant."""
-
-    params: PlantParams
-    limits: Limits
-    load_force: float
-
-    def set_plant(self, params: PlantParams | None = None, limits: Limits | None = None) -> None: ...
-
-    def true_state(self) -> tuple[float, float, float]: ...
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 @dataclass
@@ -67,7 +58,7 @@ class FaultKind:
     """
 
     category: ClassVar[str] = ""
-    Params: ClassVar[type]
+    Params: ClassVar[type[DataclassInstance]]
 
     @staticmethod
     def delay(params: dict[str, float], rng: np.random.Generator) -> float:
@@ -122,7 +113,7 @@ class FaultInjector:
     """
 
     def __init__(self, events: tuple[FaultEvent, ...], plant: PlantHandle | None, seed: int = 7) -> None:
-        self.kinds: dict[str, type[FaultKind]] = {e.kind: FAULT_KINDS.get(e.kind) for e in events}  # type: ignore[misc]
+        self.kinds = {e.kind: cast(type[FaultKind], FAULT_KINDS.get(e.kind)) for e in events}
         if plant is None and any(k.category == "plant" for k in self.kinds.values()):
             raise ValueError(
                 "plant faults need the simulated plant (--drive sim, or --drive can on a virtual bus)"

@@ -48,7 +48,8 @@ class FastSDRE:
         self._x_ref = np.zeros(3)
         self._target = 0.0
         self._gains: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
-        self._hold = tuple(float(g) for g in self.hold_gain)
+        h = self.hold_gain
+        self._hold = (float(h[0]), float(h[1]), float(h[2]))
         # The backward solve happens here, at design time, not in the loop's first period. A
         # target-dependent terminal condition (A2 depending on position) would be solved at
         # its first plan instead.
@@ -63,7 +64,7 @@ class FastSDRE:
         rows = self._tables.get(key)
         if rows is None or (len(rows) - 1) * self.dt < horizon - 1e-9:
             K = dre_backward(self.sdc.A1, self.G, self.weights.Q, K_final, horizon, self.dt)
-            rows = [tuple(g) for g in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
+            rows = [(a, b, c) for a, b, c in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
             self._tables[key] = rows
         return rows
 

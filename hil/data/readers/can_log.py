@@ -7,7 +7,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from drivers.can_protocol import COMMAND, STATUS, database
+from drivers.can_protocol import COMMAND, STATUS, database, decode
 from hil.config.toml import ConfigError
 from hil.data.readers import READERS, Table
 
@@ -20,14 +20,18 @@ def read_can_log(path: Path) -> Table:
     ``time``, ``position``, ``current``, ``voltage_setpoint``."""
     db = database()
     status, command = db.get_message_by_name(STATUS), db.get_message_by_name(COMMAND)
-    t, pos, cur, t_cmd, volts = [], [], [], [], []
+    t: list[float] = []
+    pos: list[float] = []
+    cur: list[float] = []
+    t_cmd: list[float] = []
+    volts: list[float] = []
     for msg in can.LogReader(str(path)):
         base = msg.arbitration_id & ~0x7F  # node IDs occupy the low 7 bits
         if base == command.frame_id and len(msg.data) == command.length:
             t_cmd.append(msg.timestamp)
-            volts.append(command.decode(bytes(msg.data))["voltage_setpoint"])
+            volts.append(decode(command, bytes(msg.data))["voltage_setpoint"])
         elif base == status.frame_id and len(msg.data) == status.length:
-            values = status.decode(bytes(msg.data))
+            values = decode(status, bytes(msg.data))
             t.append(msg.timestamp)
             pos.append(values["position"])
             cur.append(values["current"])
