@@ -50,9 +50,12 @@ class CanDrive(DriveBase):
 
     Parameters
     ----------
-    config : the ``[can]`` settings.
-    now : the loop's clock (s); measurement times are reported on it.
-    log_path : where to write the CAN log (``.asc`` or ``.blf``); ``None`` for none.
+    config : CanConfig
+        The ``[can]`` settings.
+    now : TimeSource
+        The loop's clock (s); measurement times are reported on it.
+    log_path : Path or None
+        Where to write the CAN log (``.asc`` or ``.blf``); ``None`` for none.
     """
 
     name = "can"

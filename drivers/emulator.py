@@ -41,10 +41,14 @@ class DriveEmulator:
 
     Parameters
     ----------
-    params, limits, sensor : the simulated actuator.
-    config : the ``[can]`` settings (IDs, status period, watchdog).
-    x0 : initial true state ``(x, v, i)``.
-    substeps : plant sub-steps around events.
+    params, limits, sensor : PlantParams, Limits, SensorConfig
+        The simulated actuator.
+    config : CanConfig
+        The ``[can]`` settings (IDs, status period, watchdog).
+    x0 : (float, float, float)
+        Initial true state ``(x, v, i)`` (m, m/s, A).
+    substeps : int
+        Plant sub-steps around events.
     """
 
     def __init__(

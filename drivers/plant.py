@@ -147,9 +147,12 @@ def friction_sdc(p: PlantParams, x: np.ndarray, v_min: float = 1e-3) -> np.ndarr
 
     Parameters
     ----------
-    p : plant parameters.
-    x : state ``[x, v, i]``.
-    v_min : speed (m/s) below which the entry is held at its value for ``v_min``.
+    p : PlantParams
+        Plant parameters.
+    x : (3,) ndarray
+        State ``[x, v, i]`` (m, m/s, A).
+    v_min : float
+        Speed (m/s) below which the entry is held at its value for ``v_min``.
     """
     v = abs(float(x[1]))
     A2 = np.zeros((3, 3))
@@ -193,10 +196,14 @@ class PlantIntegrator:
 
     Parameters
     ----------
-    params : plant parameters.
-    limits : end stops and clutch (the supply limit is the drive's, applied by the caller).
-    dt : control period (s) for which the exact step is precomputed.
-    substeps : sub-steps per period used around non-smooth events.
+    params : PlantParams
+        Plant parameters.
+    limits : Limits
+        End stops and clutch (the supply limit is the drive's, applied by the caller).
+    dt : float
+        Control period (s) for which the exact step is precomputed.
+    substeps : int
+        Sub-steps per period used around non-smooth events.
     """
 
     def __init__(self, params: PlantParams, limits: Limits, dt: float, substeps: int = 20) -> None:

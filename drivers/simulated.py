@@ -69,13 +69,18 @@ class SimulatedDrive(DriveBase):
 
     Parameters
     ----------
-    params, limits : the plant and its envelope; the drive saturates ``u`` to
-        ``+-limits.supply_voltage``.
-    sensor : noise, quantisation, latency and current sensing.
-    dt : integration period (s), normally the loop period.
-    now : the clock's time source (s).
-    x0 : initial true state ``(x, v, i)``.
-    substeps : sub-steps around non-smooth events.
+    params, limits : PlantParams, Limits
+        The plant and its envelope; the drive saturates ``u`` to ``+-limits.supply_voltage``.
+    sensor : SensorConfig
+        Noise, quantisation, latency and current sensing.
+    dt : float
+        Integration period (s), normally the loop period.
+    now : TimeSource
+        The clock's time source (s).
+    x0 : (float, float, float)
+        Initial true state ``(x, v, i)`` (m, m/s, A).
+    substeps : int
+        Sub-steps around non-smooth events.
     """
 
     name = "sim"

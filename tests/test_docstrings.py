@@ -68,5 +68,6 @@ def test_parameters_sections_match_the_signature(name: str, obj: object) -> None
         signature = list(inspect.signature(obj).parameters)
     names = [n for n, _ in documented]
     assert sorted(names) == sorted(signature), f"{name}: documents {names}, takes {signature}"
-    untyped = [n for n, kind in documented if not kind]
+    # "name : description." is a description where the type should be.
+    untyped = [n for n, kind in documented if not kind or kind.endswith(".")]
     assert untyped == [], f"{name}: no type slot for {untyped}"

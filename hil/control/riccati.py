@@ -18,12 +18,14 @@ def controllability_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    A : (n, n) array.
-    B : (n, m) array.
+    A : (n, n) ndarray
+        State matrix.
+    B : (n, m) ndarray
+        Input matrix.
 
     Returns
     -------
-    (n, n m) array.
+    (n, n m) ndarray
     """
     n = A.shape[0]
     blocks = [B]
@@ -103,12 +105,18 @@ def dre_backward(
 
     Parameters
     ----------
-    A : (n, n) array, the state matrix (``A1``).
-    G : (n, n) array, ``B R^-1 B^T``.
-    Q : (n, n) array, the state weight.
-    K_final : (n, n) array, the terminal condition.
-    horizon : longest time-to-go to tabulate (s).
-    dt : step (s), the control period.
+    A : (n, n) ndarray
+        The state matrix (``A1``).
+    G : (n, n) ndarray
+        ``B R^-1 B^T``.
+    Q : (n, n) ndarray
+        The state weight.
+    K_final : (n, n) ndarray
+        The terminal condition.
+    horizon : float
+        Longest time-to-go to tabulate (s).
+    dt : float
+        Step (s), the control period.
 
     Returns
     -------

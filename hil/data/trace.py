@@ -42,8 +42,10 @@ class TraceBuffer:
 
     Parameters
     ----------
-    chunk_rows : rows per chunk handed to the sinks.
-    keep : keep all rows in memory for metrics (the soak run turns it off).
+    chunk_rows : int
+        Rows per chunk handed to the sinks.
+    keep : bool
+        Keep all rows in memory for metrics (the soak run turns it off).
     """
 
     def __init__(self, chunk_rows: int = 250, keep: bool = True) -> None:

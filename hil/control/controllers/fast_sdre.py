@@ -21,10 +21,14 @@ class FastSDRE:
 
     Parameters
     ----------
-    sdc : the plant in SDC form.
-    weights : ``Q``, ``R``, ``S`` of cost (7) and the holding weight.
-    dt : control period (s).
-    horizon : longest ``t_f`` (s) to tabulate up front.
+    sdc : SDCModel
+        The plant in SDC form (11).
+    weights : Weights
+        ``Q``, ``R``, ``S`` of cost (7) and the holding weight.
+    dt : float
+        Control period (s).
+    horizon : float
+        Longest ``t_f`` (s) to tabulate up front.
     """
 
     name = "fast-sdre"
