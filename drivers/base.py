@@ -208,16 +208,20 @@ class DriveBase:
     def _transition(self, call: str) -> DriveState:
         after = TRANSITIONS.get((self._state, call))
         if after is None:
-            raise DriveStateError(f"{self.name} drive: cannot {call} while {self._state.value}")
+            raise self._not_ready(call)
         return after
 
     def _not_ready(self, call: str) -> DriveStateError:
         return DriveStateError(f"{self.name} drive: cannot {call} while {self._state.value}")
 
-    def open(self) -> None:
-        after = self._transition("open")
-        self._open()
+    def _run(self, call: str, action: Callable[[], None]) -> None:
+        """Check ``call`` against the table, do it, then enter the state it leads to."""
+        after = self._transition(call)
+        action()
         self._set_state(after)
+
+    def open(self) -> None:
+        self._run("open", self._open)
 
     def close(self) -> None:
         after = self._transition("close")
@@ -230,14 +234,10 @@ class DriveBase:
                 self._close()
 
     def enable(self) -> None:
-        after = self._transition("enable")
-        self._enable()
-        self._set_state(after)
+        self._run("enable", self._enable)
 
     def disable(self) -> None:
-        after = self._transition("disable")
-        self._disable()
-        self._set_state(after)
+        self._run("disable", self._disable)
 
     def _open(self) -> None:
         pass

@@ -40,9 +40,11 @@ CI_CAN = {"watchdog_timeout": 0.1, "status_timeout": 0.1}
 
 
 class DriveContract:
-    """What every backend must do. Subclasses provide :meth:`drive` and :meth:`hold`."""
+    """What every backend must do. Subclasses provide :meth:`drive` and :meth:`hold`, and
+    ``start`` if their plant does not start at ``X0``."""
 
     __test__ = False
+    start = X0[0]
 
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:
@@ -72,7 +74,7 @@ class DriveContract:
             assert drive.state is DriveState.INACTIVE
             m = drive.read()
             assert isinstance(m, Measurement) and isinstance(m.faults, Fault)
-            assert abs(m.position - X0[0]) < 1e-4
+            assert abs(m.position - self.start) < 1e-4
 
     def test_life_cycle_follows_the_table(self) -> None:
         with self.drive() as drive:
@@ -185,9 +187,10 @@ class TestCanDriveOnVirtualBus(RealTimeCan):
 
 class TestCanDriveOverRemoteBus(RealTimeCan):
     """The CAN drive in this process, python-can-remote's bus server and ``hil emulate`` in two
-    more: the process boundary of a rig."""
+    more: the process boundary of a rig. The emulator starts at the bench's rest position, 0."""
 
     __test__ = True
+    start = 0.0
 
     @pytest.fixture(autouse=True)
     def _rig(self, remote_bus: str) -> Iterator[None]:
@@ -209,12 +212,3 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
         finally:
             with contextlib.suppress(DriveError):
                 drive.close()
-
-    def test_open_gives_a_measurement_near_the_start(self) -> None:
-        """The emulator process starts at the bench's rest position, 0 (not this test's X0)."""
-        with self.drive() as drive:
-            drive.open()
-            assert drive.state is DriveState.INACTIVE
-            m = drive.read()
-            assert isinstance(m, Measurement) and isinstance(m.faults, Fault)
-            assert abs(m.position) < 1e-4

@@ -160,6 +160,20 @@ class Assembly:
     clock: Clock
     design: FastSDRE | None
 
+    def run(self, scenario: Scenario, trace: TraceBuffer, **kwargs: Any) -> LoopResult:
+        """:func:`~hil.bench.loop.run_loop` on this bench (``kwargs``: its callbacks)."""
+        return run_loop(
+            scenario,
+            self.drive,
+            self.estimator_for,
+            self.controller,
+            self.clock,
+            trace,
+            self.supervisor,
+            truth=self.truth,
+            **kwargs,
+        )
+
 
 def drive_kind(name: str) -> DriveKind:
     """The registered drive backend ``name``.
@@ -265,18 +279,8 @@ def run_scenario(
                 rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
                 trace.sinks.append(RerunSink(rec))
             trace.sinks.extend(extra_sinks or [])
-            result = run_loop(
-                scenario,
-                rig.drive,
-                rig.estimator_for,
-                rig.controller,
-                rig.clock,
-                trace,
-                rig.supervisor,
-                truth=rig.truth,
-                on_progress=on_progress,
-                on_stop=signals.defer,  # from the safe stop on, a signal must not cut it short
-            )
+            # From the safe stop on, a signal must not cut it short (on_stop).
+            result = rig.run(scenario, trace, on_progress=on_progress, on_stop=signals.defer)
         supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
         metrics = compute_metrics(
             scenario, rig.controller.name, options.estimator, backend.name, trace, result, rig.design

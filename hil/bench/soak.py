@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from hil.bench.loop import run_loop
 from hil.bench.runner import RunOptions, assemble
 from hil.config import Bench, Move, Scenario
 from hil.data.trace import INDEX, CsvSink, TraceBuffer
@@ -92,16 +91,7 @@ def soak(
         trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=2000))
     rss0 = rss_bytes()
     with threadpool_limits(limits=1), assemble(scenario, RunOptions(), out) as rig:
-        result = run_loop(
-            scenario,
-            rig.drive,
-            rig.estimator_for,
-            rig.controller,
-            rig.clock,
-            trace,
-            rig.supervisor,
-            truth=rig.truth,
-        )
+        result = rig.run(scenario, trace)
     warm = check.rss[min(len(check.rss) - 1, 10)] if check.rss else rss0
     reached = sum(e <= tolerance for e in check.errors)
     return {

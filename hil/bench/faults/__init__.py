@@ -14,14 +14,16 @@ drive knows it, else the measured one) instead of ``t``.
 from __future__ import annotations
 
 import collections
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, cast
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
 from drivers.base import Drive, DriveState, Measurement, PlantHandle, TrueStateSource
 from drivers.plant import Limits, PlantParams
+from drivers.units import FORBID_EXTRA
 from estimators.base import Estimator
 from hil.config import FAULT_KINDS, FaultEvent, Move
 from hil.control import Controller
@@ -88,6 +90,30 @@ class FaultKind:
     def estimate(x: np.ndarray) -> np.ndarray:
         """What the estimator's state becomes."""
         return x
+
+
+def parameters(kind: str, **fields: Any) -> type[DataclassInstance]:
+    """A fault kind's parameters as a frozen, validated dataclass.
+
+    Parameters
+    ----------
+    kind : str
+        The kind's name (names the class).
+    **fields : Any
+        ``name=annotation`` (required) or ``name=(annotation, default)``.
+    """
+    specs: list[Any] = []
+    for name, spec in fields.items():
+        specs.append(
+            (name, spec[0], dataclasses.field(default=spec[1])) if isinstance(spec, tuple) else (name, spec)
+        )
+    title = "".join(part.title() for part in kind.split("-")) + "Params"
+    return dataclasses.make_dataclass(
+        title, specs, frozen=True, namespace={"__pydantic_config__": FORBID_EXTRA}
+    )
+
+
+NO_PARAMETERS = parameters("no")
 
 
 def _overrides(kind: type[FaultKind], hook: str) -> bool:

@@ -2,91 +2,64 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Annotated, ClassVar
+from typing import Annotated
 
 import numpy as np
 
 from drivers.base import Measurement
-from drivers.units import FORBID_EXTRA, quantity
-from hil.bench.faults import Active, FaultKind
+from drivers.units import quantity
+from hil.bench.faults import NO_PARAMETERS, Active, FaultKind, parameters
 from hil.config import FAULT_KINDS
-
-
-@dataclass(frozen=True)
-class NoParams:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
 
 
 @FAULT_KINDS.register("sensor-stuck", "the sensor holds the value it had when the fault began")
 class SensorStuck(FaultKind):
     category = "sensor"
-    Params = NoParams
+    Params = NO_PARAMETERS
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
         return active.anchor
 
 
-@dataclass(frozen=True)
-class Bias:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-    value: Annotated[float, quantity("m")]
-
-
 @FAULT_KINDS.register("sensor-bias", "a constant offset (value, m)")
 class SensorBias(FaultKind):
     category = "sensor"
-    Params = Bias
+    Params = parameters("sensor-bias", value=Annotated[float, quantity("m")])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
         return z + active.event.params["value"]
 
 
-@dataclass(frozen=True)
-class Drift:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-    rate: Annotated[float, quantity("m/s")]
-
-
 @FAULT_KINDS.register("sensor-drift", "an offset growing at rate (m/s) from the fault's start")
 class SensorDrift(FaultKind):
     category = "sensor"
-    Params = Drift
+    Params = parameters("sensor-drift", rate=Annotated[float, quantity("m/s")])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
         return z + active.event.params["rate"] * (m.t - (active.started or 0.0))
 
 
-@dataclass(frozen=True)
-class Noise:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-    std: Annotated[float, quantity("m", ge=0)]
-
-
 @FAULT_KINDS.register("sensor-noise", "extra white noise (std, m)")
 class SensorNoise(FaultKind):
     category = "sensor"
-    Params = Noise
+    Params = parameters("sensor-noise", std=Annotated[float, quantity("m", ge=0)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
         return z + active.event.params["std"] * float(rng.standard_normal())
 
 
-@dataclass(frozen=True)
-class Spikes:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-    amplitude: Annotated[float, quantity("m", ge=0)]
-    probability: Annotated[float, quantity("1", ge=0, le=1)] = 0.05
-
-
 @FAULT_KINDS.register("sensor-spikes", "outliers of +-amplitude (m) with a probability per sample")
 class SensorSpikes(FaultKind):
     category = "sensor"
-    Params = Spikes
+    Params = parameters(
+        "sensor-spikes",
+        amplitude=Annotated[float, quantity("m", ge=0)],
+        probability=(Annotated[float, quantity("1", ge=0, le=1)], 0.05),
+    )
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
@@ -96,16 +69,10 @@ class SensorSpikes(FaultKind):
         return z
 
 
-@dataclass(frozen=True)
-class Quantisation:
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-    step: Annotated[float, quantity("m", ge=0)]
-
-
 @FAULT_KINDS.register("sensor-quantisation", "a coarser resolution (step, m)")
 class SensorQuantisation(FaultKind):
     category = "sensor"
-    Params = Quantisation
+    Params = parameters("sensor-quantisation", step=Annotated[float, quantity("m", ge=0)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:

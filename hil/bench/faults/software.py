@@ -6,15 +6,14 @@ import math
 
 import numpy as np
 
-from hil.bench.faults import FaultKind
-from hil.bench.faults.sensor import NoParams
+from hil.bench.faults import NO_PARAMETERS, FaultKind
 from hil.config import FAULT_KINDS
 
 
 @FAULT_KINDS.register("controller-nan", "the controller's output is NaN")
 class ControllerNaN(FaultKind):
     category = "software"
-    Params = NoParams
+    Params = NO_PARAMETERS
 
     @staticmethod
     def command(u: float) -> float:
@@ -24,7 +23,7 @@ class ControllerNaN(FaultKind):
 @FAULT_KINDS.register("estimator-nan", "the estimator's state is NaN")
 class EstimatorNaN(FaultKind):
     category = "software"
-    Params = NoParams
+    Params = NO_PARAMETERS
 
     @staticmethod
     def estimate(x: np.ndarray) -> np.ndarray:
