@@ -34,6 +34,13 @@ class Estimator(Protocol):
     def state(self) -> np.ndarray:
         """The current estimate ``[x (m), v (m/s), i (A)]``."""
 
+    def brake(self) -> None:
+        """The drive is disabled and its brake holds the stroke: from now on the speed is 0 and
+        the current decays (no more dead reckoning)."""
+
+    def reset(self, z: float) -> None:
+        """Restart at the measured position ``z`` (m), at rest, with no current."""
+
 
 @dataclass(frozen=True)
 class EstimatorSetup:

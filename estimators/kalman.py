@@ -82,6 +82,8 @@ class LinearKF:
         self._K_last = np.zeros(3)
         self.steady = False
         self.steady_after: int | None = None
+        self._braked = False
+        self._decay = math.exp(-params.R * dt / params.L)  # the current's, over one period
 
     def _gain_schedule(self) -> tuple[list[tuple[float, float, float]], list[np.ndarray]]:
         """Gains ``K_n`` and priors ``P_n^-`` (after update n and one prediction) until the gain
@@ -101,6 +103,10 @@ class LinearKF:
         return gains, priors
 
     def predict(self, u: float) -> None:
+        if self._braked:
+            x, _, i = self._values()
+            self._assign((x, 0.0, i * self._decay))
+            return
         if self._full:
             self._u[0, 0] = u
             self._u[1, 0] = self._friction_acceleration(float(self.filter.x[1, 0]))
@@ -126,6 +132,10 @@ class LinearKF:
         return -stribeck_force(self.params, v) * math.tanh(v * 1e3) / self.params.M
 
     def update(self, z: float) -> None:
+        if self._braked:
+            x, _, i = self._values()
+            self._assign((x + self._gain[0] * (z - x), 0.0, i))
+            return
         self._since_update = 0
         if self._full:
             f = self.filter
@@ -168,6 +178,24 @@ class LinearKF:
             return self.filter.x[:, 0]
         return np.array(self._x)
 
+    def _values(self) -> tuple[float, float, float]:
+        x, v, i = self.filter.x[:, 0] if self._full else self._x
+        return float(x), float(v), float(i)
+
+    def _assign(self, state: tuple[float, float, float]) -> None:
+        if self._full:
+            self.filter.x = np.array(state).reshape(3, 1)
+        else:
+            self._x = state
+
+    def brake(self) -> None:
+        self._braked = True
+        x, _, i = self._values()
+        self._assign((x, 0.0, i))
+
+    def reset(self, z: float) -> None:
+        self._assign((z, 0.0, 0.0))
+
 
 def _relative_change(new: np.ndarray, old: np.ndarray) -> float:
     return float(np.abs(new - old).max() / max(np.abs(new).max(), 1e-300))
@@ -197,9 +225,12 @@ class NonlinearUKF:
         ukf.Q = process_noise(q, dt)
         ukf.R = np.array([[r]])
         self.filter = ukf
+        self._P0 = np.diag(P0)
+        self._braked = False
 
     def _fx(self, x: np.ndarray, dt: float, u: float = 0.0) -> np.ndarray:
-        return np.array(self._plant.step((float(x[0]), float(x[1]), float(x[2])), u))
+        state = (float(x[0]), float(x[1]), float(x[2]))
+        return np.array(self._plant.step(state, u, braked=self._braked))
 
     @staticmethod
     def _hx(x: np.ndarray) -> np.ndarray:
@@ -207,13 +238,25 @@ class NonlinearUKF:
 
     def predict(self, u: float) -> None:
         self.filter.predict(u=u)
+        if self._braked:
+            self.filter.x[1] = 0.0
 
     def update(self, z: float) -> None:
         self.filter.update(np.array([z]))
+        if self._braked:
+            self.filter.x[1] = 0.0
 
     @property
     def state(self) -> np.ndarray:
         return self.filter.x
+
+    def brake(self) -> None:
+        self._braked = True
+        self.filter.x[1] = 0.0
+
+    def reset(self, z: float) -> None:
+        self.filter.x = np.array([z, 0.0, 0.0])
+        self.filter.P = self._P0.copy()
 
 
 @ESTIMATORS.register(

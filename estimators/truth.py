@@ -26,6 +26,12 @@ class TrueState:
     def state(self) -> np.ndarray:
         return np.array(self._source.true_state())
 
+    def brake(self) -> None:
+        pass
+
+    def reset(self, z: float) -> None:
+        pass
+
 
 @ESTIMATORS.register("none", "the true state of the simulated drive (no estimator; simulation only)")
 def true_state(setup: EstimatorSetup) -> TrueState:

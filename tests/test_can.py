@@ -230,7 +230,10 @@ def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
     assert m["final_position_error_m"] < 0.2e-3
     can_m = m["can"]
     assert can_m["frames_lost"] == 0 and can_m["rejected"] == {}
-    assert can_m["frames_sent"] >= 3000 and can_m["frames_received"] >= 2900
+    loop = m["loop"]
+    # One command per period run; the periods run and those skipped after stalls make the 3 s.
+    assert loop["steps"] + loop["skipped_periods"] == 3000
+    assert can_m["frames_sent"] >= loop["steps"] and can_m["frames_received"] >= 2900
     # The log decodes with the DBC, frame for frame.
     db = cantools.database.load_file(dbc_path())
     sent = received = 0

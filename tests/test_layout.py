@@ -82,7 +82,7 @@ def test_every_registry_is_populated_from_its_package() -> None:
     assert set(DRIVES.names()) == {"sim", "can"}
     assert set(SCENARIO_KINDS.names()) == {"moves", "passing_car", "open_loop"}
     assert {".csv", ".mat", ".rrd", ".asc", ".blf", "folder"} <= set(READERS.names())
-    assert len(FAULT_KINDS.names()) == 18
+    assert len(FAULT_KINDS.names()) == 19
     for kind in FAULT_KINDS.entries():
         assert kind.factory.category in ("sensor", "timing", "plant", "software"), kind.name
         assert kind.summary
@@ -128,7 +128,8 @@ def test_tests_run_against_the_installed_package() -> None:
     editable = json.loads(direct).get("dir_info", {}).get("editable", False)
     location = Path(hil.__file__).resolve().parent
     if not editable:
-        assert ROOT not in location.parents, location
+        assert location != (ROOT / "hil").resolve(), location  # (a venv may sit inside the checkout)
+        assert "site-packages" in location.parts, location
         assert (location / "default_bench.toml").is_file()
     assert (location / "py.typed").is_file()
     assert (Path(drivers.__file__).parent / "actuator.dbc").is_file()

@@ -116,13 +116,13 @@ def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
 def test_recording_backlog_is_bounded_when_the_loop_has_no_slack(tmp_path):
     """With never any slack, writing still keeps up to within the backlog bound, and every row
     reaches the file in the end."""
-    from hil.data.trace import CsvSink, TraceBuffer
+    from hil.data.trace import COLUMNS, CsvSink, TraceBuffer
 
     trace = TraceBuffer(chunk_rows=50)
     trace.sinks.append(CsvSink(tmp_path / "trace.csv", rows_per_task=25))
     backlog = []
     for k in range(1000):
-        if trace.append((k * 1e-3,) + (0.0,) * 15):
+        if trace.append((k * 1e-3,) + (0.0,) * (len(COLUMNS) - 1)):
             trace.flush()
         trace.drain(lambda: 0.0)  # no slack, ever
         backlog.append(len(trace._pending))

@@ -159,21 +159,21 @@ def test_plant_faults_over_remote_can_are_refused_clearly(tmp_path, remote_bus):
 
 
 @pytest.mark.parametrize(
-    ("name", "kind", "dropout_periods"),
+    ("name", "kind", "dropout_time"),
     [
-        ("fault-sensor-dropout", "sensor-dropout", 10),
+        ("fault-sensor-dropout", "sensor-dropout", 0.02),
         # Its subject is the drive's overcurrent bit: a late status frame must not trip first.
-        ("fault-clutch-release", "drive-fault", 100),
+        ("fault-clutch-release", "drive-fault", 0.1),
     ],
 )
-def test_fault_scenario_on_the_can_drive(tmp_path, name, kind, dropout_periods):
+def test_fault_scenario_on_the_can_drive(tmp_path, name, kind, dropout_time):
     """A sensor fault applied between the CAN drive and the loop, and a plant fault through the
     in-process emulator: detected and safely stopped as on the simulated drive.
 
     The CI bench (100 ms status timeout) and an allowance of 10 ms on detection times stand
     for the CAN path: 1 ms status period, ~2 ms latency p99, stalls of the shared machine."""
     bench = load_bench(ROOT / "tests" / "ci_bench.toml")
-    bench = bench.replace(safety=dataclasses.replace(bench.safety, dropout_periods=dropout_periods))
+    bench = bench.replace(safety=dataclasses.replace(bench.safety, dropout_time=dropout_time))
     scenario = load_scenario(name, bench)
     m = run_scenario(scenario, RunOptions(out=tmp_path, drive="can", bus=f"virtual:{name}")).metrics
     tr = read_trace_csv(tmp_path / "trace.csv")

@@ -20,28 +20,38 @@ class Clock(Protocol):
     def wait_tick(self, k: int) -> float:
         """Block until tick ``k`` (time ``k dt``); return the lateness (s) with which it came."""
 
+    def sleep(self, seconds: float) -> None:
+        """Lose ``seconds`` (a stall: a blocking call, the OS taking the CPU away)."""
+
     def slack(self) -> float:
         """Seconds left before the next tick (``inf`` in virtual time: no deadline)."""
 
 
 class VirtualClock:
-    """Deterministic simulated time: tick ``k`` is at exactly ``k dt``, reached at once."""
+    """Deterministic simulated time: tick ``k`` is at exactly ``k dt``, reached at once, unless a
+    simulated stall (:meth:`sleep`) took the time past it."""
 
     realtime = False
 
     def __init__(self, dt: float) -> None:
         self.dt = dt
         self._k = 0
+        self._late = 0.0  # time (s) a stall has taken beyond tick _k
 
     def start(self) -> None:
         self._k = 0
+        self._late = 0.0
 
     def now(self) -> float:
-        return self._k * self.dt
+        return self._k * self.dt + self._late
 
     def wait_tick(self, k: int) -> float:
-        self._k = k
-        return 0.0
+        lateness = max(self.now() - k * self.dt, 0.0)
+        self._k, self._late = k, lateness
+        return lateness
+
+    def sleep(self, seconds: float) -> None:
+        self._late += seconds
 
     def slack(self) -> float:
         return math.inf
@@ -78,6 +88,9 @@ class RealTimeClock:
         while (now := time.monotonic_ns()) < deadline:
             pass
         return (now - deadline) * 1e-9
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
 
     def slack(self) -> float:
         return (self._next - time.monotonic_ns()) * 1e-9

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from drivers.base import Drive, DriveError, Measurement, TrueStateSource
 from estimators.base import Estimator
 from hil.bench.clock import Clock
-from hil.bench.safety import Supervisor
+from hil.bench.safety import REACQUIRE, Supervisor
 from hil.bench.signals import StopRunError
 from hil.config import Move, Scenario
 from hil.control import Controller
@@ -52,6 +52,7 @@ def run_loop(
     """
     dt = clock.dt
     u_max = scenario.bench.limits.supply_voltage
+    max_stall = scenario.bench.loop.max_stall_s
     n_steps = round(scenario.duration / dt)
     result = LoopResult()
     perf = time.perf_counter_ns
@@ -59,6 +60,7 @@ def run_loop(
     planned: Move | None = None
     u = 0.0
     k = 0
+    t_next = 0.0  # the time of the period after the last one recorded
     wall0 = time.perf_counter()
     nan = math.nan
     moves = scenario.moves
@@ -72,17 +74,37 @@ def run_loop(
         estimator = make_estimator(drive.read())
         drive.enable()
         clock.start()
-        for k in range(n_steps):
+        while k < n_steps:
             lateness = clock.wait_tick(k)
-            if lateness > dt:
+            skipped = 0
+            if lateness >= dt:
+                # Missed ticks, as a real-time target handles them: counted, skipped, and the
+                # loop resumes on the grid at the latest due tick; no burst of replayed periods.
                 result.overruns += 1
+                skipped = min(int(lateness / dt + 1e-9), n_steps - 1 - k)
+                result.skipped_periods += skipped
+                result.longest_stall_s = max(result.longest_stall_s, lateness)
+                k += skipped
+                lateness -= skipped * dt
+                for _ in range(skipped):
+                    estimator.predict(u)  # the drive held u through the skipped periods
+                if lateness + skipped * dt > max_stall and supervisor.state != "braked":
+                    supervisor.trip(
+                        k * dt,
+                        "loop-stall",
+                        f"the loop stalled {(lateness + skipped * dt) * 1e3:.1f} ms, beyond "
+                        f"[loop] max_stall_s = {max_stall * 1e3:g} ms",
+                    )
             t = k * dt
             t0 = perf()
             m = drive.read()
             t1 = perf()
-            if k:
+            if k and not skipped:
                 estimator.predict(u)
-            if supervisor.use_measurement(t, m, float(estimator.state[0])):
+            use = supervisor.use_measurement(t, m, float(estimator.state[0]))
+            if use:
+                if use is REACQUIRE:
+                    estimator.reset(m.position)
                 estimator.update(m.position)
             x_hat = estimator.state
             xh, vh, ih = x_hat.tolist()  # floats for the loop's own checks (numpy scalars are slow)
@@ -116,18 +138,22 @@ def run_loop(
                 braked = True
                 drive.command(0.0)
                 drive.disable()  # the brake holds; the run records the safe state to its end
+                estimator.brake()
             t3 = perf()
             drive.command(u)
             t4 = perf()
             x, v, i = truth.true_state() if truth is not None else (nan, nan, nan)
             i_meas = nan if m.current is None else m.current
-            if trace.append(
-                (t, x, v, i, u, target, m.position, xh, vh, ih, i_meas,
+            full = trace.append(
+                (t, x, v, i, u, target, m.position, xh, vh, ih, skipped, i_meas,
                  lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, u_demand)
-            ):  # fmt: skip
+            )  # fmt: skip
+            k += 1
+            t_next = k * dt
+            if full:
                 trace.flush()
                 if on_progress is not None:
-                    on_progress(k + 1)
+                    on_progress(k)
                 if slack is None:
                     trace.drain()  # virtual time: no deadline, write the chunk now
             if slack is not None:
@@ -146,7 +172,9 @@ def run_loop(
             on_stop()
         # The periods that ran are those recorded (a stop may land before or after a row).
         result.steps = trace.rows
-        _safe_stop(drive, trace, truth, result.steps * dt, planned, estimator)
+        if result.steps and not clock.realtime:
+            clock.wait_tick(round(t_next / dt))  # the last period is integrated before its row
+        _safe_stop(drive, trace, truth, t_next, planned, estimator)
         result.wall_s = time.perf_counter() - wall0
         trace.close()
     result.faults[:0] = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in supervisor.events]
@@ -179,4 +207,4 @@ def _safe_stop(
     except Exception:
         pass
     target = planned.target if planned is not None else nan
-    trace.append((t, *x, 0.0, target, nan, *x_hat, nan, nan, nan, nan, nan, 0.0))
+    trace.append((t, *x, 0.0, target, nan, *x_hat, 0, nan, nan, nan, nan, nan, 0.0))

@@ -23,6 +23,7 @@ from estimators.base import ESTIMATORS, Estimator, EstimatorSetup
 from hil.bench.clock import Clock, RealTimeClock, VirtualClock
 from hil.bench.faults import FaultInjector, FaultyController, FaultyDrive, FaultyEstimator
 from hil.bench.loop import run_loop
+from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
 from hil.bench.signals import stop_on_signals
 from hil.config import Bench, ConfigError, Scenario
@@ -232,7 +233,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
             injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
         except ValueError as exc:
             raise ConfigError(f"{scenario.name}: {exc}") from None
-        drive: Drive = FaultyDrive(backend, injector, clock.now) if scenario.faults else backend
+        drive: Drive = FaultyDrive(backend, injector, clock) if scenario.faults else backend
         if scenario.faults:
             controller = FaultyController(controller, injector)
 
@@ -279,8 +280,10 @@ def run_scenario(
                 rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
                 trace.sinks.append(RerunSink(rec))
             trace.sinks.extend(extra_sinks or [])
-            # From the safe stop on, a signal must not cut it short (on_stop).
-            result = rig.run(scenario, trace, on_progress=on_progress, on_stop=signals.defer)
+            priority = bench.loop.priority if realtime else 0
+            with realtime_priority(priority) as scheduling:
+                # From the safe stop on, a signal must not cut it short (on_stop).
+                result = rig.run(scenario, trace, on_progress=on_progress, on_stop=signals.defer)
         supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
         metrics = compute_metrics(
             scenario, rig.controller.name, options.estimator, backend.name, trace, result, rig.design
@@ -301,6 +304,7 @@ def run_scenario(
                 **backend.can_metrics(),
                 "bus_load": bus_load(backend.config, bench.loop.rate_hz),
             }
+        metrics["loop"]["scheduling"] = scheduling
         metrics["notes"] = list(scenario.notes)
         metrics["recording"] = str(rrd) if rrd is not None else None
         write_json(out / "metrics.json", metrics)

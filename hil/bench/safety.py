@@ -4,8 +4,9 @@ Every period, between the drive and the controller:
 
 - **measurement checks** (before the estimator's update): a sample that is not new (dropout,
   lost status) or implausible (farther than ``spike_gate`` from the estimator's prediction)
-  is not used; the estimator runs on its prediction. More than ``dropout_periods`` stale or
-  ``implausible_periods`` rejected samples in a row is a fault.
+  is not used; the estimator runs on its prediction. No new sample for ``dropout_time`` (by
+  the sample's age, not by loop periods) or ``implausible_periods`` rejected samples in a row
+  is a fault.
 - **command envelope** (after the controller, always): the voltage within the supply; the
   voltage within the current limit (``|u - ke v_hat| <= R clutch_current``, the steady-state
   current bound); and inside ``soft_margin`` of an end stop no voltage that pushes outward.
@@ -28,6 +29,7 @@ The reactions (``[safety]`` of the bench, overridable per scenario):
 
 from __future__ import annotations
 
+import enum
 import math
 from collections import deque
 
@@ -35,6 +37,17 @@ from drivers.base import Fault, Measurement
 from drivers.plant import Limits, PlantParams
 from hil.config import Move, SafetyConfig
 from hil.data.outcome import SafetyEvent
+
+
+class SampleUse(enum.IntEnum):
+    """What the loop does with a sample: reject it, use it, or restart the estimator on it."""
+
+    REJECT = 0
+    USE = 1
+    REACQUIRE = 2
+
+
+REACQUIRE = SampleUse.REACQUIRE
 
 #: Drive fault bits that trip the supervisor.
 TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP
@@ -55,7 +68,7 @@ class Supervisor:
         self.stale_samples = 0
         self.envelope_clamps = 0
         self._last_t: float | None = None
-        self._stale = 0
+        self.reacquired = 0  # times the gate took a sample again after persistent rejection
         self._implausible = 0
         window = max(2, round(config.stall_time / dt))
         self._stall_window = window
@@ -91,19 +104,32 @@ class Supervisor:
         self.events.append(SafetyEvent(t, kind, cause, reaction))
         return reaction
 
-    def use_measurement(self, t: float, m: Measurement, x_pred: float) -> bool:
-        """Checks a sample before the estimator's update; ``False``: do not use it."""
+    def use_measurement(self, t: float, m: Measurement, x_pred: float) -> SampleUse:
+        """Checks a sample before the estimator's update.
+
+        Staleness is judged by the sample's age in time, not by loop periods: a period the loop
+        skipped after a stall costs no freshness. Once braked, samples rejected
+        ``implausible_periods`` times in a row are taken again (``REACQUIRE``: the estimator
+        restarts there), so an estimate that drifted while the sensor was lost cannot lock the
+        gate shut.
+        """
         if self._last_t is not None and m.t <= self._last_t:
-            self._stale += 1
             self.stale_samples += 1
-            if self._stale > self.config.dropout_periods and self.state == "normal":
-                self.trip(t, "sensor-dropout", f"no new position sample for {self._stale} periods", True)
-            return False
+            age = t - self._last_t
+            if age > self.config.dropout_time + 1e-9 and self.state == "normal":
+                self.trip(t, "sensor-dropout", f"no new position sample for {age * 1e3:.1f} ms", True)
+            return SampleUse.REJECT
         self._last_t = m.t
-        self._stale = 0
-        if not math.isfinite(m.position) or abs(m.position - x_pred) > self.config.spike_gate:
+        if not math.isfinite(m.position):
+            self.rejected_samples += 1
+            return SampleUse.REJECT
+        if abs(m.position - x_pred) > self.config.spike_gate:
             self._implausible += 1
             self.rejected_samples += 1
+            if self.state == "braked" and self._implausible >= self.config.implausible_periods:
+                self._implausible = 0
+                self.reacquired += 1
+                return SampleUse.REACQUIRE
             if self._implausible > self.config.implausible_periods and self.state == "normal":
                 self.trip(
                     t,
@@ -112,10 +138,10 @@ class Supervisor:
                     "from the prediction",
                     True,
                 )
-            return False
+            return SampleUse.REJECT
         self._implausible = 0
         self._stall_z.append(m.position)
-        return True
+        return SampleUse.USE
 
     def check_plant(self, t: float, m: Measurement, u_applied: float, supply: float) -> None:
         """Drive fault bits, overcurrent, stall. Call once per period while normal."""

@@ -36,12 +36,20 @@ class LoopConfig:
         Control rate (Hz).
     spin_s : float
         Busy-wait before each real-time tick (s).
+    max_stall_s : float
+        A tick later than this (s) is a fault (``loop-stall``, safe stop); shorter stalls are
+        overruns: counted, skipped, and the loop resumes on the grid.
+    priority : int
+        Real-time priority (SCHED_FIFO, 1-99, with the memory locked); 0 for the ordinary
+        scheduler. Where the OS refuses it, the run says so in one line and goes on.
     """
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    rate_hz: Annotated[float, quantity("Hz", gt=0)] = 1000.0
+    rate_hz: Annotated[float, quantity("Hz", gt=0, le=100e3)] = 1000.0
     spin_s: Annotated[float, quantity("s", ge=0)] = 200e-6
+    max_stall_s: Annotated[float, quantity("s", gt=0)] = 0.05
+    priority: Annotated[int, Field(strict=True, ge=0, le=99)] = 0
 
     @property
     def dt(self) -> float:
@@ -209,8 +217,9 @@ class SafetyConfig:
 
     Attributes
     ----------
-    dropout_periods : int
-        Stale position samples in a row before sensor loss is a fault.
+    dropout_time : float
+        No new position sample for longer than this (s) is sensor loss, a fault. Judged by the
+        sample's age, so a stall of the loop (skipped periods) does not count.
     spike_gate : float
         A sample this far (m) from the estimator's prediction is rejected.
     implausible_periods : int
@@ -233,7 +242,7 @@ class SafetyConfig:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    dropout_periods: Annotated[int, count(ge=1)] = 10
+    dropout_time: Annotated[float, quantity("s", gt=0)] = 0.02
     spike_gate: Annotated[float, quantity("m", gt=0)] = 2e-3
     implausible_periods: Annotated[int, count(ge=1)] = 20
     stall_time: Annotated[float, quantity("s", gt=0)] = 0.1

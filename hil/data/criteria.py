@@ -1,7 +1,9 @@
 """Pass/fail: a scenario's ``[criteria]`` checked against its run.
 
 A scenario that states no criteria is held to the implicit ones: the run reaches its end and
-no fault is detected. Every run must reach its end (an interrupted run fails).
+no fault is detected. Every run must reach its end (an interrupted run fails); a safe stop
+counts as an end only when the scenario expects a fault (``fault_detected``), and a detected
+fault of another kind fails the run whatever the other criteria say.
 """
 
 from __future__ import annotations
@@ -54,14 +56,23 @@ def evaluate_criteria(
     pos = col["x"] if has_truth else col["x_meas"]
     cur = col["i"] if has_truth else col["i_meas"]
     first_fault = events[0].t if events else math.inf
+    expects_fault = c.fault_detected is not None
     checks = [
         _check(
             "run reaches its end",
             result.reason,
-            "completed or safe stop",
-            result.reason == "completed" or result.reason.startswith("safe stop"),
+            "completed" + (" or safe stop" if expects_fault else ""),
+            result.reason == "completed" or (expects_fault and result.reason.startswith("safe stop")),
         )
     ]
+    if not c.no_fault:
+        # Explicit criteria do not excuse a fault the scenario did not ask for.
+        unexpected = [
+            e.kind
+            for e in events
+            if not (c.fault_detected in ("any", e.kind) or (expects_fault and e.kind == "retreat-done"))
+        ] + result.faults[len(events) :]
+        checks.append(_check("unexpected faults", unexpected, [], not unexpected))
 
     def at(time: float) -> int:
         return int(np.argmin(np.abs(t - time)))

@@ -24,7 +24,12 @@ class LoopResult:
     steps : int
         Periods recorded.
     overruns : int
-        Real-time ticks later than one period.
+        Ticks that came one period or more late (each is skipped to the latest due tick).
+    skipped_periods : int
+        Periods skipped after late ticks (no row: the trace's ``t`` jumps; ``skipped`` says by
+        how many).
+    longest_stall_s : float
+        The latest tick (s).
     reason : str
         ``"completed"``, ``"safe stop: ..."``, ``"interrupted (...)"``, ``"drive fault: ..."``
         or ``"error: ..."``.
@@ -40,6 +45,8 @@ class LoopResult:
 
     steps: int = 0
     overruns: int = 0
+    skipped_periods: int = 0
+    longest_stall_s: float = 0.0
     reason: str = "completed"
     faults: list[str] = field(default_factory=list)
     wall_s: float = 0.0

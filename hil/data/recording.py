@@ -11,6 +11,7 @@ Entity paths (stable; build your own views on them), all on the duration timelin
 ``/target/x``          the move's target (m)
 ``/loop/jitter_us``    tick lateness
 ``/loop/step_time_us`` read -> command time of the period
+``/loop/skipped``      periods skipped before this one (a stall)
 =====================  ==========================================================
 
 Rows reach the recording in chunks through :class:`RerunSink` (``send_columns``, one call per
@@ -54,6 +55,7 @@ ENTITIES: dict[str, str] = {
     "/target/x": "target",
     "/loop/jitter_us": "jitter_us",
     "/loop/step_time_us": "step_us",
+    "/loop/skipped": "skipped",
 }
 
 

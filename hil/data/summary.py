@@ -50,7 +50,9 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
     rows += [
         (
             "loop",
-            f"{loop['steps']} steps at {loop['rate_hz']:g} Hz, {loop['overruns']} overruns, jitter "
+            f"{loop['steps']} steps at {loop['rate_hz']:g} Hz, {loop['overruns']} overruns "
+            f"({loop['skipped_periods']} periods skipped, longest stall "
+            f"{loop['longest_stall_ms']:.3g} ms), jitter "
             + _triple(loop["jitter_p50_us"], loop["jitter_p99_us"], loop["jitter_max_us"]),
         ),
         (
@@ -62,6 +64,9 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         ),
         ("wall time", _fmt(m["wall_s"], "s", digits=3)),
     ]
+    scheduling = loop.get("scheduling") or {}
+    if scheduling.get("note"):
+        rows.append(("scheduling", scheduling["note"]))
     for fault in m["faults"]:
         rows.append(("FAULT", fault))
     for c in m.get("criteria", []):

@@ -20,8 +20,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
-#: Columns of ``trace.csv`` (SI units: s, m, m/s, A, V, m, m, m, m/s, A).
-TRACE_COLUMNS = ("t", "x", "v", "i", "u", "target", "x_meas", "x_hat", "v_hat", "i_hat")
+#: Columns of ``trace.csv`` (SI units: s, m, m/s, A, V, m, m, m, m/s, A; ``skipped``: periods
+#: the loop skipped before this one, after a stall).
+TRACE_COLUMNS = ("t", "x", "v", "i", "u", "target", "x_meas", "x_hat", "v_hat", "i_hat", "skipped")
 #: Extra per-period columns kept for metrics and the recording.
 EXTRA_COLUMNS = ("i_meas", "jitter_us", "step_us", "estimator_us", "controller_us", "u_demand")
 COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, cast
 
@@ -25,6 +24,7 @@ from drivers.base import Drive, DriveState, Measurement, PlantHandle, TrueStateS
 from drivers.plant import Limits, PlantParams
 from drivers.units import FORBID_EXTRA
 from estimators.base import Estimator
+from hil.bench.clock import Clock
 from hil.config import FAULT_KINDS, FaultEvent, Move
 from hil.control import Controller
 
@@ -90,6 +90,11 @@ class FaultKind:
     def estimate(x: np.ndarray) -> np.ndarray:
         """What the estimator's state becomes."""
         return x
+
+    @staticmethod
+    def stall(params: dict[str, float]) -> float:
+        """Time (s) the loop loses when the event starts (a blocking call)."""
+        return 0.0
 
 
 def parameters(kind: str, **fields: Any) -> type[DataclassInstance]:
@@ -164,9 +169,10 @@ class FaultInjector:
                 return a
         return None
 
-    def update(self, t: float, position: float) -> None:
-        """Start and end events at time ``t`` (position: for triggers)."""
+    def update(self, t: float, position: float) -> list[Active]:
+        """Start and end events at time ``t`` (position: for triggers); returns those started."""
         changed = False
+        started = []
         for a in self.events:
             e = a.event
             if a.started is None:
@@ -179,6 +185,7 @@ class FaultInjector:
                 if hit:
                     a.started = t
                     a.anchor = position
+                    started.append(a)
                     self.log.append((t, e.kind, "start"))
                     changed |= self.kinds[e.kind].category == "plant"
             elif not a.ended and t >= a.started + e.duration - 1e-12:
@@ -187,6 +194,7 @@ class FaultInjector:
                 changed |= self.kinds[e.kind].category == "plant"
         if changed:
             self._apply_plant()
+        return started
 
     def _apply_plant(self) -> None:
         assert self.plant is not None and self._nominal is not None
@@ -202,12 +210,12 @@ class FaultInjector:
 class FaultyDrive:
     """A :class:`~drivers.base.Drive` with the scenario's faults between it and the loop."""
 
-    def __init__(self, drive: Drive, injector: FaultInjector, now: Callable[[], float]) -> None:
+    def __init__(self, drive: Drive, injector: FaultInjector, clock: Clock) -> None:
         self.inner = drive
         self.injector = injector
         self.name = drive.name
         self.interface = drive.interface
-        self._now = now
+        self._clock = clock
         self._truth = drive if isinstance(drive, TrueStateSource) else None
         self._history: collections.deque[Measurement] = collections.deque(maxlen=2000)
         self._last: Measurement | None = None
@@ -234,7 +242,11 @@ class FaultyDrive:
     def read(self) -> Measurement:
         m = self.inner.read()
         inj = self.injector
-        inj.update(self._now(), self._truth.true_state()[0] if self._truth is not None else m.position)
+        position = self._truth.true_state()[0] if self._truth is not None else m.position
+        for a in inj.update(self._clock.now(), position):
+            lost = inj.kinds[a.event.kind].stall(a.event.params)
+            if lost:
+                self._clock.sleep(lost)  # the read blocks: the loop stalls
         self._history.append(m)
         m = self._timing(m)
         m = self._sensor(m)
@@ -304,6 +316,12 @@ class FaultyEstimator:
 
     def update(self, z: float) -> None:
         self.inner.update(z)
+
+    def brake(self) -> None:
+        self.inner.brake()
+
+    def reset(self, z: float) -> None:
+        self.inner.reset(z)
 
     @property
     def state(self) -> np.ndarray:

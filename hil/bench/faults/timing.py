@@ -63,3 +63,13 @@ class SensorDropout(FaultKind):
     @staticmethod
     def drops(params: dict[str, float], rng: np.random.Generator) -> bool:
         return True
+
+
+@FAULT_KINDS.register("loop-stall", "the loop loses stall (s) once, as a blocking call or the OS would")
+class LoopStall(FaultKind):
+    category = "timing"
+    Params = parameters("loop-stall", stall=Annotated[float, quantity("s", gt=0)])
+
+    @staticmethod
+    def stall(params: dict[str, float]) -> float:
+        return params["stall"]

@@ -1,0 +1,65 @@
+"""Optional real-time scheduling of the control process: SCHED_FIFO and locked memory.
+
+On a PREEMPT_RT PC this is what keeps the 1 kHz loop's jitter down; on a shared VM it
+measured no gain here (ticks late by more than 1 ms a few times in 5,000 with or without it),
+so the bench never depends on it: the missed-tick policy of :mod:`hil.bench.loop` is what
+makes a loaded machine safe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import os
+from collections.abc import Iterator
+from typing import Any
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int) -> Iterator[dict[str, Any]]:
+    """Run the block at SCHED_FIFO ``priority`` with the memory locked, where the OS allows;
+    the ordinary scheduler is restored after it. Yields what was applied, for ``metrics.json``:
+    ``priority``, ``scheduler``, ``memory_locked`` and a one-line ``note`` where refused.
+
+    Parameters
+    ----------
+    priority : int
+        1-99; 0 asks for nothing.
+    """
+    report: dict[str, Any] = {
+        "priority": priority,
+        "scheduler": "ordinary",
+        "memory_locked": False,
+        "note": None,
+    }
+    if priority <= 0:
+        yield report
+        return
+    previous = None
+    notes = []
+    try:
+        previous = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        report["scheduler"] = "SCHED_FIFO"
+    except (AttributeError, OSError) as exc:
+        previous = None
+        notes.append(f"SCHED_FIFO refused ({exc})")
+    libc_name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(libc_name, use_errno=True) if libc_name else None
+    if libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        report["memory_locked"] = True
+    else:
+        notes.append(f"mlockall refused ({os.strerror(ctypes.get_errno()) if libc else 'no libc'})")
+    if notes:
+        report["note"] = "; ".join(notes) + ": running on the ordinary scheduler"
+    try:
+        yield report
+    finally:
+        if report["memory_locked"] and libc is not None:
+            libc.munlockall()
+        if previous is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, previous[0], previous[1])
