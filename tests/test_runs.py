@@ -52,8 +52,12 @@ def test_shorter_tf_costs_more_voltage_and_energy(tmp_path):
 def test_open_loop_scenario_matches_reference(tmp_path):
     m, tr, _ = run(tmp_path, "paper-open-loop")
     assert m["controller"] == "open-loop"
-    ref = open_loop_step(-24.0, 0.1, 3.0)(tr["t"][:-1])
-    assert np.max(np.abs(tr["x"][:-1] - ref[0])) < 10e-6
+    ref = open_loop_step(-24.0, 0.1, 3.0)(tr["t"])
+    # Every row, the last (t = 3 s, the stop) too: the plant is advanced over the last period
+    # before the safe-stop row is recorded.
+    assert tr["t"][-1] == 3.0
+    assert np.max(np.abs(tr["x"] - ref[0])) < 10e-6
+    assert abs(tr["x"][-1] - ref[0][-1]) < 1e-6
     assert np.all(tr["u"][:-1] == -24.0) and tr["u"][-1] == 0.0
 
 
@@ -202,7 +206,7 @@ def test_realtime_run_counts_jitter(tmp_path):
         "[limits]\nsupply_voltage = 100.0\n[[moves]]\nt = 0\ntarget = 0.09\ntf = 0.25\n"
     )
     m, _tr, _ = run(tmp_path, str(scenario), "--realtime")
-    assert m["loop"]["steps"] == 300
+    assert m["loop"]["steps"] + m["loop"]["skipped_periods"] == 300  # the loop's own count
     assert m["loop"]["jitter_max_us"] >= m["loop"]["jitter_p99_us"] >= m["loop"]["jitter_p50_us"] >= 0
     assert m["tf_s"] == 0.25
 

@@ -13,6 +13,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from hil.bench.runner import RunOptions, assemble
+from hil.bench.signals import stop_on_signals
 from hil.config import Bench, Move, Scenario
 from hil.data.trace import INDEX, CsvSink, TraceBuffer
 
@@ -90,8 +91,13 @@ def soak(
     if write_trace:
         trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=2000))
     rss0 = rss_bytes()
-    with threadpool_limits(limits=1), assemble(scenario, RunOptions(), out) as rig:
-        result = rig.run(scenario, trace)
+    # SIGTERM or Ctrl-C ends the soak through the loop's safe stop; its report is still written.
+    with (
+        stop_on_signals() as signals,
+        threadpool_limits(limits=1),
+        assemble(scenario, RunOptions(), out) as rig,
+    ):
+        result = rig.run(scenario, trace, on_stop=signals.defer)
     warm = check.rss[min(len(check.rss) - 1, 10)] if check.rss else rss0
     reached = sum(e <= tolerance for e in check.errors)
     return {

@@ -7,7 +7,7 @@ import sys
 import click
 
 from drivers.base import DriveError
-from hil.cli.options import main
+from hil.cli.options import bad_input_exits_2, main
 
 
 @main.command()
@@ -21,6 +21,7 @@ from hil.cli.options import main
     default=None,
     help="Instead: a CAN exchange over remote for this long.",
 )
+@bad_input_exits_2
 def perf(seconds: float, repeats: int, runs: int, can_seconds: float | None) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
     from hil.bench.perf import can_benchmark, run_benchmarks

@@ -97,7 +97,8 @@ def compute_metrics(
         tf = scenario.duration
         final_error = None
     else:
-        tf = scenario.moves[0].tf
+        # Both of the last move (the state the run ends in); each move has its own in "moves".
+        tf = last["tf_s"] if last else scenario.moves[0].tf
         final_error = last["final_position_error_m"] if last else None
     body = slice(0, max(len(t) - 1, 0))  # the final row is the stop, not a period
     jit = _percentiles(col["jitter_us"][body])

@@ -8,6 +8,7 @@ import can
 import numpy as np
 
 from drivers.can_protocol import COMMAND, STATUS, database, decode
+from hil.config import load_bench
 from hil.config.toml import ConfigError
 from hil.data.readers import READERS, Table
 
@@ -25,12 +26,12 @@ def read_can_log(path: Path) -> Table:
     cur: list[float] = []
     t_cmd: list[float] = []
     volts: list[float] = []
+    ids = load_bench().can  # the IDs of the bench in force ([can] node_id and base IDs)
     for msg in can.LogReader(str(path)):
-        base = msg.arbitration_id & ~0x7F  # node IDs occupy the low 7 bits
-        if base == command.frame_id and len(msg.data) == command.length:
+        if msg.arbitration_id == ids.command_id and len(msg.data) == command.length:
             t_cmd.append(msg.timestamp)
             volts.append(decode(command, bytes(msg.data))["voltage_setpoint"])
-        elif base == status.frame_id and len(msg.data) == status.length:
+        elif msg.arbitration_id == ids.status_id and len(msg.data) == status.length:
             values = decode(status, bytes(msg.data))
             t.append(msg.timestamp)
             pos.append(values["position"])

@@ -1,0 +1,145 @@
+"""A loop that survives stalls: missed ticks skipped and counted, no false sensor fault, a stall
+past ``[loop] max_stall_s`` a safe stop; verdicts that tell the truth; an estimator that
+knows the brake holds. Tolerances come from the loop's own configuration and counts."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import hil_process
+
+from hil.bench.runner import RunOptions, run_scenario
+from hil.config import load_bench, load_scenario
+from hil.data.trace import read_trace_csv
+
+STALL_SCENARIO = """
+description = "paper-tf3 with a stall of the loop at 1 s"
+duration = 3.5
+initial_state = [0.1, 0.0, 2.5]
+[limits]
+supply_voltage = 100.0
+[loop]
+max_stall_s = {max_stall}
+[[moves]]
+t = 0.0
+target = 0.0
+tf = 3.0
+[[faults]]
+kind = "loop-stall"
+t = 1.0
+stall = {stall}
+[criteria]
+final_error_max = 0.5e-3
+"""
+
+
+def stall_run(tmp_path: Path, stall: float, max_stall: float = 0.05) -> tuple[dict, dict]:
+    path = tmp_path / "stall.toml"
+    path.write_text(STALL_SCENARIO.format(stall=stall, max_stall=max_stall))
+    scenario = load_scenario(str(path), load_bench())
+    outcome = run_scenario(scenario, RunOptions(out=tmp_path / "run", record=False))
+    return outcome.metrics, read_trace_csv(tmp_path / "run" / "trace.csv")
+
+
+def test_a_stall_below_the_limit_is_skipped_counted_and_harmless(tmp_path):
+    m, tr = stall_run(tmp_path, stall=0.030)
+    loop = m["loop"]
+    assert m["end_reason"] == "completed" and m["safety"]["events"] == []
+    assert m["passed"], m["criteria"]
+    # The read at 1 s blocks 30 ms: the next tick comes 29 ms late, and 29 periods are skipped.
+    assert loop["overruns"] == 1 and loop["skipped_periods"] == 29
+    assert loop["longest_stall_ms"] == pytest.approx(29.0)
+    assert loop["steps"] + loop["skipped_periods"] == 3500
+    # The trace keeps its true times: one jump of 30 periods, flagged by ``skipped``.
+    jumps = np.flatnonzero(np.diff(tr["t"]) > 1.5e-3)
+    assert len(jumps) == 1 and tr["skipped"][jumps[0] + 1] == 29
+    assert tr["t"][jumps[0] + 1] - tr["t"][jumps[0]] == pytest.approx(0.030)
+
+
+def test_a_stall_past_max_stall_s_is_a_safe_stop_that_names_the_loop(tmp_path):
+    m, tr = stall_run(tmp_path, stall=0.080)
+    events = m["safety"]["events"]
+    assert [e["kind"] for e in events] == ["loop-stall"] and "79.0 ms" in events[0]["cause"]
+    assert m["end_reason"].startswith("safe stop: loop-stall")
+    assert not m["passed"]  # the scenario does not expect a fault
+    after = tr["u"][tr["t"] >= events[0]["t"] - 1e-9]
+    assert np.all(after == 0.0)
+
+
+def realtime_scenario(tmp_path: Path, max_stall: float) -> Path:
+    path = tmp_path / "rt.toml"
+    path.write_text(
+        'description = "real-time move for stall tests"\nduration = 3.0\ninitial_state = [0.1, 0.0, 2.5]\n'
+        f"[limits]\nsupply_voltage = 100.0\n[loop]\nmax_stall_s = {max_stall}\n"
+        "[[moves]]\nt = 0.0\ntarget = 0.0\ntf = 2.5\n"
+    )
+    return path
+
+
+def stop_and_continue(tmp_path: Path, pause: float, max_stall: float) -> dict:
+    """SIGSTOP a real-time ``hil run`` mid-move for ``pause`` s, then SIGCONT it."""
+    out = tmp_path / "run"
+    proc = hil_process("run", str(realtime_scenario(tmp_path, max_stall)), "--realtime", "--out", str(out))
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        trace = out / "trace.csv"
+        if trace.exists() and trace.stat().st_size > 20_000:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGSTOP)
+    time.sleep(pause)
+    proc.send_signal(signal.SIGCONT)
+    _, stderr = proc.communicate(timeout=60)
+    assert "Traceback" not in stderr, stderr
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_sigstop_of_the_bench_for_30_ms_is_an_overrun_not_a_fault(tmp_path):
+    # max_stall_s far above the pause: on a loaded machine SIGCONT itself may come late.
+    m = stop_and_continue(tmp_path, 0.030, max_stall=1.0)
+    loop = m["loop"]
+    assert m["end_reason"] == "completed", m["faults"]
+    assert m["safety"]["events"] == []
+    assert loop["overruns"] >= 1 and loop["longest_stall_ms"] >= 30.0
+    assert loop["steps"] + loop["skipped_periods"] == 3000
+
+
+def test_sigstop_past_max_stall_s_ends_in_the_safe_stop(tmp_path):
+    m = stop_and_continue(tmp_path, 0.300, max_stall=0.1)
+    kinds = [e["kind"] for e in m["safety"]["events"]]
+    assert kinds[0] == "loop-stall", m["safety"]["events"]
+    assert m["end_reason"].startswith("safe stop: loop-stall")
+
+
+def test_the_estimator_reacquires_after_the_sensor_returns(tmp_path):
+    """fault-sensor-dropout: the brake engages during the dropout; afterwards the estimate must
+    follow the braked stroke (speed 0) and the gate take the returned sensor again."""
+    scenario = load_scenario("fault-sensor-dropout", load_bench())
+    m = run_scenario(scenario, RunOptions(out=tmp_path, record=False)).metrics
+    tr = read_trace_csv(tmp_path / "trace.csv")
+    braked = tr["t"] >= m["safety"]["events"][0]["t"] + 0.01
+    assert np.all(tr["v_hat"][braked] == 0.0)  # the brake holds: no dead reckoning
+    back = tr["t"] >= 2.1  # the sensor returns at 2 s
+    assert np.max(np.abs(tr["x_hat"][back] - tr["x"][back])) < 50e-6
+    # Rejections after the return stop within implausible_periods.
+    assert m["safety"]["rejected_samples"] <= scenario.bench.safety.implausible_periods + 1
+
+
+def test_explicit_criteria_do_not_excuse_an_unexpected_fault(tmp_path):
+    path = tmp_path / "nan.toml"
+    path.write_text(
+        'description = "a NaN nobody expects"\nduration = 2.0\ninitial_state = [0.1, 0.0, 2.5]\n'
+        "[limits]\nsupply_voltage = 100.0\n[[moves]]\ntarget = 0.0\ntf = 1.5\n"
+        '[[faults]]\nkind = "controller-nan"\nt = 0.5\n[criteria]\npeak_voltage_max = 200.0\n'
+    )
+    m = run_scenario(
+        load_scenario(str(path), load_bench()), RunOptions(out=tmp_path / "r", record=False)
+    ).metrics
+    failed = {c["criterion"] for c in m["criteria"] if not c["passed"]}
+    assert failed == {"run reaches its end", "unexpected faults"}
+    assert not m["passed"]
