@@ -175,6 +175,106 @@ def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.n
     return E[:3, :3], E[:3, 3], E[:3, 4]
 
 
+#: The energy integrals of a step, as quadratic forms of ``z = [x, v, i, u, a]`` (u and the
+#: held acceleration a are constant over the step): delivered u i, copper R i^2, screw loss
+#: (ke - kf) v i, viscous beta v^2, work against the held force -M a v.
+ENERGY_TERMS = ("delivered", "copper", "screw", "viscous", "held")
+
+
+def energy_weights(p: PlantParams, h: float) -> np.ndarray:
+    """``W[n]`` (5, 5) with ``integral_0^h q_n(z(t)) dt = z(0)^T W[n] z(0)`` for each term of
+    :data:`ENERGY_TERMS`, exact for the linear part with ``u`` and ``a`` held (Van Loan's
+    ``expm([[-Ab^T, C], [0, Ab]] h)``)."""
+    A1, B = linear_matrices(p)
+    Ab = np.zeros((5, 5))
+    Ab[:3, :3] = A1
+    Ab[:3, 3] = B[:, 0]
+    Ab[1, 4] = 1.0
+    v, i, u, a = 1, 2, 3, 4  # indices in z = [x, v, i, u, a]
+
+    def sym(j: int, k: int, c: float) -> np.ndarray:
+        C = np.zeros((5, 5))
+        C[j, k] += 0.5 * c
+        C[k, j] += 0.5 * c
+        return C
+
+    forms = [sym(u, i, 1.0), sym(i, i, p.R), sym(v, i, p.ke - p.kf), sym(v, v, p.beta), sym(a, v, -p.M)]
+    W = np.empty((len(forms), 5, 5))
+    for n, C in enumerate(forms):
+        big = np.zeros((10, 10))
+        big[:5, :5] = -Ab.T
+        big[:5, 5:] = C
+        big[5:, 5:] = Ab
+        F = scipy.linalg.expm(big * h)
+        W[n] = F[5:, 5:].T @ F[:5, 5:]
+    return W
+
+
+class EnergyLedger:
+    """The energy flows of the model as integrated, exact over every (sub-)step (J).
+
+    ``delivered = copper + screw + friction + load + impact + stored change``, where
+    ``screw`` is ``(ke - kf) int v i dt`` (with Table 1's ke != kf the screw turns only kf/ke of
+    the converted power into motion), ``friction`` the viscous, Coulomb/Stribeck and clutch-slip
+    work, ``load`` the work against an external force, and ``impact`` the kinetic energy an end
+    stop, the brake or a stop at a zero crossing takes at once.
+    """
+
+    def __init__(self, p: PlantParams, x0: tuple[float, float, float]) -> None:
+        self.p = p
+        self.totals = dict.fromkeys((*ENERGY_TERMS, "load", "impact"), 0.0)
+        self._start = x0
+        self._weights: dict[float, np.ndarray] = {}
+
+    def replant(self, p: PlantParams) -> None:
+        """The plant changed (a fault): integrate its energies from now on."""
+        self.p = p
+        self._weights.clear()
+
+    def smooth(self, h: float, z: tuple[float, float, float, float, float], dx: float, load: float) -> None:
+        """A step of length ``h`` from ``z = (x, v, i, u, a)`` that moved ``dx`` (m)."""
+        W = self._weights.get(h)
+        if W is None:
+            W = self._weights[h] = energy_weights(self.p, h)
+        zz = np.asarray(z)
+        for name, value in zip(ENERGY_TERMS, (W @ zz) @ zz, strict=True):
+            self.totals[name] += float(value)
+        self.totals["load"] += load * dx
+
+    def stuck(self, h: float, i0: float, u: float) -> None:
+        """A step of length ``h`` at rest: ``L i' = u - R i`` in closed form."""
+        p = self.p
+        a, T = u / p.R, p.L / p.R
+        e1, e2 = -math.expm1(-h / T), -math.expm1(-2 * h / T)
+        d = i0 - a
+        int_i = a * h + d * T * e1
+        int_i2 = a * a * h + 2 * a * d * T * e1 + d * d * T / 2 * e2
+        self.totals["delivered"] += u * int_i
+        self.totals["copper"] += p.R * int_i2
+
+    def impact(self, v_before: float, v_after: float) -> None:
+        """Speed taken away at once (an end stop, the brake, a stop at zero)."""
+        self.totals["impact"] += 0.5 * self.p.M * (v_before * v_before - v_after * v_after)
+
+    def report(self, x_end: tuple[float, float, float]) -> dict[str, float]:
+        """The totals (J), the change of stored energy and the balance's residual."""
+        p, (_, v0, i0), (_, v1, i1) = self.p, self._start, x_end
+        t = self.totals
+        stored = 0.5 * p.L * (i1 * i1 - i0 * i0) + 0.5 * p.M * (v1 * v1 - v0 * v0)
+        friction = t["viscous"] + t["held"] - t["load"]
+        out = {
+            "delivered_j": t["delivered"],
+            "copper_j": t["copper"],
+            "screw_loss_j": t["screw"],
+            "friction_j": friction,
+            "load_work_j": t["load"],
+            "impact_j": t["impact"],
+            "stored_change_j": stored,
+        }
+        out["residual_j"] = t["delivered"] - sum(v for k, v in out.items() if k != "delivered_j")
+        return out
+
+
 class _Step:
     """One precomputed ZOH step as plain floats: a 3x3 product in Python beats numpy here."""
 
@@ -213,6 +313,7 @@ class PlantIntegrator:
         self.substeps = substeps
         self._full = _Step(params, dt)
         self._sub = _Step(params, dt / substeps)
+        self.ledger: EnergyLedger | None = None  # set to account for energy (costs ~5 us a step)
 
     def step(
         self,
@@ -245,18 +346,20 @@ class PlantIntegrator:
         While stuck the current relaxes monotonically towards ``u / R``, so the drive force
         stays within the breakaway force for the whole step if it does at both ends.
         """
-        pos, _, i = x
+        pos, v, i = x
         i_next = s.decay * i + s.gain * u
-        if braked:
-            return (pos, 0.0, i_next)
-        p, lim = self.p, self.limits
-        for current in (i, i_next):
-            force = p.kf * min(max(current, -lim.clutch_current), lim.clutch_current) - load_force
-            held_by_stop = (pos <= lim.stroke_min and force <= 0.0) or (
-                pos >= lim.stroke_max and force >= 0.0
-            )
-            if abs(force) > p.Fm and not held_by_stop:
-                return None
+        if not braked:
+            p, lim = self.p, self.limits
+            for current in (i, i_next):
+                force = p.kf * min(max(current, -lim.clutch_current), lim.clutch_current) - load_force
+                held_by_stop = (pos <= lim.stroke_min and force <= 0.0) or (
+                    pos >= lim.stroke_max and force >= 0.0
+                )
+                if abs(force) > p.Fm and not held_by_stop:
+                    return None
+        if self.ledger is not None:
+            self.ledger.impact(v, 0.0)
+            self.ledger.stuck(s.h, i, u)
         return (pos, 0.0, i_next)
 
     def _smooth_step(
@@ -274,6 +377,8 @@ class PlantIntegrator:
             or not self.limits.stroke_min < nxt[0] < self.limits.stroke_max
         ):
             return None
+        if self.ledger is not None:
+            self.ledger.smooth(s.h, (*x, u, accel), nxt[0] - x[0], load_force)
         return nxt
 
     def _event_step(
@@ -292,12 +397,19 @@ class PlantIntegrator:
         drive_force = p.kf * i_tx - load_force
         at_min = pos <= lim.stroke_min and drive_force <= 0.0
         at_max = pos >= lim.stroke_max and drive_force >= 0.0
+        ledger = self.ledger
         if braked or at_min or at_max:
             # The brake or the end stop takes the drive force.
+            if ledger is not None:
+                ledger.impact(v, 0.0)
+                ledger.stuck(s.h, i, u)
             return (pos, 0.0, s.decay * i + s.gain * u)
         if not breakaway and abs(v) <= V_STICK and abs(drive_force) <= p.Fm:
             # Stuck: static friction balances the drive force until it exceeds Fm.
             tau = self._breakaway_time(i, u, load_force, s.h)
+            if ledger is not None:
+                ledger.impact(v, 0.0)
+                ledger.stuck(s.h if tau is None else tau, i, u)
             if tau is None:
                 return (pos, 0.0, s.decay * i + s.gain * u)
             # Break away inside the sub-step: stuck until tau (current in closed form),
@@ -311,6 +423,8 @@ class PlantIntegrator:
             direction, v = breakaway, 0.0
         elif abs(v) <= V_STICK:
             direction = math.copysign(1.0, drive_force)
+            if ledger is not None:
+                ledger.impact(v, 0.0)
             v = 0.0
         else:
             direction = math.copysign(1.0, v)
@@ -321,18 +435,27 @@ class PlantIntegrator:
             # Friction cannot reverse the motion: stop at the zero crossing (located by linear
             # interpolation of v) and let the switch decide the rest of the sub-step.
             theta = v / (v - v_n) if v else 1.0
-            if theta >= 1.0 or s.h * (1.0 - theta) < 1e-9:
-                v_n = 0.0
-            else:
-                pos_c, _, i_c = self._propagate(_Step(p, theta * s.h), (pos, v, i), u, accel)
+            if theta < 1.0 and s.h * (1.0 - theta) >= 1e-9:
+                part = _Step(p, theta * s.h)
+                pos_c, v_c, i_c = self._propagate(part, (pos, v, i), u, accel)
+                if ledger is not None:
+                    ledger.smooth(part.h, (pos, v, i, u, accel), pos_c - pos, load_force)
+                    ledger.impact(v_c, 0.0)
                 return self._event_step(
                     _Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked
                 )
+            v_stop = 0.0
+        else:
+            v_stop = v_n
+        v_end, moved = v_stop, pos_n - pos  # (the integrals follow the path before the stop)
         if pos_n <= lim.stroke_min:
-            pos_n, v_n = lim.stroke_min, max(v_n, 0.0)
+            pos_n, v_end = lim.stroke_min, max(v_stop, 0.0)
         elif pos_n >= lim.stroke_max:
-            pos_n, v_n = lim.stroke_max, min(v_n, 0.0)
-        return (pos_n, v_n, i_n)
+            pos_n, v_end = lim.stroke_max, min(v_stop, 0.0)
+        if ledger is not None:
+            ledger.smooth(s.h, (pos, v, i, u, accel), moved, load_force)
+            ledger.impact(v_n, v_end)
+        return (pos_n, v_end, i_n)
 
     def _breakaway_time(self, i0: float, u: float, load_force: float, h: float) -> float | None:
         """When, within ``h``, the stuck current ``i(t) = u/R + (i0 - u/R) exp(-R t / L)``

@@ -23,7 +23,7 @@ from drivers.base import (
     Measurement,
     TimeSource,
 )
-from drivers.plant import Limits, PlantIntegrator, PlantParams
+from drivers.plant import EnergyLedger, Limits, PlantIntegrator, PlantParams
 from drivers.units import FORBID_EXTRA, count, quantity
 
 #: The drive reports undervoltage below this fraction of its nominal supply.
@@ -103,6 +103,7 @@ class SimulatedDrive(DriveBase):
         self.dt = dt
         self._now = now
         self._plant = PlantIntegrator(params, limits, dt, substeps)
+        self._plant.ledger = self.ledger = EnergyLedger(params, x0)
         self._substeps = substeps
         self.nominal_supply = limits.supply_voltage
         self._x = x0
@@ -174,6 +175,8 @@ class SimulatedDrive(DriveBase):
         self.params = params or self.params
         self.limits = limits or self.limits
         self._plant = PlantIntegrator(self.params, self.limits, self.dt, self._substeps)
+        self._plant.ledger = self.ledger
+        self.ledger.replant(self.params)  # from now on the energies are the changed plant's
         v_max = self.limits.supply_voltage
         self._u = min(max(self._u, -v_max), v_max)
 
@@ -181,6 +184,12 @@ class SimulatedDrive(DriveBase):
     def true_state(self) -> tuple[float, float, float]:
         self._advance()
         return self._x
+
+    def energy(self) -> dict[str, float]:
+        """The energy balance of the run so far (J), exact over every period
+        (:class:`~drivers.plant.EnergyLedger`)."""
+        self._advance()
+        return self.ledger.report(self._x)
 
     @property
     def applied_voltage(self) -> float:

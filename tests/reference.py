@@ -53,3 +53,45 @@ def open_loop_step(u: float, x0: float, t_end: float, p: dict[str, float] = TABL
         return out
 
     return at
+
+
+def bang_bang_time(V: float, x0: float, i0: float, target: float, p: dict[str, float] = TABLE1) -> float:
+    """Continuous-time minimum time of a move to rest by bang-bang voltage (full towards the
+    target, then full back to brake), with scipy's Radau on eq. (5): the switch is found so
+    that the speed reaches 0 exactly at the target. Friction opposes the (one-signed) motion.
+    """
+    from scipy.optimize import brentq
+
+    M, kf, Fc, Fm, al, beta, R, L, ke = (
+        p[k] for k in ("M", "kf", "Fc", "Fm", "alpha", "beta", "R", "L", "ke")
+    )
+    s = np.sign(target - x0)
+
+    def rhs(u):
+        def f(t, y):
+            _x, v, i = y
+            fcm = Fc + (Fm - Fc) * np.exp(-al * abs(v))
+            return [v, (kf * i + s * -fcm - beta * v) / M, (u - ke * v - R * i) / L]
+
+        return f
+
+    def stop(t, y):
+        return y[1]
+
+    stop.terminal = True
+
+    def end(t_switch):
+        a = solve_ivp(rhs(s * V), [0, t_switch], [x0, 0.0, i0], method="Radau", rtol=1e-10, atol=1e-13)
+        b = solve_ivp(
+            rhs(-s * V),
+            [t_switch, t_switch + 5.0],
+            a.y[:, -1],
+            method="Radau",
+            rtol=1e-10,
+            atol=1e-13,
+            events=stop,
+        )
+        return b.t_events[0][0], b.y_events[0][0][0]
+
+    t_switch = brentq(lambda ts: (end(ts)[1] - target) * s, 0.05, 10.0, xtol=1e-7)
+    return end(t_switch)[0]

@@ -96,7 +96,7 @@ def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, floa
         factors: dict[str, list[float]] = {name: [] for name in cases}
         for _ in range(runs):
             for name, (est, record) in cases.items():
-                options = RunOptions(estimator=est, record=record, out=Path(tmp) / est)
+                options = RunOptions(estimator=est, record=record, out=Path(tmp) / est, analysis=False)
                 outcome = run_scenario(scenario, options)
                 factors[name].append(scenario.duration / outcome.metrics["wall_s"])
     for name, f in factors.items():

@@ -19,6 +19,7 @@ from drivers.base import DRIVES, Drive, DriveKind, DriveSetup, Measurement, True
 from drivers.can_drive import CanDrive
 from drivers.can_protocol import bus_load
 from drivers.registry import UnknownNameError
+from drivers.simulated import SimulatedDrive
 from estimators.base import ESTIMATORS, Estimator, EstimatorSetup
 from hil.bench.clock import Clock, RealTimeClock, VirtualClock
 from hil.bench.faults import FaultInjector, FaultyController, FaultyDrive, FaultyEstimator
@@ -49,6 +50,9 @@ class RunOptions:
     spawn: bool = False
     connect: str | None = None
     record: bool = True
+    #: The physical bound and the fastest feasible t_f of every move (LPs and nominal moves:
+    #: up to a few seconds a move); off for bulk runs such as fuzzing.
+    analysis: bool = True
 
 
 @dataclass
@@ -286,7 +290,15 @@ def run_scenario(
                 result = rig.run(scenario, trace, on_progress=on_progress, on_stop=signals.defer)
         supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
         metrics = compute_metrics(
-            scenario, rig.controller.name, options.estimator, backend.name, trace, result, rig.design
+            scenario,
+            rig.controller.name,
+            options.estimator,
+            backend.name,
+            trace,
+            result,
+            rig.design,
+            analysis=options.analysis,
+            energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
         )
         metrics["safety"] = {
             "events": [dataclasses.asdict(e) for e in supervisor.events],

@@ -1,40 +1,80 @@
-"""Is a move's ``t_f`` reachable within the supply and clutch limits, and what is the fastest?
+"""Is a move's ``t_f`` reachable, and what is the fastest? Judged for the paper's controller, next
+to the physical bound that no controller can beat (:mod:`hil.control.bound`).
 
-The answer is for the paper's controller: the fast SDRE's nominal move (true state, no
-noise) on the full plant model, with the command saturated at ``supply_voltage`` as the
-drive does. A ``t_f`` is feasible when that move arrives within ``tolerance`` of the target
-at ``t_f`` and its current never exceeds ``clutch_current`` (the clutch would slip). The
-unsaturated peak voltage is reported too: with the paper's weights it is often a
-last-millisecond braking kick that saturation costs nothing, which is why feasibility is
-judged on arrival rather than on peak voltage. Arrival error grows as ``t_f`` shrinks, so
-the fastest feasible ``t_f`` is found by bisection.
+**Feasible** means arrived and stopped: the fast SDRE's nominal move (true state, no noise) on
+the full plant model, the command saturated at ``supply_voltage`` as the drive does it, is
+within ``tolerance`` of the target at ``t_f`` *and stays* within it for :data:`SETTLE_S`
+afterwards under the controller's hold gain; and its current never exceeds
+``clutch_current`` (the clutch would slip). One definition, used by every report.
+
+The arrival error is not monotone in ``t_f`` near the boundary, so the fastest feasible
+``t_f`` is not found by bisection from the scenario's own ``t_f`` (which made the same move
+report different figures from different scenarios). It is found by a scan that starts at the
+physical bound, in steps of :data:`SCAN_STEP` of it, up to the first feasible ``t_f``, then
+refined by bisection between that and the previous (infeasible) point to one period. The
+figure depends only on the move, and the method and its resolution are reported with it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.plant import Limits, PlantIntegrator, PlantParams
 from hil.config import Move
+from hil.control.bound import MinimumTime, minimum_time
 from hil.control.controllers.fast_sdre import FastSDRE
 
-_MAX_TF = 120.0
+#: After ``t_f`` the stroke must stay within tolerance this long (s).
+SETTLE_S = 0.5
+#: The scan's step, relative to the physical bound.
+SCAN_STEP = 0.01
+#: The scan gives up at this multiple of the bound.
+MAX_BOUND_RATIO = 3.0
 
 
 @dataclass(frozen=True)
 class NominalMove:
-    """A nominal move: peak demanded voltage (V), peak current (A), error at ``t_f`` (m)."""
+    """A nominal move of the fast SDRE, saturated as the drive saturates it.
+
+    Attributes
+    ----------
+    tf : float
+        Its ``t_f`` (s).
+    peak_voltage : float
+        Peak demanded voltage (V), before saturation.
+    peak_current : float
+        Peak current (A).
+    final_error : float
+        |position - target| at ``t_f`` (m).
+    settled_error : float
+        Largest |position - target| from ``t_f`` to ``t_f + SETTLE_S`` (m).
+    final_speed : float
+        Speed at ``t_f`` (m/s).
+    """
 
     tf: float
     peak_voltage: float
     peak_current: float
     final_error: float
+    settled_error: float
+    final_speed: float
 
     def feasible(self, limits: Limits, tolerance: float) -> bool:
-        return self.final_error <= tolerance and self.peak_current <= limits.clutch_current
+        """Arrived within ``tolerance`` (m) at ``t_f`` and stayed, the clutch not slipping."""
+        return self.settled_error <= tolerance and self.peak_current <= limits.clutch_current
+
+
+@dataclass(frozen=True)
+class FastestTf:
+    """The fastest feasible ``t_f`` (s) of a move, how it was found and how good it is."""
+
+    tf_s: float
+    resolution_s: float
+    method: str
 
 
 def nominal_move(
@@ -46,7 +86,7 @@ def nominal_move(
     tf: float,
     substeps: int = 20,
 ) -> NominalMove:
-    """Simulate the fast-SDRE move from ``x0`` to ``target`` in ``tf`` seconds, saturated."""
+    """Simulate the fast-SDRE move from ``x0`` to ``target`` in ``tf`` s, then its hold."""
     dt = controller.dt
     # No clutch, so that a current beyond it is seen rather than clipped.
     plant = PlantIntegrator(params, dataclasses.replace(limits, clutch_current=np.inf), dt, substeps)
@@ -54,12 +94,34 @@ def nominal_move(
     x = x0
     u_peak = i_peak = 0.0
     u_max = limits.supply_voltage
-    for k in range(round(tf / dt)):
+    n_tf = round(tf / dt)
+    final = x
+    settled = 0.0
+    for k in range(n_tf + round(SETTLE_S / dt)):
+        if k == n_tf:
+            final = x
+        if k >= n_tf:
+            settled = max(settled, abs(x[0] - target))
         u = controller.command(k * dt, np.array(x))
-        u_peak = max(u_peak, abs(u))
+        if k < n_tf:
+            u_peak = max(u_peak, abs(u))
         x = plant.step(x, min(max(u, -u_max), u_max))
         i_peak = max(i_peak, abs(x[2]))
-    return NominalMove(tf, u_peak, i_peak, abs(x[0] - target))
+    settled = max(settled, abs(x[0] - target))
+    return NominalMove(tf, u_peak, i_peak, abs(final[0] - target), settled, final[1])
+
+
+@functools.lru_cache(maxsize=256)
+def bound_of(
+    params: PlantParams,
+    limits: Limits,
+    x0: tuple[float, float, float],
+    target: float,
+    dt: float,
+    substeps: int,
+) -> MinimumTime | None:
+    """:func:`~hil.control.bound.minimum_time`, once per distinct move in a process."""
+    return minimum_time(params, limits, x0, target, dt, substeps)
 
 
 def fastest_feasible_tf(
@@ -68,23 +130,33 @@ def fastest_feasible_tf(
     limits: Limits,
     x0: tuple[float, float, float],
     target: float,
-    tf_guess: float,
     tolerance: float,
+    bound_s: float,
     substeps: int = 20,
-    rel_tol: float = 0.01,
-) -> float | None:
-    """Smallest feasible ``t_f`` to 1 % (``None``: none below 120 s)."""
+) -> FastestTf | None:
+    """The fastest feasible ``t_f``, scanned up from ``bound_s`` (``None``: none below
+    ``MAX_BOUND_RATIO`` times the bound)."""
+    dt = controller.dt
 
     def ok(tf: float) -> bool:
-        return nominal_move(controller, params, limits, x0, target, tf, substeps).feasible(limits, tolerance)
+        move = nominal_move(controller, params, limits, x0, target, tf, substeps)
+        return move.feasible(limits, tolerance)
 
-    lo, hi = 0.0, tf_guess
+    step = max(SCAN_STEP * bound_s, dt)
+    lo, hi = max(bound_s - dt, dt), max(bound_s, dt)
     while not ok(hi):
-        lo, hi = hi, hi * 2.0
-        if hi > _MAX_TF:
+        lo, hi = hi, hi + step
+        if hi > MAX_BOUND_RATIO * bound_s:
             return None
-    lo = max(lo, 10 * controller.dt)
-    while hi - lo > rel_tol * hi:
-        mid = 0.5 * (lo + hi)
+    while hi - lo > 1.5 * dt:
+        mid = round(0.5 * (lo + hi) / dt) * dt
         lo, hi = (lo, mid) if ok(mid) else (mid, hi)
-    return hi
+    return FastestTf(
+        tf_s=round(hi / dt) * dt,
+        resolution_s=dt,
+        method=(
+            f"scan up from the physical bound in steps of {SCAN_STEP:.0%} of it to the first feasible "
+            f"t_f, then bisection to {dt * 1e3:g} ms; feasible = within the arrival tolerance at t_f "
+            f"and for {SETTLE_S:g} s after, clutch not slipping"
+        ),
+    )

@@ -8,7 +8,7 @@ import numpy as np
 
 from hil.config import Move, Scenario
 from hil.control import FastSDRE
-from hil.control.feasibility import fastest_feasible_tf, nominal_move
+from hil.control.feasibility import bound_of, fastest_feasible_tf, nominal_move
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, TraceBuffer
 
@@ -52,6 +52,8 @@ def compute_metrics(
     trace: TraceBuffer,
     result: LoopResult,
     design: FastSDRE | None,
+    analysis: bool = True,
+    energy: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """``metrics.json`` content. True state where the drive knows it, measured otherwise."""
     bench = scenario.bench
@@ -86,10 +88,24 @@ def compute_metrics(
             nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
             entry["nominal_peak_voltage_v"] = nominal.peak_voltage
             entry["nominal_final_error_m"] = nominal.final_error
+            entry["nominal_settled_error_m"] = nominal.settled_error
             entry["tf_feasible"] = nominal.feasible(bench.limits, tol)
-            entry["min_feasible_tf_s"] = fastest_feasible_tf(
-                design, bench.plant, bench.limits, x0, m.target, m.tf, tol, bench.substeps
+            bound = (
+                bound_of(bench.plant, bench.limits, x0, m.target, dt, bench.substeps) if analysis else None
             )
+            entry["min_time_bound_s"] = bound.time_s if bound else None
+            entry["min_time_bound_method"] = bound.method if bound else None
+            entry["tf_ratio_to_bound"] = m.tf / bound.time_s if bound else None
+            fastest = (
+                fastest_feasible_tf(
+                    design, bench.plant, bench.limits, x0, m.target, tol, bound.time_s, bench.substeps
+                )
+                if bound
+                else None
+            )
+            entry["min_feasible_tf_s"] = fastest.tf_s if fastest else None
+            entry["min_feasible_tf_resolution_s"] = fastest.resolution_s if fastest else None
+            entry["min_feasible_tf_method"] = fastest.method if fastest else None
         moves.append(entry)
 
     last = moves[-1] if moves else None
@@ -115,11 +131,16 @@ def compute_metrics(
         "max_abs_voltage_v": float(np.nanmax(np.abs(u))),
         "max_abs_demand_v": float(np.nanmax(np.abs(col["u_demand"]))),
         "max_abs_current_a": float(np.nanmax(np.abs(cur))) if not np.all(np.isnan(cur)) else None,
-        "energy_delivered_j": _integral(u * cur, dt),
-        "copper_loss_j": _integral(bench.plant.R * cur**2, dt),
+        # Exact (the plant's own integrals over every period) where the drive is simulated;
+        # from the measured current, a rectangle rule, over CAN.
+        "energy_delivered_j": energy["delivered_j"] if energy else _integral(u * cur, dt),
+        "copper_loss_j": energy["copper_j"] if energy else _integral(bench.plant.R * cur**2, dt),
+        "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
         "tf_feasible": all(m["tf_feasible"] for m in moves) if moves and design else None,
-        "min_feasible_tf_s": moves[0].get("min_feasible_tf_s") if moves else None,
+        "min_feasible_tf_s": last.get("min_feasible_tf_s") if last else None,
+        "min_time_bound_s": last.get("min_time_bound_s") if last else None,
+        "tf_ratio_to_bound": last.get("tf_ratio_to_bound") if last else None,
         "supply_voltage_v": bench.limits.supply_voltage,
         "estimation_rms": _estimation_rms(col) if has_truth else None,
         "loop": {

@@ -39,7 +39,12 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         ("cost J (7)", _fmt(m["cost_j"])),
         (
             "t_f feasible",
-            _fmt(m["tf_feasible"]) + f"  (fastest feasible {_fmt(m['min_feasible_tf_s'], 's', digits=3)})",
+            _fmt(m["tf_feasible"]) + f"  (fastest feasible {_fmt(m['min_feasible_tf_s'], 's', digits=4)})",
+        ),
+        (
+            "physical bound",
+            f"{_fmt(m['min_time_bound_s'], 's', digits=4)} (minimum time at rest; t_f is "
+            f"{_fmt(m['tf_ratio_to_bound'], 'x', digits=3)} of it)",
         ),
     ]
     if m["estimation_rms"]:

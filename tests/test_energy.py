@@ -1,0 +1,57 @@
+"""Energy that balances: the plant's exact integrals against quadrature and against an
+independent fine-step solution, and the balance closed on every packaged simulated scenario."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+from reference import open_loop_step
+from scipy.integrate import quad
+
+from drivers.plant import ENERGY_TERMS, PlantParams, energy_weights, linear_matrices
+from hil.bench.runner import RunOptions, run_scenario
+from hil.config import load_bench, load_scenario, scenario_names
+
+
+def test_step_integrals_match_quadrature():
+    p = PlantParams()
+    A1, B = linear_matrices(p)
+    Ab = np.zeros((5, 5))
+    Ab[:3, :3], Ab[:3, 3], Ab[1, 4] = A1, B[:, 0], 1.0
+    z0 = np.array([0.05, -0.02, 1.3, -24.0, 0.04])
+    W = energy_weights(p, 1e-3)
+
+    def terms(t: float) -> np.ndarray:
+        _x, v, i, u, a = scipy.linalg.expm(Ab * t) @ z0
+        return np.array([u * i, p.R * i * i, (p.ke - p.kf) * v * i, p.beta * v * v, -p.M * a * v])
+
+    for n, name in enumerate(ENERGY_TERMS):
+        reference = quad(lambda t, n=n: terms(t)[n], 0.0, 1e-3, epsabs=1e-16, epsrel=1e-12)[0]
+        assert (W[n] @ z0) @ z0 == pytest.approx(reference, rel=1e-9, abs=1e-18), name
+
+
+def test_open_loop_energy_matches_a_fine_step_solution(tmp_path):
+    """u = -24 V for 3 s: delivered = u * integral of i, copper = R * integral of i^2, from
+    scipy's Radau solution of eq. (5) (tests/reference.py), against the run's figures."""
+    m = run_scenario(
+        load_scenario("paper-open-loop", load_bench()), RunOptions(out=tmp_path, record=False)
+    ).metrics
+    ref = open_loop_step(-24.0, 0.1, 3.0)
+    t = np.linspace(0.0, 3.0, 300_001)
+    i = ref(t)[2]
+    delivered = -24.0 * np.trapezoid(i, t)
+    copper = 9.75 * np.trapezoid(i * i, t)
+    assert m["energy_delivered_j"] == pytest.approx(delivered, rel=1e-5)
+    assert m["copper_loss_j"] == pytest.approx(copper, rel=1e-5)
+    assert m["copper_loss_j"] < m["energy_delivered_j"]  # (the rectangle rule had 100.4 %)
+
+
+@pytest.mark.parametrize("name", scenario_names())
+def test_the_energy_balance_closes_on_every_packaged_scenario(tmp_path, name):
+    m = run_scenario(
+        load_scenario(name, load_bench()), RunOptions(out=tmp_path, record=False, analysis=False)
+    ).metrics
+    e = m["energy"]
+    losses = e["copper_j"] + e["screw_loss_j"] + e["friction_j"] + e["load_work_j"] + e["impact_j"]
+    assert e["delivered_j"] == pytest.approx(losses + e["stored_change_j"], rel=1e-3, abs=1e-9)
