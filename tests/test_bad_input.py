@@ -52,6 +52,9 @@ BAD_BENCHES = [
     ("[loop]", "[loop\n", "not valid TOML"),
     ('Q = [0, "beta", "R"]', 'Q = [0, "gamma", "R"]', "unknown symbol 'gamma'"),
     ("S = [1e9, 1e6, 0]", "S = [1e9, 1e6]", "controller.S: must be 3 rows of 3 numbers"),
+    ("process_noise = [1e-12, 1e-3, 1e2]", "process_noise = [1e-12, -1e-3, 1e2]", "estimator.process_noise:"),
+    ("[safety]", "[safty]", "safty: unknown table or key; did you mean 'safety'?"),
+    ("rate_hz = 1000.0", "rate_hz = 1e9", "loop.rate_hz: must be at most"),
 ]
 
 
@@ -63,6 +66,35 @@ def test_bad_bench_is_one_line_exit_2(tmp_path, old, new, message):
     assert message in r.stderr
     assert str(path) in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_a_misspelt_scenario_table_is_refused(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 1\n[plnt]\nM = 5.0\n[[moves]]\ntarget = 0.0\ntf = 1\n")
+    r = hil("run", str(path), cwd=tmp_path)
+    assert r.returncode == 2 and "plnt: unknown table or key; did you mean 'plant'?" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_perf_with_a_bad_local_bench_is_one_line(tmp_path):
+    (tmp_path / "bench.toml").write_text("[plant]\nM = -1.0\n")
+    r = hil("perf", "--seconds", "0.1", "--repeats", "10", "--runs", "1", cwd=tmp_path)
+    assert r.returncode == 2 and "plant.M: must be positive" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_soak_stopped_by_sigterm_still_writes_its_report(tmp_path):
+    out = tmp_path / "soak"
+    proc = subprocess.Popen(
+        [*HIL, "soak", "--hours", "1", "--no-trace", "--out", str(out)],
+        cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert "Traceback" not in stderr
+    report = json.loads((out / "soak.json").read_text())
+    assert report["end_reason"].startswith("interrupted") and report["passed"] is False
+    assert proc.returncode == 1
 
 
 def test_unknown_scenario(tmp_path):

@@ -41,8 +41,10 @@ def test_feasibility_is_above_the_bound_and_the_same_from_every_paper_scenario(t
     for name in ("paper-tf2", "paper-tf2.5", "paper-tf3"):
         m = run_scenario(load_scenario(name, bench), RunOptions(out=tmp_path / name, record=False)).metrics
         move = m["moves"][0]
-        assert move["min_feasible_tf_s"] >= move["min_time_bound_s"]
+        # The bound is arrival exactly at rest; feasibility allows the 0.5 mm tolerance, which
+        # at the move's top speed is worth at most a few periods.
+        assert move["min_feasible_tf_s"] >= move["min_time_bound_s"] - 0.01
         assert m["tf_ratio_to_bound"] == pytest.approx(move["tf_s"] / move["min_time_bound_s"])
-        assert "scan up from the physical bound" in move["min_feasible_tf_method"]
+        assert "scan from the physical bound" in move["min_feasible_tf_method"]
         figures.add((move["min_feasible_tf_s"], move["min_time_bound_s"]))
     assert len(figures) == 1

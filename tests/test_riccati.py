@@ -167,3 +167,48 @@ def test_care_reports_a_missing_stabilising_solution():
     # Q without a position weight leaves the integrator undetectable.
     with pytest.raises(DesignError):
         care(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.eye(1))
+
+
+def test_zoh_lq_optimum_matches_a_direct_quadratic_programme():
+    """The exact grid optimum by the Riccati recursion against the same cost minimised directly
+    over the input sequence (its Hessian and gradient built from impulse responses), and the
+    printed weights' finite minimum (the runaway is the optimum, not an unbounded cost)."""
+    from hil.control.riccati import zoh_lq
+
+    p = PlantParams()
+    A1, B = linear_matrices(p)
+    Q, R = np.diag([0.0, p.beta, p.R]), np.array([[1.0 / p.R]])
+    S = np.array([[0.1, 0, 10], [0, 0, 0], [10, 0, 0]])  # as printed
+    dt, N = 1e-3, 150
+    P0, gains, Ad, Bd = zoh_lq(A1, B, Q, R, S, dt, N)
+    x0 = np.array([0.1, 0.0, 2.5])
+    # Direct: z = [x_0..x_N, u] is affine in u; J(u) = 1/2 u^T H u + g^T u + c.
+    n = 3
+    Ab = np.zeros((4, 4))
+    Ab[:3, :3], Ab[:3, 3] = A1, B[:, 0]
+    big = np.zeros((8, 8))
+    big[:4, :4], big[:4, 4:], big[4:, 4:] = -Ab.T, scipy.linalg.block_diag(Q, R), Ab
+    F = scipy.linalg.expm(big * dt)
+    W = F[4:, 4:].T @ F[:4, 4:]
+    X_u = np.zeros((N + 1, n, N))  # d x_k / d u
+    X_0 = np.zeros((N + 1, n))
+    X_0[0] = x0
+    for k in range(N):
+        X_0[k + 1] = Ad @ X_0[k]
+        X_u[k + 1] = Ad @ X_u[k]
+        X_u[k + 1][:, k] += Bd[:, 0]
+    H = X_u[N].T @ S @ X_u[N]
+    g = X_u[N].T @ S @ X_0[N]
+    c = 0.5 * X_0[N] @ S @ X_0[N]
+    for k in range(N):
+        Z = np.vstack([X_u[k], np.eye(N)[k]])
+        z0 = np.append(X_0[k], 0.0)
+        H += Z.T @ W @ Z
+        g += Z.T @ W @ z0
+        c += 0.5 * z0 @ W @ z0
+    assert np.linalg.eigvalsh(0.5 * (H + H.T)).min() > 0  # a finite minimum exists
+    u_star = np.linalg.solve(H, -g)
+    J_direct = 0.5 * u_star @ H @ u_star + g @ u_star + c
+    assert 0.5 * x0 @ P0 @ x0 == pytest.approx(J_direct, rel=1e-8)
+    u_first = -(gains[0] @ x0)[0]
+    assert u_first == pytest.approx(u_star[0], rel=1e-6)

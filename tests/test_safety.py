@@ -194,3 +194,26 @@ def test_soak_short(tmp_path):
     report = json.loads((tmp_path / "soak" / "soak.json").read_text())
     assert report["rows"] == report["rows_expected"] == 18001
     assert report["time_gaps"] == 0 and report["moves_reached"] == report["moves"] >= 3
+
+
+def test_a_faulty_can_drive_offers_no_true_state(tmp_path):
+    """FaultyDrive has no true state of its own: wrapping a CAN drive must not pass the
+    TrueStateSource check and then raise."""
+    import time as _time
+
+    from drivers.base import TrueStateSource
+    from drivers.can_drive import CanDrive
+    from drivers.can_protocol import CanConfig
+    from hil.bench.clock import VirtualClock
+    from hil.bench.faults import FaultInjector, FaultyDrive
+
+    drive = CanDrive(CanConfig(bus="virtual:nobody"), _time.monotonic)
+    faulty = FaultyDrive(drive, FaultInjector((), None), VirtualClock(1e-3))
+    assert not isinstance(faulty, TrueStateSource)
+
+
+def test_tf_and_final_error_are_of_the_same_move(tmp_path):
+    scenario = load_scenario("passing-car", load_bench(ROOT / "bench.toml"))
+    m = run_scenario(scenario, RunOptions(out=tmp_path, record=False, analysis=False)).metrics
+    assert m["tf_s"] == m["moves"][-1]["tf_s"]
+    assert m["final_position_error_m"] == m["moves"][-1]["final_position_error_m"]

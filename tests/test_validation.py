@@ -167,15 +167,19 @@ def test_validate_a_run_folder_and_its_recording(tmp_path):
         assert signals["position"]["fit_percent"] > 99.0
 
 
-def test_validate_a_can_log(tmp_path):
-    """A python-can log decoded with the DBC (frames written here with cantools' encoding)."""
+@pytest.mark.parametrize("node_id", [1, 5])
+def test_validate_a_can_log(tmp_path, node_id, monkeypatch):
+    """A python-can log decoded with the DBC (frames written here with cantools' encoding), at
+    the node ID of the bench in force (./bench.toml): the reader takes the IDs from [can]."""
     import can
 
     from drivers.base import Fault
     from drivers.can_protocol import CanConfig, encode_command, encode_status
     from drivers.plant import Limits, PlantIntegrator, PlantParams
 
-    config = CanConfig()
+    config = CanConfig(node_id=node_id)
+    (tmp_path / "bench.toml").write_text(f"[can]\nnode_id = {node_id}\n")
+    monkeypatch.chdir(tmp_path)
     plant = PlantIntegrator(PlantParams(), Limits(), 1e-3)
     x = (0.05, 0.0, 0.0)
     log = tmp_path / "run.asc"

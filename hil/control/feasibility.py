@@ -10,8 +10,10 @@ afterwards under the controller's hold gain; and its current never exceeds
 The arrival error is not monotone in ``t_f`` near the boundary, so the fastest feasible
 ``t_f`` is not found by bisection from the scenario's own ``t_f`` (which made the same move
 report different figures from different scenarios). It is found by a scan that starts at the
-physical bound, in steps of :data:`SCAN_STEP` of it, up to the first feasible ``t_f``, then
-refined by bisection between that and the previous (infeasible) point to one period. The
+physical bound, in steps of :data:`SCAN_STEP` of it, up to the first feasible ``t_f`` (or, when
+the bound itself is feasible, down to the last: the bound is arrival exactly at rest, the
+tolerance allows a little less), then refined by bisection between that and the neighbouring
+infeasible point to one period. The
 figure depends only on the move, and the method and its resolution are reported with it.
 """
 
@@ -143,11 +145,20 @@ def fastest_feasible_tf(
         return move.feasible(limits, tolerance)
 
     step = max(SCAN_STEP * bound_s, dt)
-    lo, hi = max(bound_s - dt, dt), max(bound_s, dt)
-    while not ok(hi):
+    hi = max(bound_s, dt)
+    if ok(hi):
+        # The bound is arrival exactly at rest; the tolerance may let a move pass a little
+        # sooner: scan down until it does not.
+        lo = hi - step
+        while lo > dt and ok(lo):
+            hi, lo = lo, lo - step
+        lo = max(lo, dt)
+    else:
         lo, hi = hi, hi + step
-        if hi > MAX_BOUND_RATIO * bound_s:
-            return None
+        while not ok(hi):
+            lo, hi = hi, hi + step
+            if hi > MAX_BOUND_RATIO * bound_s:
+                return None
     while hi - lo > 1.5 * dt:
         mid = round(0.5 * (lo + hi) / dt) * dt
         lo, hi = (lo, mid) if ok(mid) else (mid, hi)
@@ -155,8 +166,8 @@ def fastest_feasible_tf(
         tf_s=round(hi / dt) * dt,
         resolution_s=dt,
         method=(
-            f"scan up from the physical bound in steps of {SCAN_STEP:.0%} of it to the first feasible "
-            f"t_f, then bisection to {dt * 1e3:g} ms; feasible = within the arrival tolerance at t_f "
+            f"scan from the physical bound in steps of {SCAN_STEP:.0%} of it to the boundary of "
+            f"feasibility, then bisection to {dt * 1e3:g} ms; feasible = within the arrival tolerance at t_f "
             f"and for {SETTLE_S:g} s after, clutch not slipping"
         ),
     )

@@ -68,7 +68,8 @@ def check_weights(Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None) -> 
         if eig.min() < -1e-12 * max(1.0, abs(eig).max()):
             warnings.append(
                 f"{name} is indefinite (eigenvalues {np.array2string(eig, precision=3)}): "
-                "the cost (7) is unbounded below and the move may run away"
+                "the cost (7) rewards ending away from the target, so its minimum (which exists "
+                "over a finite horizon) is a move that runs away"
             )
     return warnings
 
@@ -159,3 +160,59 @@ def care(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarr
         return scipy.linalg.solve_continuous_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"no stabilising ARE solution: {exc}") from None
+
+
+def zoh_lq(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray, dt: float, N: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The exact optimum of cost (7) on the control grid: ``u`` held over each period ``dt``,
+    the running cost integrated exactly over it (Van Loan), ``N`` periods, linear plant.
+
+    Parameters
+    ----------
+    A, B : (n, n), (n, 1) ndarray
+        The continuous plant (``A1``, ``B``).
+    Q, R, S : ndarray
+        The weights of cost (7).
+    dt : float
+        The period (s).
+    N : int
+        Periods to the horizon.
+
+    Returns
+    -------
+    P0 : (n, n) ndarray
+        ``J* = x0^T P0 x0 / 2`` from any initial state.
+    gains : (N, 1, n) ndarray
+        ``u_k = -gains[k] x_k``.
+    Ad, Bd : ndarray
+        The ZOH model the optimum is for.
+
+    Raises
+    ------
+    DesignError
+        Where the problem has no minimum (the input's Hessian is not positive at some step).
+    """
+    n = A.shape[0]
+    Ab = np.zeros((n + 1, n + 1))
+    Ab[:n, :n], Ab[:n, n] = A, B[:, 0]
+    C = scipy.linalg.block_diag(Q, R)
+    big = np.zeros((2 * n + 2, 2 * n + 2))
+    big[: n + 1, : n + 1], big[: n + 1, n + 1 :], big[n + 1 :, n + 1 :] = -Ab.T, C, Ab
+    F = scipy.linalg.expm(big * dt)
+    W = F[n + 1 :, n + 1 :].T @ F[: n + 1, n + 1 :]
+    Ad, Bd = F[n + 1 :, n + 1 :][:n, :n], F[n + 1 :, n + 1 :][:n, n:]
+    W11, W12, W22 = W[:n, :n], W[:n, n:], W[n:, n:]
+    P = np.asarray(S, dtype=float)
+    gains = np.empty((N, 1, n))
+    for k in range(N - 1, -1, -1):
+        Huu = W22 + Bd.T @ P @ Bd
+        if Huu[0, 0] <= 0.0:
+            raise DesignError(
+                f"the cost (7) has no minimum: the input's Hessian is {Huu[0, 0]:.3g} at step {k}"
+            )
+        Hux = W12.T + Bd.T @ P @ Ad
+        gains[k] = np.linalg.solve(Huu, Hux)
+        P = W11 + Ad.T @ P @ Ad - Hux.T @ gains[k]
+        P = 0.5 * (P + P.T)
+    return P, gains, Ad, Bd
