@@ -220,26 +220,54 @@ class EnergyLedger:
     stop, the brake or a stop at a zero crossing takes at once.
     """
 
-    def __init__(self, p: PlantParams, x0: tuple[float, float, float]) -> None:
+    def __init__(self, p: PlantParams, x0: tuple[float, float, float], steps: tuple[float, ...] = ()) -> None:
         self.p = p
         self.totals = dict.fromkeys((*ENERGY_TERMS, "load", "impact"), 0.0)
         self._start = x0
-        self._weights: dict[float, np.ndarray] = {}
+        self._steps = steps
+        self._weights = {h: energy_weights(p, h) for h in steps}  # before the loop: ~1 ms each
 
     def replant(self, p: PlantParams) -> None:
         """The plant changed (a fault): integrate its energies from now on."""
         self.p = p
-        self._weights.clear()
+        self._weights = {h: energy_weights(p, h) for h in self._steps}
 
-    def smooth(self, h: float, z: tuple[float, float, float, float, float], dx: float, load: float) -> None:
-        """A step of length ``h`` from ``z = (x, v, i, u, a)`` that moved ``dx`` (m)."""
+    def smooth(
+        self,
+        h: float,
+        z: tuple[float, float, float, float, float],
+        end: tuple[float, float, float],
+        load: float,
+    ) -> None:
+        """A step of length ``h`` from ``z = (x, v, i, u, a)`` to the state ``end``.
+
+        Exact for the step lengths the ledger was made for (the period and the sub-step); a
+        fractional step at an event (a breakaway, a stop at zero: tens of microseconds, a few
+        per move) by the trapezoid rule, not worth a matrix exponential in the loop.
+        """
         W = self._weights.get(h)
-        if W is None:
-            W = self._weights[h] = energy_weights(self.p, h)
-        zz = np.asarray(z)
-        for name, value in zip(ENERGY_TERMS, (W @ zz) @ zz, strict=True):
+        if W is not None:
+            zz = np.asarray(z)
+            values = (W @ zz) @ zz
+        else:
+            (_, v0, i0, u, a), (_, v1, i1) = z, end
+            p = self.p
+            values = (
+                0.5
+                * h
+                * np.array(
+                    [
+                        u * (i0 + i1),
+                        p.R * (i0 * i0 + i1 * i1),
+                        (p.ke - p.kf) * (v0 * i0 + v1 * i1),
+                        p.beta * (v0 * v0 + v1 * v1),
+                        -p.M * a * (v0 + v1),
+                    ]
+                )
+            )
+        for name, value in zip(ENERGY_TERMS, values, strict=True):
             self.totals[name] += float(value)
-        self.totals["load"] += load * dx
+        self.totals["load"] += load * (end[0] - z[0])
 
     def stuck(self, h: float, i0: float, u: float) -> None:
         """A step of length ``h`` at rest: ``L i' = u - R i`` in closed form."""
@@ -378,7 +406,7 @@ class PlantIntegrator:
         ):
             return None
         if self.ledger is not None:
-            self.ledger.smooth(s.h, (*x, u, accel), nxt[0] - x[0], load_force)
+            self.ledger.smooth(s.h, (*x, u, accel), nxt, load_force)
         return nxt
 
     def _event_step(
@@ -439,7 +467,7 @@ class PlantIntegrator:
                 part = _Step(p, theta * s.h)
                 pos_c, v_c, i_c = self._propagate(part, (pos, v, i), u, accel)
                 if ledger is not None:
-                    ledger.smooth(part.h, (pos, v, i, u, accel), pos_c - pos, load_force)
+                    ledger.smooth(part.h, (pos, v, i, u, accel), (pos_c, v_c, i_c), load_force)
                     ledger.impact(v_c, 0.0)
                 return self._event_step(
                     _Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked
@@ -447,13 +475,13 @@ class PlantIntegrator:
             v_stop = 0.0
         else:
             v_stop = v_n
-        v_end, moved = v_stop, pos_n - pos  # (the integrals follow the path before the stop)
+        v_end, unstopped = v_stop, (pos_n, v_n, i_n)  # (the integrals follow the path before the stop)
         if pos_n <= lim.stroke_min:
             pos_n, v_end = lim.stroke_min, max(v_stop, 0.0)
         elif pos_n >= lim.stroke_max:
             pos_n, v_end = lim.stroke_max, min(v_stop, 0.0)
         if ledger is not None:
-            ledger.smooth(s.h, (pos, v, i, u, accel), moved, load_force)
+            ledger.smooth(s.h, (pos, v, i, u, accel), unstopped, load_force)
             ledger.impact(v_n, v_end)
         return (pos_n, v_end, i_n)
 

@@ -103,7 +103,7 @@ class SimulatedDrive(DriveBase):
         self.dt = dt
         self._now = now
         self._plant = PlantIntegrator(params, limits, dt, substeps)
-        self._plant.ledger = self.ledger = EnergyLedger(params, x0)
+        self._plant.ledger = self.ledger = EnergyLedger(params, x0, (dt, dt / substeps))
         self._substeps = substeps
         self.nominal_supply = limits.supply_voltage
         self._x = x0
