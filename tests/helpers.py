@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,3 +30,11 @@ def hil_process(*args: str, env: dict[str, str] | None = None, **kwargs: Any) ->
         text=True,
         **kwargs,
     )
+
+
+def wait_for_rows(run_folder: Path, size: int = 20_000, timeout: float = 30.0) -> None:
+    """Until the run's ``trace.csv`` holds ``size`` bytes of rows (its loop is mid-move)."""
+    deadline = time.monotonic() + timeout
+    trace = run_folder / "trace.csv"
+    while time.monotonic() < deadline and not (trace.exists() and trace.stat().st_size > size):
+        time.sleep(0.02)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import HIL, HIL_ENV, ROOT
+from helpers import HIL, HIL_ENV, ROOT, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -148,13 +148,7 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
         [*HIL, "run", "paper-tf3", "--realtime", "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 30
-    # Wait until the loop has written rows, then interrupt it mid-move.
-    while time.monotonic() < deadline:
-        trace = out / "trace.csv"
-        if trace.exists() and trace.stat().st_size > 20_000:
-            break
-        time.sleep(0.05)
+    wait_for_rows(out)  # then interrupt it mid-move
     proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr  # an interrupted run did not pass
@@ -217,10 +211,7 @@ def test_ctrl_c_stops_the_whole_suite(tmp_path):
         [*HIL, *args, "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
-    trace = out / "paper-tf3" / "trace.csv"
-    while time.monotonic() < deadline and not (trace.exists() and trace.stat().st_size > 20_000):
-        time.sleep(0.05)
+    wait_for_rows(out / "paper-tf3", timeout=60)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "Traceback" not in stderr, stderr

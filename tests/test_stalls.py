@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import hil_process
+from helpers import hil_process, wait_for_rows
 
 from hil.bench.runner import RunOptions, run_scenario
 from hil.config import load_bench, load_scenario
@@ -85,12 +85,7 @@ def stop_and_continue(tmp_path: Path, pause: float, max_stall: float) -> dict:
     """SIGSTOP a real-time ``hil run`` mid-move for ``pause`` s, then SIGCONT it."""
     out = tmp_path / "run"
     proc = hil_process("run", str(realtime_scenario(tmp_path, max_stall)), "--realtime", "--out", str(out))
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        trace = out / "trace.csv"
-        if trace.exists() and trace.stat().st_size > 20_000:
-            break
-        time.sleep(0.02)
+    wait_for_rows(out)
     proc.send_signal(signal.SIGSTOP)
     time.sleep(pause)
     proc.send_signal(signal.SIGCONT)
