@@ -219,8 +219,8 @@ def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
     out = tmp_path / "run"
     try:
         bench = run_over_can("paper-tf2", remote_bus, out)
-        _stdout, stderr = bench.communicate(timeout=60)
-        assert bench.returncode == 0, stderr
+        stdout, stderr = bench.communicate(timeout=60)
+        assert bench.returncode == 0, stdout + stderr  # the summary says why
     finally:
         stop_process(emulator)
     _, emu_err = emulator.communicate(timeout=10)
