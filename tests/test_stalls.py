@@ -59,6 +59,11 @@ def test_a_stall_below_the_limit_is_skipped_counted_and_harmless(tmp_path):
     jumps = np.flatnonzero(np.diff(tr["t"]) > 1.5e-3)
     assert len(jumps) == 1 and tr["skipped"][jumps[0] + 1] == 29
     assert tr["t"][jumps[0] + 1] - tr["t"][jumps[0]] == pytest.approx(0.030)
+    # Every row is the state at its own t, and the estimator predicted through every skipped
+    # period: right after the stall it is as close as before it (one missed prediction at
+    # 33 mm/s would be 20 um off).
+    around = slice(jumps[0] - 3, jumps[0] + 4)
+    assert np.max(np.abs(tr["x_hat"][around] - tr["x"][around])) < 10e-6
 
 
 def test_a_stall_past_max_stall_s_is_a_safe_stop_that_names_the_loop(tmp_path):
@@ -100,7 +105,8 @@ def test_sigstop_of_the_bench_for_30_ms_is_an_overrun_not_a_fault(tmp_path):
     loop = m["loop"]
     assert m["end_reason"] == "completed", m["faults"]
     assert m["safety"]["events"] == []
-    assert loop["overruns"] >= 1 and loop["longest_stall_ms"] >= 30.0
+    # The stop lands somewhere in a period: the next tick is late by the pause less that part.
+    assert loop["overruns"] >= 1 and loop["longest_stall_ms"] >= 30.0 - 1e3 / loop["rate_hz"]
     assert loop["steps"] + loop["skipped_periods"] == 3000
 
 

@@ -96,10 +96,12 @@ def run_loop(
                         f"[loop] max_stall_s = {max_stall * 1e3:g} ms",
                     )
             t = k * dt
+            # The true state at t_k, before anything in the period can take time (a blocking read).
+            x, v, i = truth.true_state() if truth is not None else (nan, nan, nan)
             t0 = perf()
             m = drive.read()
             t1 = perf()
-            if k and not skipped:
+            if k:  # (after a skip: the last of the periods predicted through)
                 estimator.predict(u)
             use = supervisor.use_measurement(t, m, float(estimator.state[0]))
             if use:
@@ -142,7 +144,6 @@ def run_loop(
             t3 = perf()
             drive.command(u)
             t4 = perf()
-            x, v, i = truth.true_state() if truth is not None else (nan, nan, nan)
             i_meas = nan if m.current is None else m.current
             full = trace.append(
                 (t, x, v, i, u, target, m.position, xh, vh, ih, skipped, i_meas,
