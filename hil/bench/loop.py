@@ -80,19 +80,20 @@ def run_loop(
             if lateness >= dt:
                 # Missed ticks, as a real-time target handles them: counted, skipped, and the
                 # loop resumes on the grid at the latest due tick; no burst of replayed periods.
+                stall = lateness
                 result.overruns += 1
-                skipped = min(int(lateness / dt + 1e-9), n_steps - 1 - k)
+                skipped = min(int(stall / dt + 1e-9), n_steps - 1 - k)
                 result.skipped_periods += skipped
-                result.longest_stall_s = max(result.longest_stall_s, lateness)
+                result.longest_stall_s = max(result.longest_stall_s, stall)
                 k += skipped
-                lateness -= skipped * dt
+                lateness = stall - skipped * dt
                 for _ in range(skipped):
                     estimator.predict(u)  # the drive held u through the skipped periods
-                if lateness + skipped * dt > max_stall and supervisor.state != "braked":
+                if stall > max_stall and supervisor.state != "braked":
                     supervisor.trip(
                         k * dt,
                         "loop-stall",
-                        f"the loop stalled {(lateness + skipped * dt) * 1e3:.1f} ms, beyond "
+                        f"the loop stalled {stall * 1e3:.1f} ms, beyond "
                         f"[loop] max_stall_s = {max_stall * 1e3:g} ms",
                     )
             t = k * dt
