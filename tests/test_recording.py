@@ -100,7 +100,9 @@ def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
                     assert s.connect_ex((other, port)) != 0, f"port {port} answers on {other}"
     finally:
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=20)
+        # hil view's own stop may take 10 s for SIGTERM and 10 s more for SIGKILL of the
+        # viewer's group (hil.bench.rig.stop_process_group): wait beyond both.
+        stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
     assert f"http://127.0.0.1:{http}/" in stdout
     deadline = time.monotonic() + 10
