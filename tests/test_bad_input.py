@@ -85,10 +85,10 @@ def test_perf_with_a_bad_local_bench_is_one_line(tmp_path):
 def test_soak_stopped_by_sigterm_still_writes_its_report(tmp_path):
     out = tmp_path / "soak"
     proc = subprocess.Popen(
-        [*HIL, "soak", "--hours", "1", "--no-trace", "--out", str(out)],
+        [*HIL, "soak", "--hours", "1", "--out", str(out)],
         cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(4.0)
+    wait_for_rows(out, timeout=120)  # the soak's loop runs (a fixed sleep raced start-up under load)
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=60)
     assert "Traceback" not in stderr
