@@ -88,15 +88,14 @@ class _Reach:
         # Friction lies between Fc and Fm (Fc <= Fcm(v) <= Fm) and opposes the move, so the move
         # is unreachable if it is with the least friction everywhere and reachable if it is with
         # the most; between the two (near the minimum time) the fixed point decides.
-        least = np.full(N, -self.heading * p.Fc / p.M)
-        if self._solve_with(N, least) is None:
+        a = np.full(N, -self.heading * p.Fc / p.M)
+        u = self._solve_with(N, a)
+        if u is None:
             return None
         most = self._solve_with(N, np.full(N, -self.heading * p.Fm / p.M))
         if most is not None:
             return most
-        a = least
         for _ in range(20):
-            u = self._solve_with(N, a)
             if u is None:
                 return None
             X = self.trajectory(u, a)
@@ -104,6 +103,7 @@ class _Reach:
             if np.max(np.abs(a_new - a)) < 1e-9:
                 return u
             a = a_new
+            u = self._solve_with(N, a)
         return None  # no fixed point: treated as unreachable (never seen)
 
     def _solve_with(self, N: int, a: np.ndarray) -> np.ndarray | None:
