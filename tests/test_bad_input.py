@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import xml.etree.ElementTree as ET
@@ -14,7 +15,6 @@ from helpers import HIL, HIL_ENV, ROOT, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.bench.signals import StopRunError
 from hil.data.trace import TRACE_COLUMNS, read_trace_csv
 
 BENCH = (ROOT / "bench.toml").read_text()
@@ -166,17 +166,18 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     np.testing.assert_array_equal(u, tr["u"])
 
 
-class _SinkInterruptedOnItsThirdChunk:
-    """A trace sink during whose writing a stop signal lands (as SIGTERM may, mid-write)."""
+class _SinkSignalledOnItsThirdChunk:
+    """A trace sink during whose writing a real SIGTERM lands (as one may, mid-write)."""
 
     def __init__(self) -> None:
-        self.chunks = 0
+        self.started = self.finished = 0
 
     def tasks(self, rows):
         def write() -> None:
-            self.chunks += 1
-            if self.chunks == 3:
-                raise StopRunError("SIGTERM")
+            self.started += 1
+            if self.started == 3:
+                os.kill(os.getpid(), signal.SIGTERM)
+            self.finished += 1
 
         return [write]
 
@@ -184,19 +185,24 @@ class _SinkInterruptedOnItsThirdChunk:
         pass
 
 
-def test_a_stop_landing_inside_a_writer_stops_the_run(tmp_path):
-    """The stop is not swallowed as a failed sink (it used to be: the run went on to its end)."""
+def test_a_signal_landing_inside_a_writer_stops_the_run_and_loses_no_row(tmp_path):
+    """The stop ends the loop at the next period boundary: the writing task it landed in
+    finishes (raised from the handler, it used to cut a recording chunk short: run.rrd lost
+    the 250 rows of /control/u whose send_columns it interrupted)."""
     from hil.bench.runner import RunOptions, run_scenario
     from hil.config import load_bench, load_scenario
+    from hil.data.recording import read_rrd
 
     scenario = load_scenario("paper-tf3", load_bench(ROOT / "bench.toml"))
-    outcome = run_scenario(
-        scenario, RunOptions(out=tmp_path, record=False), extra_sinks=[_SinkInterruptedOnItsThirdChunk()]
-    )
-    assert outcome.result.reason.startswith("interrupted")
+    sink = _SinkSignalledOnItsThirdChunk()
+    outcome = run_scenario(scenario, RunOptions(out=tmp_path), extra_sinks=[sink])
+    assert outcome.result.reason == "interrupted (StopRunError)"
     assert outcome.metrics["loop"]["steps"] == 3000  # three chunks of 1000 rows, then the stop
+    assert sink.started == sink.finished == 4  # the third write finished; the last chunk too
     tr = read_trace_csv(tmp_path / "trace.csv")
     assert len(tr["t"]) == 3001 and tr["u"][-1] == 0.0
+    _t_u, u = read_rrd(tmp_path / "run.rrd")["/control/u"]
+    np.testing.assert_array_equal(u, tr["u"])
     assert outcome.metrics["recorder_errors"] == []
 
 

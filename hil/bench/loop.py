@@ -23,7 +23,7 @@ from drivers.base import Drive, DriveError, Measurement, TrueStateSource
 from estimators.base import Estimator
 from hil.bench.clock import Clock
 from hil.bench.safety import REACQUIRE, Supervisor
-from hil.bench.signals import StopRunError
+from hil.bench.signals import SignalGuard, StopRunError
 from hil.config import Move, Scenario
 from hil.control import Controller
 from hil.data.outcome import LoopResult
@@ -41,14 +41,15 @@ def run_loop(
     *,
     truth: TrueStateSource | None = None,
     on_progress: Callable[[int], None] | None = None,
-    on_stop: Callable[[], None] | None = None,
+    signals: SignalGuard | None = None,
 ) -> LoopResult:
     """Run ``scenario`` to its end (or to a stop) and leave the drive at 0 V, disabled.
 
     ``make_estimator`` builds the estimator from the drive's first measurement. The
     ``supervisor`` checks every measurement and command (:mod:`hil.bench.safety`); a fault it
-    detects is reacted to in the same period. ``on_stop`` is called first when the run ends
-    (the runner uses it to hold off further signals until the safe stop and outputs are done).
+    detects is reacted to in the same period. A signal that ``signals`` records during the loop
+    ends it at the top of the next period (never inside a step or a writing task); from the
+    safe stop on, ``signals`` ignores further ones until the outputs are complete.
     """
     dt = clock.dt
     u_max = scenario.bench.limits.supply_voltage
@@ -69,13 +70,17 @@ def run_loop(
     estimator: Estimator | None = None
     braked = False
     retreating = False
+    signals = signals or SignalGuard()
     try:
         drive.open()
         estimator = make_estimator(drive.read())
         drive.enable()
         clock.start()
+        signals.poll()
         while k < n_steps:
             lateness = clock.wait_tick(k)
+            if signals.requested:
+                raise StopRunError(signals.requested)
             skipped = 0
             if lateness >= dt:
                 # Missed ticks, as a real-time target handles them: counted, skipped, and the
@@ -170,8 +175,7 @@ def run_loop(
         result.faults.append(result.reason)
         result.error = traceback.format_exc()
     finally:
-        if on_stop is not None:
-            on_stop()
+        signals.defer()
         # The periods that ran are those recorded (a stop may land before or after a row).
         result.steps = trace.rows
         if result.steps and not clock.realtime:

@@ -286,8 +286,8 @@ def run_scenario(
             trace.sinks.extend(extra_sinks or [])
             priority = bench.loop.priority if realtime else 0
             with realtime_priority(priority) as scheduling:
-                # From the safe stop on, a signal must not cut it short (on_stop).
-                result = rig.run(scenario, trace, on_progress=on_progress, on_stop=signals.defer)
+                # A signal ends the loop at a period boundary; none cuts the safe stop short.
+                result = rig.run(scenario, trace, on_progress=on_progress, signals=signals)
         supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
         metrics = compute_metrics(
             scenario,

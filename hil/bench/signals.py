@@ -8,7 +8,7 @@ from contextlib import contextmanager
 
 
 class StopRunError(BaseException):
-    """Raised (by a signal handler) to end a run early; the run stops safely.
+    """Raised to end a run early; the run stops safely.
 
     A ``BaseException``, as ``KeyboardInterrupt`` is: an ``except Exception`` that guards a
     writer or a sink must not swallow the stop and let the run go on.
@@ -16,18 +16,37 @@ class StopRunError(BaseException):
 
 
 class SignalGuard:
-    """SIGTERM and SIGINT raise :class:`StopRunError` until :meth:`defer`; after it they are
-    ignored, so that the safe stop and the outputs of an ended run are finished whole."""
+    """What SIGTERM and SIGINT do, in three phases of a run.
+
+    - Before the loop: the handler raises :class:`StopRunError` at once (a start-up waiting
+      on a drive ends now).
+    - In the loop (:meth:`poll`): the handler only records the signal; the loop raises
+      :class:`StopRunError` itself at the top of its next period. Raised from the handler, the
+      stop could land anywhere, for instance inside a recording's ``send_columns``, and lose
+      that chunk of the recording.
+    - From the safe stop on (:meth:`defer`): ignored, so that the safe stop and the outputs of
+      an ended run are finished whole.
+    """
 
     def __init__(self) -> None:
         self.deferred = False
+        self.polled = False
+        #: The name of the first signal that arrived while polled, else ``None``.
+        self.requested: str | None = None
+
+    def poll(self) -> None:
+        self.polled = True
 
     def defer(self) -> None:
         self.deferred = True
 
     def handler(self, signum: int, frame: object) -> None:
-        if not self.deferred:
-            raise StopRunError(signal.Signals(signum).name)
+        if self.deferred:
+            return
+        name = signal.Signals(signum).name
+        if not self.polled:
+            raise StopRunError(name)
+        self.requested = self.requested or name
 
 
 @contextmanager
