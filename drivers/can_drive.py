@@ -37,6 +37,7 @@ from drivers.can_protocol import (
     Receiver,
     encode_command,
     faults_of,
+    node_database,
     open_bus,
     parse_bus_spec,
 )
@@ -70,6 +71,7 @@ class CanDrive(DriveBase):
         self._notifier: can.Notifier | None = None
         self._writer: can.Listener | None = None
         self._log_lock = threading.Lock()
+        self._log_epoch = time.time() - time.monotonic()  # log stamp = this + monotonic time
         self._receiver = Receiver(STATUS, config.status_id)
         self._latest: tuple[float, dict[str, float]] | None = None  # (monotonic t_rx, values)
         self._enabled = False
@@ -188,15 +190,18 @@ class CanDrive(DriveBase):
     def _log(self, msg: can.Message, rx: bool) -> None:
         writer = self._writer
         if writer is not None:
-            stamped = can.Message(
-                timestamp=time.time(),
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_rx=rx,
-                dlc=msg.dlc,
-                data=msg.data,
-            )
             with self._log_lock:
+                # Stamped under the lock, on the monotonic clock (from the epoch at start): two
+                # threads log, and a time.time() taken before the lock could go backwards.
+                stamp = self._log_epoch + time.monotonic()
+                stamped = can.Message(
+                    timestamp=stamp,
+                    arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id,
+                    is_rx=rx,
+                    dlc=msg.dlc,
+                    data=msg.data,
+                )
                 writer.on_message_received(stamped)
 
     # Figures ------------------------------------------------------------------------------
@@ -235,6 +240,8 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
         thread.start()
         ready.wait(5.0)
     log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
+    if setup.log_dir is not None:  # the log's DBC beside it: IDs as on the bus, node included
+        (setup.log_dir / "can.dbc").write_text(node_database(config).as_dbc_string())
     try:
         yield DriveHandle(CanDrive(config, setup.now, log), plant)
     finally:

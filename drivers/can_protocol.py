@@ -69,9 +69,26 @@ def signal_range(message: cantools.database.can.Message, name: str) -> tuple[flo
     return low, math.inf if sig.maximum is None else float(sig.maximum)
 
 
+def node_database(config: CanConfig) -> cantools.database.can.Database:
+    """The DBC with the frame IDs of ``config``'s node (base + ``node_id``), as they appear on
+    the bus: a capture decodes with it in cantools, CANalyzer, SavvyCAN or ``can.viewer`` as is.
+    The packaged ``actuator.dbc`` carries the base IDs (node 0)."""
+    db = _load()  # a copy of its own: the shared one keeps its IDs
+    for name, frame_id in ((COMMAND, config.command_id), (STATUS, config.status_id)):
+        message = db.get_message_by_name(name)
+        message.frame_id = frame_id
+        message.comment = f"{message.comment or ''} This file: node {config.node_id}.".strip()
+    db.refresh()
+    return db
+
+
 @cache
 def database() -> cantools.database.can.Database:
-    """The protocol, parsed once."""
+    """The protocol, parsed once (shared: do not modify it)."""
+    return _load()
+
+
+def _load() -> cantools.database.can.Database:
     return cast(cantools.database.can.Database, cantools.database.load_file(dbc_path()))
 
 

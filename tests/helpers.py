@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH_FILE = ROOT / "bench.toml"
 #: ``hil`` as a user starts it, from the installed package: ``-P`` keeps the current folder
 #: (perhaps the checkout) off the module path.
-HIL = [sys.executable, "-P", "-m", "hil.cli"]
+HIL = [sys.executable, "-P", "-m", "hil"]
 #: The environment of a ``hil`` process started by a test.
 HIL_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 

@@ -32,7 +32,7 @@ LAYERS = [
     ("hil.control",),
     ("hil.data",),
     ("hil.bench", "hil.ident"),
-    ("hil.cli",),
+    ("hil.cli", "hil.__main__"),
 ]
 
 

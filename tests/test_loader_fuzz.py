@@ -103,7 +103,7 @@ def test_random_scenarios_error_clearly_or_run(tmp_path, text):
         assert ("\n" not in message and message.startswith(str(path))) or isinstance(exc, DesignError)
         return
     short = dataclasses.replace(scenario, duration=min(scenario.duration, 0.05))
-    outcome = run_scenario(short, RunOptions(out=tmp_path / "run", record=False, analysis=False))
+    outcome = run_scenario(short, RunOptions(out=tmp_path / "run", record=False, analysis=False, force=True))
     assert outcome.metrics["loop"]["steps"] == round(short.duration / 1e-3)
 
 

@@ -17,7 +17,7 @@ def test_recording_holds_every_trace_signal(tmp_path):
     trace = read_trace_csv(out / "trace.csv")
     series = read_rrd(out / "run.rrd")
     trace_entities = {e: c for e, c in ENTITIES.items() if c in trace}
-    assert set(trace_entities.values()) == set(trace) - {"t"}
+    assert set(trace_entities.values()) == set(trace) - {"t", "wall_time"}  # both are timelines
     for entity, column in trace_entities.items():
         t, values = series[entity]
         keep = ~np.isnan(trace[column])

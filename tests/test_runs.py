@@ -132,7 +132,8 @@ def test_virtual_time_is_deterministic(tmp_path):
     _, a, _ = run(tmp_path / "a", "paper-tf2")
     _, b, _ = run(tmp_path / "b", "paper-tf2")
     for col in TRACE_COLUMNS:
-        np.testing.assert_array_equal(a[col], b[col])
+        if col != "wall_time":  # the wall clock, by definition not
+            np.testing.assert_array_equal(a[col], b[col])
 
 
 def test_passing_car_retracts_before_the_car_arrives_and_replans(tmp_path):

@@ -63,6 +63,7 @@ def run_loop(
     k = 0
     t_next = 0.0  # the time of the period after the last one recorded
     wall0 = time.perf_counter()
+    perf0, wall0_epoch = perf(), time.time()  # wall_time = the epoch at start + monotonic time since
     nan = math.nan
     moves = scenario.moves
     next_move = 0
@@ -72,7 +73,11 @@ def run_loop(
     retreating = False
     signals = signals or SignalGuard()
     try:
-        drive.open()
+        try:
+            drive.open()
+        except DriveError as exc:
+            result.setup_error = str(exc)
+            raise
         estimator = make_estimator(drive.read())
         drive.enable()
         clock.start()
@@ -152,7 +157,8 @@ def run_loop(
             t4 = perf()
             i_meas = nan if m.current is None else m.current
             full = trace.append(
-                (t, x, v, i, u, target, m.position, xh, vh, ih, skipped, i_meas,
+                (t, x, v, i, u, target, m.position, i_meas, xh, vh, ih, skipped, 0 if use else 1,
+                 wall0_epoch + (t0 - perf0) * 1e-9,
                  lateness * 1e6, (t4 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, u_demand)
             )  # fmt: skip
             k += 1
@@ -213,4 +219,5 @@ def _safe_stop(
     except Exception:
         pass
     target = planned.target if planned is not None else nan
-    trace.append((t, *x, 0.0, target, nan, *x_hat, 0, nan, nan, nan, nan, nan, 0.0))
+    row = (t, *x, 0.0, target, nan, nan, *x_hat, 0, 1, time.time(), nan, nan, nan, nan, 0.0)
+    trace.append(row)

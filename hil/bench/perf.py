@@ -96,7 +96,9 @@ def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, floa
         factors: dict[str, list[float]] = {name: [] for name in cases}
         for _ in range(runs):
             for name, (est, record) in cases.items():
-                options = RunOptions(estimator=est, record=record, out=Path(tmp) / est, analysis=False)
+                options = RunOptions(
+                    estimator=est, record=record, out=Path(tmp) / est, analysis=False, force=True
+                )
                 outcome = run_scenario(scenario, options)
                 factors[name].append(scenario.duration / outcome.metrics["wall_s"])
     for name, f in factors.items():
@@ -121,7 +123,9 @@ def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dic
         bench=bench.replace(limits=dataclasses.replace(bench.limits, supply_voltage=100.0)),
     )
     with tempfile.TemporaryDirectory() as tmp:
-        m = run_scenario(scenario, RunOptions(realtime=True, record=record, out=Path(tmp))).metrics
+        m = run_scenario(
+            scenario, RunOptions(realtime=True, record=record, out=Path(tmp), force=True)
+        ).metrics
     loop, steps = m["loop"], m["step_time_us"]
     return {
         "steps": loop["steps"],

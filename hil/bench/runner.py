@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -26,14 +26,16 @@ from hil.bench.faults import FaultInjector, FaultyController, FaultyDrive, Fault
 from hil.bench.loop import run_loop
 from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
-from hil.bench.signals import stop_on_signals
+from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario
 from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
 from hil.data.criteria import evaluate_criteria
+from hil.data.files import PROVENANCE, check_free_space, claim_folder, write_json
 from hil.data.metrics import compute_metrics
-from hil.data.outcome import LoopResult
-from hil.data.recording import RerunSink, open_recording
-from hil.data.trace import CsvSink, TraceBuffer, TraceSink
+from hil.data.outcome import LoopResult, SafetyEvent
+from hil.data.provenance import provenance, write_resolved
+from hil.data.recording import RerunSink, check_viewer_url, log_events, open_recording
+from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 
 
 @dataclass
@@ -53,6 +55,21 @@ class RunOptions:
     #: The physical bound and the fastest feasible t_f of every move (LPs and nominal moves:
     #: up to a few seconds a move); off for bulk runs such as fuzzing.
     analysis: bool = True
+    #: Replace an existing output folder of hil at ``out``.
+    force: bool = False
+    #: The bench file, and how it was chosen (``--bench``, ``./bench.toml``, the packaged
+    #: default); the scenario's bench may override some of its tables.
+    bench_file: str = ""
+    bench_origin: str = "given"
+
+    def details(self) -> dict[str, Any]:
+        """The options that shape the run, for its provenance."""
+        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis")
+        return {k: getattr(self, k) for k in keys}
+
+
+#: Bytes a period of each output takes (measured on paper-tf3: 219, 378 and about 130).
+BYTES_PER_ROW = {"trace.csv": 230, "run.rrd": 400, "can.asc": 150}
 
 
 @dataclass
@@ -256,71 +273,147 @@ def run_scenario(
     extra_sinks: list[TraceSink] | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> RunOutcome:
-    """Run one scenario and write ``trace.csv``, ``metrics.json`` and ``run.rrd`` (and ``can.asc``).
+    """Run one scenario into its run folder: ``provenance.json``, the resolved bench and
+    scenario, ``trace.csv``, ``run.rrd`` (and ``can.asc``) and, last, ``metrics.json``.
 
     Raises
     ------
     ConfigError
-        Bad options (checked before anything starts).
+        Bad options, an output folder that exists or cannot hold the run (checked before
+        anything starts), a drive that cannot be reached (the folder is removed again), or an
+        output that cannot be written.
     StopRunError
         A signal before the loop began.
     """
     bench = scenario.bench
-    out = options.out or new_run_dir(Path("runs"), scenario.name)
+    if options.connect is not None:
+        check_viewer_url(options.connect)
+    kind = drive_kind(options.drive)
+    out = claim_folder(options.out or new_run_dir(Path("runs"), scenario.name), options.force)
+    rows = round(scenario.duration * bench.loop.rate_hz) + 1
+    files = ["trace.csv", *(["run.rrd"] if options.record and options.rrd is None else [])]
+    check_free_space(
+        out, rows * sum(BYTES_PER_ROW[f] for f in files + (["can.asc"] if kind.uses_bus else []))
+    )
+    write_json(
+        out / PROVENANCE,
+        provenance(scenario, options.bench_origin, options.bench_file, options=options.details()),
+    )
+    write_resolved(out, scenario)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"{out}: cannot create the run folder: {exc}") from None
-    with stop_on_signals() as signals:
-        with threadpool_limits(limits=1), assemble(scenario, options, out) as rig:
-            realtime = rig.clock.realtime
-            # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
-            rows = 250 if realtime else 1000
-            trace = TraceBuffer(chunk_rows=rows)
-            trace.sinks.append(CsvSink(out / "trace.csv", rows_per_task=rows // 2 if realtime else rows))
-            rrd = None
-            if options.record:
-                rrd = options.rrd or out / "run.rrd"
-                rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
-                trace.sinks.append(RerunSink(rec))
-            trace.sinks.extend(extra_sinks or [])
-            priority = bench.loop.priority if realtime else 0
-            with realtime_priority(priority) as scheduling:
-                # A signal ends the loop at a period boundary; none cuts the safe stop short.
-                result = rig.run(scenario, trace, on_progress=on_progress, signals=signals)
-        supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
-        metrics = compute_metrics(
-            scenario,
-            rig.controller.name,
-            options.estimator,
-            backend.name,
-            trace,
-            result,
-            rig.design,
-            analysis=options.analysis,
-            energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
-        )
-        metrics["safety"] = {
-            "events": [dataclasses.asdict(e) for e in supervisor.events],
-            "rejected_samples": supervisor.rejected_samples,
-            "stale_samples": supervisor.stale_samples,
-            "envelope_clamps": supervisor.envelope_clamps,
-            "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
-        }
-        metrics["criteria"] = evaluate_criteria(
-            scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
-        )
-        metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
-        if isinstance(backend, CanDrive):
-            metrics["can"] = {
-                **backend.can_metrics(),
-                "bus_load": bus_load(backend.config, bench.loop.rate_hz),
+        with stop_on_signals() as signals:
+            with threadpool_limits(limits=1), assemble(scenario, options, out) as rig:
+                realtime = rig.clock.realtime
+                # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
+                chunk = 250 if realtime else 1000
+                trace = TraceBuffer(chunk_rows=chunk)
+                trace.sinks.append(
+                    CsvSink(out / "trace.csv", rows_per_task=chunk // 2 if realtime else chunk)
+                )
+                rrd = rec = None
+                if options.record:
+                    rrd = options.rrd or out / "run.rrd"
+                    rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
+                    trace.sinks.append(RerunSink(rec))
+                trace.sinks.extend(extra_sinks or [])
+                priority = bench.loop.priority if realtime else 0
+                with realtime_priority(priority) as scheduling:
+                    # A signal ends the loop at a period boundary; none cuts the safe stop short.
+                    result = rig.run(scenario, trace, on_progress=on_progress, signals=signals)
+            if result.setup_error is not None:
+                shutil.rmtree(out, ignore_errors=True)  # nothing ran: leave nothing behind
+                raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
+            supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
+            if rec is not None:
+                try:
+                    log_events(rec, run_events(trace, result, supervisor.events, injector.log))
+                except Exception as exc:  # the recording's loss must not lose the metrics
+                    trace.errors.append(f"recording events: {exc}")
+            signals.resume()  # the analysis may take long: a signal ends it (and only it)
+            try:
+                metrics = _metrics(scenario, options, rig, trace, result, options.analysis)
+            except StopRunError as exc:
+                signals.defer()
+                metrics = _metrics(scenario, options, rig, trace, result, analysis=False)
+                metrics["analysis"] = f"interrupted ({exc}): per-move bounds and feasibility not computed"
+                metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted ({exc})"
+            signals.defer()
+            metrics["safety"] = {
+                "events": [dataclasses.asdict(e) for e in supervisor.events],
+                "rejected_samples": supervisor.rejected_samples,
+                "stale_samples": supervisor.stale_samples,
+                "envelope_clamps": supervisor.envelope_clamps,
+                "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
             }
-        metrics["loop"]["scheduling"] = scheduling
-        metrics["notes"] = list(scenario.notes)
-        metrics["recording"] = str(rrd) if rrd is not None else None
-        write_json(out / "metrics.json", metrics)
+            metrics["criteria"] = evaluate_criteria(
+                scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
+            )
+            metrics["passed"] = (
+                all(c["passed"] for c in metrics["criteria"])
+                and not trace.errors
+                and "interrupted" not in result.reason
+            )
+            if isinstance(backend, CanDrive):
+                metrics["can"] = {
+                    **backend.can_metrics(),
+                    "bus_load": bus_load(backend.config, bench.loop.rate_hz),
+                }
+            metrics["loop"]["scheduling"] = scheduling
+            metrics["notes"] = list(scenario.notes)
+            metrics["recording"] = str(rrd) if rrd is not None else None
+            metrics["provenance"] = {
+                "bench": options.bench_file or bench.source,
+                "bench_chosen_by": options.bench_origin,
+            }
+            write_json(out / "metrics.json", metrics)
+    except StopRunError:  # only before the loop began (after it, signals are handled)
+        shutil.rmtree(out, ignore_errors=True)  # nothing ran: leave nothing behind
+        raise
     return RunOutcome(out, metrics, result)
+
+
+def _metrics(
+    scenario: Scenario,
+    options: RunOptions,
+    rig: Assembly,
+    trace: TraceBuffer,
+    result: LoopResult,
+    analysis: bool,
+) -> dict[str, Any]:
+    backend = rig.backend
+    return compute_metrics(
+        scenario,
+        rig.controller.name,
+        options.estimator,
+        backend.name,
+        trace,
+        result,
+        rig.design,
+        analysis=analysis,
+        energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
+    )
+
+
+def run_events(
+    trace: TraceBuffer,
+    result: LoopResult,
+    detected: list[SafetyEvent],
+    injected: list[tuple[float, str, str]],
+) -> list[tuple[float, str, str, float]]:
+    """The run's events for its recording: ``(t s, level, text, measured position m)``."""
+    table = trace.table()
+    t, x = table[:, INDEX["t"]], table[:, INDEX["x_meas"]]
+    known = np.isfinite(x)
+
+    def at(when: float) -> float:
+        return float(np.interp(when, t[known], x[known])) if known.any() else math.nan
+
+    events = [(when, "INFO", f"fault injected: {kind} ({edge})", at(when)) for when, kind, edge in injected]
+    events += [(e.t, "ERROR", f"{e.kind}: {e.cause} -> {e.reaction}", at(e.t)) for e in detected]
+    if len(t):
+        level = "INFO" if result.reason == "completed" else "WARN"
+        events.append((float(t[-1]), level, f"end: {result.reason}", at(float(t[-1]))))
+    return sorted(events)
 
 
 def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
@@ -334,23 +427,3 @@ def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE 
         return design
     sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
     return FastSDRE(sdc, bench.controller.weights, bench.loop.dt, horizon_for(scenario))
-
-
-def _clean(value: Any) -> Any:
-    """JSON has no NaN: write ``null`` for a value that is not a number."""
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    return value
-
-
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write atomically: a reader never sees half a file."""
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n")
-    tmp.replace(path)

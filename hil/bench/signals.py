@@ -26,6 +26,8 @@ class SignalGuard:
       that chunk of the recording.
     - From the safe stop on (:meth:`defer`): ignored, so that the safe stop and the outputs of
       an ended run are finished whole.
+    - After the loop's outputs are closed (:meth:`resume`): raised again, so that a signal cuts
+      the after-loop analysis short (the runner then writes the metrics without it).
     """
 
     def __init__(self) -> None:
@@ -39,6 +41,9 @@ class SignalGuard:
 
     def defer(self) -> None:
         self.deferred = True
+
+    def resume(self) -> None:
+        self.deferred = self.polled = False
 
     def handler(self, signum: int, frame: object) -> None:
         if self.deferred:

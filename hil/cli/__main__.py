@@ -1,3 +1,3 @@
-from hil.cli import main
+from hil.__main__ import run
 
-main()
+run()

@@ -11,6 +11,8 @@ import click
 
 from hil.bench.signals import StopRunError
 from hil.cli.options import (
+    POSITIVE,
+    FiniteFloat,
     bad_input_exits_2,
     bench_option,
     bus_option,
@@ -22,7 +24,8 @@ from hil.cli.options import (
     out_dir,
     out_option,
 )
-from hil.config import Bench, ConfigError, Scenario, load_bench, load_scenario, scenario_names
+from hil.config import Bench, ConfigError, Scenario, bench_origin, load_bench, load_scenario, scenario_names
+from hil.config.bench import LOCAL_BENCH
 from hil.control import check_design
 
 T = TypeVar("T")
@@ -38,6 +41,8 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
         One line naming the file and the key.
     """
     bench = load_bench(bench_file)
+    if bench_origin(bench_file) == LOCAL_BENCH:
+        click.echo(f"note: bench {bench.source}: {LOCAL_BENCH}", err=True)
     warnings = check_design(bench)
     scenarios = [load_scenario(name, bench) for name in names]
     for scen in scenarios:
@@ -78,6 +83,7 @@ def run(
     connect: str | None,
     rrd: Path | None,
     out: Path | None,
+    force: bool,
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
     from hil.bench.runner import RunOptions, drive_kind, run_scenario
@@ -88,7 +94,7 @@ def run(
         raise ConfigError(
             f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
         )
-    _, (scen,), warnings = load_checked(bench_file, [scenario])
+    bench, (scen,), warnings = load_checked(bench_file, [scenario])
     for note in scen.notes:
         click.echo(f"note: {note}")
     for warning in warnings:
@@ -103,6 +109,9 @@ def run(
         rrd=rrd,
         spawn=spawn,
         connect=connect,
+        force=force,
+        bench_file=bench.source,
+        bench_origin=bench_origin(bench_file),
     )
     kind = drive_kind(drive)
     realtime = realtime or kind.realtime
@@ -152,6 +161,7 @@ def suite(
     controller: str,
     estimator: str,
     out: Path | None,
+    force: bool,
 ) -> None:
     """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
     from hil.bench.runner import RunOptions, drive_kind
@@ -161,8 +171,12 @@ def suite(
     bench, parsed, _ = load_checked(bench_file, list(scenarios) or scenario_names())
     if drive_kind(drive).uses_bus:
         check_bus(bus or bench.can.bus)
-    folder = out_dir(out, "suite")
+    origin = bench_origin(bench_file)
+    folder = out_dir(
+        out, "suite", force, bench_origin=origin, bench_file=bench.source, scenarios=[s.name for s in parsed]
+    )
     results = []
+    interrupted = False
     with click.progressbar(
         parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
     ) as bar:
@@ -173,18 +187,21 @@ def suite(
                 drive=drive,
                 bus=bus,
                 out=folder / scen.name,
-                record=False,
+                bench_file=bench.source,
+                bench_origin=origin,
             )
             try:
                 results.append(run_case(scen, options))
-            except StopRunError:  # a signal before that case's loop began
+            except StopRunError:  # a signal before that case's loop began (its folder is gone)
+                interrupted = True
                 break
             if results[-1].interrupted:
+                interrupted = True
                 break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
     if not results:
         click.echo("interrupted before the first run started", err=True)
         sys.exit(1)
-    junit_xml(results, folder / "junit.xml")
+    junit_xml(results, folder / "junit.xml", classname=f"hil.{controller}.{estimator}.{drive}")
     width = max(len(r.scenario) for r in results)
     for r in results:
         verdict = "pass" if r.passed else ("ERROR" if r.error else "FAIL")
@@ -195,31 +212,41 @@ def suite(
     if len(results) < len(parsed):
         click.echo(f"interrupted: {len(parsed) - len(results)} of {len(parsed)} scenarios not run", err=True)
     click.echo(f"  junit {folder / 'junit.xml'}")
-    if failed:
+    if failed or interrupted:
         sys.exit(1)
 
 
 @main.command()
 @bench_option
 @click.option(
-    "--hours", type=float, default=1.0, show_default=True, help="Simulated operation (virtual time)."
+    "--hours", type=POSITIVE, default=1.0, show_default=True, help="Simulated operation (virtual time)."
 )
 @click.option("--no-trace", is_flag=True, help="Do not write trace.csv (about 630 MB per simulated hour).")
 @click.option(
-    "--memory-bound-mb", type=float, default=50.0, show_default=True, help="Allowed RSS growth after warm-up."
+    "--memory-bound-mb",
+    type=FiniteFloat(inclusive=True),
+    default=50.0,
+    show_default=True,
+    help="Allowed RSS growth after warm-up.",
 )
 @out_option()
 @bad_input_exits_2
 def soak(
-    bench_file: Path | None, hours: float, no_trace: bool, memory_bound_mb: float, out: Path | None
+    bench_file: Path | None,
+    hours: float,
+    no_trace: bool,
+    memory_bound_mb: float,
+    out: Path | None,
+    force: bool,
 ) -> None:
     """Hours of simulated operation with a random set-point every few seconds."""
-    from hil.bench.runner import write_json
     from hil.bench.soak import soak as run_soak
     from hil.bench.soak import soak_passed
+    from hil.data.files import write_json
 
     bench = load_bench(bench_file)
-    folder = out_dir(out, "soak")
+    origin = bench_origin(bench_file)
+    folder = out_dir(out, "soak", force, bench_origin=origin, bench_file=bench.source, hours=hours)
     report = run_soak(bench, hours * 3600.0, folder, write_trace=not no_trace)
     report["memory_bound_mb"] = memory_bound_mb
     report["passed"] = soak_passed(report, memory_bound_mb)

@@ -55,15 +55,17 @@ def _print_scores(scores: dict[str, dict[str, float]]) -> None:
 )
 @out_option()
 @bad_input_exits_2
-def validate(experiment: str, identified: Path | None, settings: tuple[str, ...], out: Path | None) -> None:
+def validate(
+    experiment: str, identified: Path | None, settings: tuple[str, ...], out: Path | None, force: bool
+) -> None:
     """Simulate the model through a measured EXPERIMENT and score it (fit %, relative error %)."""
-    from hil.bench.runner import write_json
+    from hil.data.files import write_json
     from hil.ident.experiment import load_experiment
     from hil.ident.validation import log_validation, plot_validation, score, simulate
 
     exp = load_experiment(experiment)
     values = _values(identified, settings)
-    folder = out_dir(out, f"validate-{exp.name}")
+    folder = out_dir(out, f"validate-{exp.name}", force, experiment=exp.source, parameters=values)
     sim = simulate(exp, values)
     scores = score(exp, sim)
     write_json(
@@ -87,10 +89,15 @@ def validate(experiment: str, identified: Path | None, settings: tuple[str, ...]
 @out_option()
 @bad_input_exits_2
 def identify(
-    experiment: str, params: str | None, method: str | None, holdout: str | None, out: Path | None
+    experiment: str,
+    params: str | None,
+    method: str | None,
+    holdout: str | None,
+    out: Path | None,
+    force: bool,
 ) -> None:
     """Fit model parameters to a measured EXPERIMENT; write identified.json and a bench fragment."""
-    from hil.bench.runner import write_json
+    from hil.data.files import write_json
     from hil.ident.experiment import MODEL_PARAMETERS, load_experiment
     from hil.ident.identify import bench_fragment, report_of
     from hil.ident.identify import identify as run_identify
@@ -101,7 +108,7 @@ def identify(
         if p not in MODEL_PARAMETERS:
             raise ConfigError(f"--params: unknown parameter {p!r} (known: {', '.join(MODEL_PARAMETERS)})")
     held = load_experiment(holdout) if holdout else None
-    folder = out_dir(out, f"identify-{exp.name}")
+    folder = out_dir(out, f"identify-{exp.name}", force, experiment=exp.source)
     result = run_identify(exp, chosen, method)
     report = report_of(exp, result, held)
     if not result.converged:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -14,7 +15,7 @@ from drivers.base import DRIVES
 from drivers.can_protocol import parse_bus_spec
 from drivers.registry import Registry
 from estimators.base import ESTIMATORS
-from hil.config import ConfigError
+from hil.config import ConfigError, Scenario
 from hil.control import CONTROLLERS, DesignError
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -32,6 +33,35 @@ def bad_input_exits_2(func: F) -> F:
             sys.exit(2)
 
     return cast(F, wrapper)
+
+
+class FiniteFloat(click.ParamType):
+    """A finite number, above ``min`` (or at least ``min``, with ``inclusive``); click's
+    ``FloatRange`` lets ``nan`` through, which no comparison refuses."""
+
+    name = "float"
+
+    def __init__(self, min: float = 0.0, inclusive: bool = False) -> None:
+        self.min = min
+        self.inclusive = inclusive
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number.", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        if number < self.min or (number == self.min and not self.inclusive):
+            bound = "at least" if self.inclusive else "more than"
+            self.fail(f"{value!r} must be {bound} {self.min:g}.", param, ctx)
+        return number
+
+
+#: A duration, a rate, a size: finite and positive.
+POSITIVE = FiniteFloat()
+#: A TCP port.
+PORT = click.IntRange(1, 65535)
 
 
 class RegistryChoice(click.ParamType):
@@ -53,7 +83,25 @@ class RegistryChoice(click.ParamType):
         self.fail(f"{value!r} is not one of {known}.", param, ctx)
 
 
+def print_version(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    """``hil --version``: the package version and, from a checkout, its git commit."""
+    if not value or ctx.resilient_parsing:
+        return
+    from hil.data.provenance import version_line
+
+    click.echo(version_line())
+    ctx.exit()
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--version",
+    is_flag=True,
+    expose_value=False,
+    is_eager=True,
+    callback=print_version,
+    help="Show the version.",
+)
 def main() -> None:
     """Hardware-in-the-loop bench for a road spreader's spreading-width actuator."""
 
@@ -70,11 +118,17 @@ def bench_option(func: F) -> F:
 
 
 def out_option(what: str = "Output folder") -> Callable[[F], F]:
-    """``--out DIR``."""
+    """``--out DIR`` and ``--force`` (an existing folder is never replaced without it)."""
 
     def decorate(func: F) -> F:
+        func = click.option(
+            "--force", is_flag=True, help="Replace --out if it is an earlier output folder of hil."
+        )(func)
         return click.option(
-            "--out", type=click.Path(path_type=Path), default=None, help=f"{what} (default: under runs/)."
+            "--out",
+            type=click.Path(path_type=Path),
+            default=None,
+            help=f"{what} (default: a new one under runs/; an existing one is refused).",
         )(func)
 
     return decorate
@@ -111,20 +165,35 @@ def estimator_option(func: F) -> F:
 
 
 def check_bus(spec: str) -> None:
-    """A bus spec that python-can knows, else a :class:`ConfigError`."""
+    """A bus that python-can knows and can open here, else a :class:`ConfigError` (before
+    anything starts: a missing interface, driver or server is bad input, not a failed test).
+    A ``virtual`` bus is in-process and always opens."""
     try:
-        parse_bus_spec(spec)
+        interface, _ = parse_bus_spec(spec)
     except ValueError as exc:
+        raise ConfigError(f"--bus: {exc}") from None
+    if interface == "virtual":
+        return
+    import can
+
+    from drivers.can_protocol import CanConfig, open_bus
+
+    try:
+        open_bus(CanConfig(bus=spec)).shutdown()
+    except can.CanError as exc:
         raise ConfigError(f"--bus: {exc}") from None
 
 
-def out_dir(out: Path | None, label: str) -> Path:
-    """``--out``, or a new folder under ``runs/``, created."""
+def out_dir(
+    out: Path | None, label: str, force: bool, scenario: Scenario | None = None, **details: Any
+) -> Path:
+    """``--out``, or a new folder under ``runs/``: claimed (never overwritten without
+    ``force``) and started with its ``provenance.json``."""
     from hil.bench.runner import new_run_dir
+    from hil.data.files import PROVENANCE, claim_folder, write_json
+    from hil.data.provenance import provenance
 
-    path = out or new_run_dir(Path("runs"), label)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot create the output folder: {exc}") from None
+    path = claim_folder(out or new_run_dir(Path("runs"), label), force)
+    origin, bench_file = details.pop("bench_origin", ""), details.pop("bench_file", "")
+    write_json(path / PROVENANCE, provenance(scenario, origin, bench_file, **details))
     return path

@@ -7,17 +7,27 @@ import sys
 import click
 
 from drivers.base import DriveError
-from hil.cli.options import bad_input_exits_2, main
+from hil.cli.options import POSITIVE, bad_input_exits_2, main
 
 
 @main.command()
-@click.option("--seconds", default=10.0, show_default=True, help="Length of the real-time loop run.")
-@click.option("--repeats", default=2000, show_default=True, help="Samples per micro-benchmark.")
-@click.option("--runs", default=7, show_default=True, help="Simulation runs per case.")
+@click.option(
+    "--seconds", type=POSITIVE, default=10.0, show_default=True, help="Length of the real-time loop run."
+)
+@click.option(
+    "--repeats",
+    type=click.IntRange(min=1),
+    default=2000,
+    show_default=True,
+    help="Samples per micro-benchmark.",
+)
+@click.option(
+    "--runs", type=click.IntRange(min=1), default=7, show_default=True, help="Simulation runs per case."
+)
 @click.option(
     "--can",
     "can_seconds",
-    type=float,
+    type=POSITIVE,
     default=None,
     help="Instead: a CAN exchange over remote for this long.",
 )

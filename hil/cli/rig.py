@@ -9,7 +9,7 @@ import can
 import click
 
 from hil.bench.signals import StopRunError
-from hil.cli.options import bad_input_exits_2, bench_option, bus_option, check_bus, main
+from hil.cli.options import POSITIVE, bad_input_exits_2, bench_option, bus_option, check_bus, main
 from hil.config import load_bench, load_scenario
 
 
@@ -20,7 +20,10 @@ from hil.config import load_bench, load_scenario
     "--scenario", default=None, help="Take the initial state and bench overrides from this scenario."
 )
 @click.option(
-    "--duration", type=float, default=None, help="Stop after this many seconds (default: run until killed)."
+    "--duration",
+    type=POSITIVE,
+    default=None,
+    help="Stop after this many seconds (default: run until killed).",
 )
 @bad_input_exits_2
 def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, duration: float | None) -> None:
@@ -60,4 +63,35 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
         f"stopped: {s.status_sent} status sent, {s.commands_applied} commands applied, "
         f"{dict(emulator.receiver.rejected)} rejected, {s.watchdog_trips} watchdog trips",
         err=True,
+    )
+
+
+@main.command()
+@bench_option
+@click.option("--node", type=click.IntRange(0, 0x7FF), default=None, help="Node ID (default: [can] node_id).")
+@click.option("--out", type=click.Path(path_type=Path), default=None, help="Write here (default: stdout).")
+@bad_input_exits_2
+def dbc(bench_file: Path | None, node: int | None, out: Path | None) -> None:
+    """The drive's DBC with the frame IDs of one node, as they appear on the bus."""
+    import dataclasses
+
+    from drivers.can_protocol import node_database
+    from hil.config.toml import ConfigError
+
+    config = load_bench(bench_file).can
+    if node is not None:
+        try:
+            config = dataclasses.replace(config, node_id=node)
+        except ValueError as exc:
+            raise ConfigError(f"--node {node}: {exc}") from None
+    text = node_database(config).as_dbc_string()
+    if out is None:
+        click.echo(text, nl=False)
+        return
+    try:
+        out.write_text(text)
+    except OSError as exc:
+        raise ConfigError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    click.echo(
+        f"node {config.node_id}: commands {config.command_id:#x}, status {config.status_id:#x} -> {out}"
     )

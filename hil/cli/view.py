@@ -8,16 +8,22 @@ from pathlib import Path
 import click
 
 from hil.bench.signals import StopRunError
-from hil.cli.options import bad_input_exits_2, main
+from hil.cli.options import PORT, bad_input_exits_2, main
 from hil.config import ConfigError
 
 
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 @click.option("--web", is_flag=True, help="Serve the web viewer on 127.0.0.1 instead (no display needed).")
-@click.option("--port", default=9090, show_default=True, help="HTTP port of the web viewer (--web).")
 @click.option(
-    "--grpc-port", default=9877, show_default=True, help="gRPC port the web viewer reads from (--web)."
+    "--port", type=PORT, default=9090, show_default=True, help="HTTP port of the web viewer (--web)."
+)
+@click.option(
+    "--grpc-port",
+    type=PORT,
+    default=9877,
+    show_default=True,
+    help="gRPC port the web viewer reads from (--web).",
 )
 @bad_input_exits_2
 def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:

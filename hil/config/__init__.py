@@ -5,7 +5,7 @@ The lowest layer of ``hil``: it imports only ``drivers`` (whose dataclasses are 
 dataclasses of :mod:`hil.config.schema`, never dicts.
 """
 
-from hil.config.bench import default_bench_path, load_bench, parse_bench
+from hil.config.bench import bench_origin, default_bench_path, load_bench, parse_bench
 from hil.config.faults import FAULT_KINDS, parse_faults
 from hil.config.scenario import (
     SCENARIO_KINDS,
@@ -47,6 +47,7 @@ __all__ = [
     "SafetyConfig",
     "Scenario",
     "Weights",
+    "bench_origin",
     "default_bench_path",
     "load_bench",
     "load_scenario",

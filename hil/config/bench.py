@@ -34,6 +34,17 @@ def default_bench_path() -> Path:
     return Path(__file__).resolve().parents[2] / "bench.toml"  # an editable install
 
 
+LOCAL_BENCH = "./bench.toml of the current folder (no --bench given)"
+
+
+def bench_origin(given: Path | None) -> str:
+    """How :func:`load_bench` chooses its file: ``--bench``, a ``./bench.toml`` found in the
+    current folder (said out loud: a stray one changes every run), or the packaged default."""
+    if given is not None:
+        return "--bench"
+    return LOCAL_BENCH if default_bench_path() == Path("bench.toml") else "the packaged default"
+
+
 def load_bench(path: Path | None = None) -> Bench:
     """Parse and validate a bench file (default: :func:`default_bench_path`).
 

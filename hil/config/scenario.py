@@ -8,6 +8,8 @@ table (``[limits]``, ``[controller]``, ...).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -20,7 +22,7 @@ from drivers.registry import Registry
 from drivers.units import FORBID_EXTRA, quantity
 from hil.config.bench import check_tables, parse_bench
 from hil.config.faults import parse_faults
-from hil.config.schema import BENCH_TABLES, Bench, Criteria, Move, Real, Scenario
+from hil.config.schema import BENCH_TABLES, Bench, Criteria, FaultEvent, Move, Real, Scenario
 from hil.config.toml import ConfigError, load_toml, notes, resolve_packaged, validate
 
 
@@ -96,6 +98,10 @@ def load_scenario(name_or_path: str, bench: Bench) -> Scenario:
     return parse_scenario(load_toml(path), path, bench)
 
 
+#: The most periods one run may have: its trace is kept in memory (136 bytes a period) and
+#: written out (about 100 bytes a period). Longer operation is what ``hil soak`` is for.
+MAX_PERIODS = 2_000_000
+
 HEADER_KEYS = ("description", "duration", "initial_state", "notes", "faults", "criteria")
 
 
@@ -125,6 +131,8 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
     if plan.open_loop and plan.moves:
         raise ConfigError(f"{file}: open_loop: a scenario is open loop or has moves, not both")
     plan.moves.sort(key=lambda m: m.t_start)
+    faults = parse_faults(document.get("faults", []), file)
+    _check_timing(file, header.duration, scenario_bench.loop.rate_hz, plan, faults)
     return Scenario(
         name=name or file.stem,
         description=header.description,
@@ -134,7 +142,73 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         open_loop=tuple(sorted(plan.open_loop)),
         bench=scenario_bench,
         notes=notes(document, file),
-        faults=parse_faults(document.get("faults", []), file),
+        faults=faults,
         criteria=validate(Criteria, document.get("criteria", {}), file, "criteria"),
         source=str(file),
     )
+
+
+def _check_timing(
+    file: Path, duration: float, rate_hz: float, plan: Plan, faults: tuple[FaultEvent, ...]
+) -> None:
+    """A run of bounded length, and nothing scheduled that the run would never reach."""
+    periods = duration * rate_hz
+    if periods > MAX_PERIODS:
+        raise ConfigError(
+            f"{file}: duration: {duration:g} s at {rate_hz:g} Hz is {periods:.3g} periods, more than "
+            f"{MAX_PERIODS:,} (longer operation: hil soak)"
+        )
+    for move in plan.moves:
+        if move.t_end > duration + 1e-9:
+            raise ConfigError(
+                f"{file}: moves: the move to {move.target:g} m at t = {move.t_start:g} s ends at "
+                f"{move.t_end:g} s, after the scenario (duration = {duration:g} s)"
+            )
+    for t, u in plan.open_loop:
+        if t >= duration:
+            raise ConfigError(
+                f"{file}: open_loop: the step to {u:g} V at t = {t:g} s is after the scenario's end "
+                f"(duration = {duration:g} s)"
+            )
+    for n, fault in enumerate(faults):
+        if not fault.triggered_by_position and fault.t >= duration:
+            raise ConfigError(
+                f"{file}: faults[{n}].t: {fault.kind} at {fault.t:g} s is after the scenario's end "
+                f"(duration = {duration:g} s)"
+            )
+
+
+_TRIGGERS = ("when_position_below", "when_position_above")
+
+
+def scenario_document(scenario: Scenario) -> dict[str, Any]:
+    """The scenario as a TOML document, resolved: generated moves written out, every fault and
+    criterion with its values. With ``scenario.bench.document()`` as its bench file it parses
+    back to the same scenario (``scenario.resolved.toml`` of a run folder)."""
+    doc: dict[str, Any] = {
+        "description": scenario.description,
+        "duration": scenario.duration,
+        "initial_state": list(scenario.initial_state),
+        "notes": list(scenario.notes),
+    }
+    if scenario.open_loop:
+        doc["open_loop"] = {"steps": [list(step) for step in scenario.open_loop]}
+    else:
+        doc["moves"] = [{"t": m.t_start, "target": m.target, "tf": m.tf} for m in scenario.moves]
+    doc["faults"] = [
+        {
+            "kind": f.kind,
+            **({} if f.triggered_by_position else {"t": f.t}),
+            **({"duration": f.duration} if math.isfinite(f.duration) else {}),
+            **{k: v for k in _TRIGGERS if (v := getattr(f, k)) is not None},
+            **f.params,
+        }
+        for f in scenario.faults
+    ]
+    criteria = {
+        k: list(v) if isinstance(v, tuple) else v
+        for k, v in dataclasses.asdict(scenario.criteria).items()
+        if v is not None and v != () and v != []
+    }
+    doc["criteria"] = criteria
+    return doc

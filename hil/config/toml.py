@@ -216,6 +216,8 @@ def resolve_packaged(name_or_path: str, folder: Path, what: str) -> Path:
     candidate = folder / f"{name_or_path}.toml"
     if candidate.is_file():
         return candidate
+    if path.suffix == ".toml" or len(path.parts) > 1:  # meant as a path, not a name
+        raise ConfigError(f"{name_or_path}: no such file")
     known = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
     raise ConfigError(f"{name_or_path}: unknown {what} (known: {known}; or give a path to a .toml file)")
 

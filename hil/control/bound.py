@@ -71,6 +71,7 @@ class _Reach:
         self, p: PlantParams, limits: Limits, x0: tuple[float, float, float], target: float, dt: float
     ):
         self.p, self.limits, self.x0, self.target = p, limits, np.asarray(x0, dtype=float), target
+        self.dt = dt
         self.Ad, self.Bd, self.Ed = zoh_matrices(p, dt)
         self.heading = math.copysign(1.0, target - x0[0])  # friction opposes the move
 
@@ -184,6 +185,23 @@ class _Reach:
         return np.asarray(res.x[nx:]) if res.status == 0 else None
 
 
+def _bracket(reach: _Reach, floor: int, guess: int) -> tuple[int, int]:
+    """``(lo, hi)`` with ``lo`` infeasible (or ``floor``) and ``hi`` feasible (or unproven),
+    searched outwards from ``guess`` in doubling steps."""
+    step = 1
+    if reach.solve(guess) is not None:
+        hi = guess
+        while hi - step > floor and reach.solve(hi - step) is not None:
+            hi, step = hi - step, step * 2
+        return max(hi - step, floor), hi
+    lo = guess
+    while reach.solve(lo + step) is None:
+        lo, step = lo + step, step * 2
+        if (lo + step) * reach.dt > MAX_TIME_S:
+            return lo, lo + step
+    return lo, lo + step
+
+
 def minimum_time(
     p: PlantParams,
     limits: Limits,
@@ -191,6 +209,7 @@ def minimum_time(
     target: float,
     dt: float,
     substeps: int = 20,
+    guess: int | None = None,
 ) -> MinimumTime | None:
     """The minimum time of the move from ``x0`` to ``target`` at rest (``None``: not within
     :data:`MAX_TIME_S`).
@@ -209,6 +228,9 @@ def minimum_time(
         The control period (s).
     substeps : int
         Plant sub-steps, for the check on the real plant.
+    guess : int, optional
+        A likely answer in periods (a similar move's): bracketed outwards from it, a good
+        guess costs two or three programmes instead of a dozen. The answer is the same.
     """
     reach = _Reach(p, limits, x0, target, dt)
     # No move is faster than the distance at the steady full-supply speed: bisect from there.
@@ -217,6 +239,8 @@ def minimum_time(
     if lo * dt > MAX_TIME_S:
         return None
     hi = max(lo + 16, int(lo * 1.25))
+    if guess is not None and lo < guess <= MAX_TIME_S / dt:
+        lo, hi = _bracket(reach, lo, guess)
     while reach.solve(hi) is None:
         lo, hi = hi, hi * 2
         if hi * dt > MAX_TIME_S:

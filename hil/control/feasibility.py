@@ -122,8 +122,17 @@ def bound_of(
     dt: float,
     substeps: int,
 ) -> MinimumTime | None:
-    """:func:`~hil.control.bound.minimum_time`, once per distinct move in a process."""
-    return minimum_time(params, limits, x0, target, dt, substeps)
+    """:func:`~hil.control.bound.minimum_time`, once per distinct move in a process; a similar
+    move's answer (same plant, direction and distance to the millimetre) is its first guess."""
+    similar = (params, limits, dt, round(target - x0[0], 3))
+    bound = minimum_time(params, limits, x0, target, dt, substeps, guess=_HORIZONS.get(similar))
+    if bound is not None:
+        _HORIZONS[similar] = round(bound.time_s / dt)
+    return bound
+
+
+#: The last minimum-time horizon (periods) of moves alike (:func:`bound_of`).
+_HORIZONS: dict[tuple[PlantParams, Limits, float, float], int] = {}
 
 
 def fastest_feasible_tf(

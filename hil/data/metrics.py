@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from hil.config import Move, Scenario
+from hil.config import Bench, Move, Scenario
 from hil.control import FastSDRE
 from hil.control.feasibility import bound_of, fastest_feasible_tf, nominal_move
 from hil.data.outcome import LoopResult
@@ -42,6 +43,49 @@ def move_cost(
     end = int(np.argmin(np.abs(t - move.t_end)))
     e_f = x[end] - np.array([move.target, 0.0, 0.0])
     return float(0.5 * e_f @ S @ e_f + 0.5 * np.sum(running) * dt)
+
+
+#: Per-move figures of :func:`analyse_move` (``None`` where not analysed).
+MOVE_ANALYSIS = (
+    "nominal_peak_voltage_v",
+    "nominal_final_error_m",
+    "nominal_settled_error_m",
+    "tf_feasible",
+    "min_time_bound_s",
+    "min_time_bound_method",
+    "tf_ratio_to_bound",
+    "min_feasible_tf_s",
+    "min_feasible_tf_resolution_s",
+    "min_feasible_tf_method",
+)
+
+
+def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float], m: Move) -> dict[str, Any]:
+    """The nominal move (feasibility of its t_f), the physical bound and the fastest feasible
+    t_f of move ``m`` from the state ``x0`` it started in: LPs and nominal simulations, tens to
+    hundreds of milliseconds a move."""
+    dt, tol = bench.loop.dt, bench.controller.arrival_tolerance
+    nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
+    bound = bound_of(bench.plant, bench.limits, x0, m.target, dt, bench.substeps)
+    fastest = (
+        fastest_feasible_tf(
+            design, bench.plant, bench.limits, x0, m.target, tol, bound.time_s, bench.substeps
+        )
+        if bound
+        else None
+    )
+    return {
+        "nominal_peak_voltage_v": nominal.peak_voltage,
+        "nominal_final_error_m": nominal.final_error,
+        "nominal_settled_error_m": nominal.settled_error,
+        "tf_feasible": nominal.feasible(bench.limits, tol),
+        "min_time_bound_s": bound.time_s if bound else None,
+        "min_time_bound_method": bound.method if bound else None,
+        "tf_ratio_to_bound": m.tf / bound.time_s if bound else None,
+        "min_feasible_tf_s": fastest.tf_s if fastest else None,
+        "min_feasible_tf_resolution_s": fastest.resolution_s if fastest else None,
+        "min_feasible_tf_method": fastest.method if fastest else None,
+    }
 
 
 def compute_metrics(
@@ -84,28 +128,9 @@ def compute_metrics(
             start = int(np.argmin(np.abs(t - m.t_start)))
             src = ("x", "v", "i") if has_truth else ("x_hat", "v_hat", "i_hat")
             x0 = (float(col[src[0]][start]), float(col[src[1]][start]), float(col[src[2]][start]))
-            tol = bench.controller.arrival_tolerance
-            nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
-            entry["nominal_peak_voltage_v"] = nominal.peak_voltage
-            entry["nominal_final_error_m"] = nominal.final_error
-            entry["nominal_settled_error_m"] = nominal.settled_error
-            entry["tf_feasible"] = nominal.feasible(bench.limits, tol)
-            bound = (
-                bound_of(bench.plant, bench.limits, x0, m.target, dt, bench.substeps) if analysis else None
-            )
-            entry["min_time_bound_s"] = bound.time_s if bound else None
-            entry["min_time_bound_method"] = bound.method if bound else None
-            entry["tf_ratio_to_bound"] = m.tf / bound.time_s if bound else None
-            fastest = (
-                fastest_feasible_tf(
-                    design, bench.plant, bench.limits, x0, m.target, tol, bound.time_s, bench.substeps
-                )
-                if bound
-                else None
-            )
-            entry["min_feasible_tf_s"] = fastest.tf_s if fastest else None
-            entry["min_feasible_tf_resolution_s"] = fastest.resolution_s if fastest else None
-            entry["min_feasible_tf_method"] = fastest.method if fastest else None
+            entry.update(dict.fromkeys(MOVE_ANALYSIS))
+            if analysis and all(map(math.isfinite, x0)):
+                entry.update(analyse_move(design, bench, x0, m))
         moves.append(entry)
 
     last = moves[-1] if moves else None
@@ -137,7 +162,11 @@ def compute_metrics(
         "copper_loss_j": energy["copper_j"] if energy else _integral(bench.plant.R * cur**2, dt),
         "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
-        "tf_feasible": all(m["tf_feasible"] for m in moves) if moves and design else None,
+        "tf_feasible": (
+            all(m["tf_feasible"] for m in moves)
+            if moves and design and all(m["tf_feasible"] is not None for m in moves)
+            else None
+        ),
         "min_feasible_tf_s": last.get("min_feasible_tf_s") if last else None,
         "min_time_bound_s": last.get("min_time_bound_s") if last else None,
         "tf_ratio_to_bound": last.get("tf_ratio_to_bound") if last else None,

@@ -41,6 +41,8 @@ class LoopResult:
         Time of each (re-)plan (us).
     error : str or None
         The traceback of an unexpected exception.
+    setup_error : str or None
+        The drive could not be opened (unreachable, no first status): nothing ran.
     """
 
     steps: int = 0
@@ -52,3 +54,4 @@ class LoopResult:
     wall_s: float = 0.0
     planning_us: list[float] = field(default_factory=list)
     error: str | None = None
+    setup_error: str | None = None

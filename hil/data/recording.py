@@ -1,7 +1,7 @@
 """Rerun recordings of runs and validations: entity paths, the blueprint, and reading back.
 
 Entity paths (stable; build your own views on them), all on the duration timeline ``time``
-(seconds since the run started):
+(seconds since the run started) and the timestamp timeline ``wall_time`` (the wall clock):
 
 =====================  ==========================================================
 ``/plant/x, v, i``     true state (simulation only)
@@ -12,6 +12,9 @@ Entity paths (stable; build your own views on them), all on the duration timelin
 ``/loop/jitter_us``    tick lateness
 ``/loop/step_time_us`` read -> command time of the period
 ``/loop/skipped``      periods skipped before this one (a stall)
+``/loop/stale``        1 where the sample was not used (stale, lost, rejected)
+``/events``            text log: injected faults, detected faults and reactions, the end
+``/events/markers``    a marker on the position plot at each event
 =====================  ==========================================================
 
 Rows reach the recording in chunks through :class:`RerunSink` (``send_columns``, one call per
@@ -38,6 +41,8 @@ from hil.data.trace import INDEX
 from hil.net import wait_for_port
 
 TIMELINE = "time"
+#: The second timeline: when each period's measurement was read (trace.csv's ``wall_time``).
+WALL_TIMELINE = "wall_time"
 #: The viewer's gRPC port (rerun's default).
 VIEWER_PORT = 9876
 NO_DISPLAY = "no display for the native rerun viewer (DISPLAY and WAYLAND_DISPLAY unset)"
@@ -56,6 +61,7 @@ ENTITIES: dict[str, str] = {
     "/loop/jitter_us": "jitter_us",
     "/loop/step_time_us": "step_us",
     "/loop/skipped": "skipped",
+    "/loop/stale": "stale",
 }
 
 
@@ -66,7 +72,7 @@ def run_blueprint() -> rrb.Blueprint:
             rrb.TimeSeriesView(
                 name="position (m)",
                 origin="/",
-                contents=["/plant/x", "/measured/x", "/estimate/x", "/target/x"],
+                contents=["/plant/x", "/measured/x", "/estimate/x", "/target/x", "/events/markers"],
             ),
             rrb.TimeSeriesView(name="speed (m/s)", origin="/", contents=["/plant/v", "/estimate/v"]),
             rrb.TimeSeriesView(
@@ -74,9 +80,27 @@ def run_blueprint() -> rrb.Blueprint:
             ),
             rrb.TimeSeriesView(name="voltage (V)", origin="/", contents=["/control/u"]),
             rrb.TimeSeriesView(name="loop timing (us)", origin="/loop"),
+            rrb.TextLogView(name="events", origin="/events"),
         ),
         collapse_panels=True,
     )
+
+
+#: URL schemes rerun's gRPC sink accepts.
+VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
+def check_viewer_url(url: str) -> None:
+    """A viewer URL rerun can stream to, else a :class:`ConfigError` (before anything starts)."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018 - raises ValueError for a bad port
+    except ValueError as exc:
+        raise ConfigError(f"--connect {url}: {exc}") from None
+    if not url.startswith(VIEWER_SCHEMES) or not parts.hostname:
+        raise ConfigError(f"--connect {url}: not a viewer URL (rerun+http://HOST:PORT/proxy)")
 
 
 def open_recording(
@@ -90,10 +114,13 @@ def open_recording(
         sinks.append(rr.FileSink(str(rrd)))
     if spawn:
         sinks.append(rr.GrpcSink(spawn_viewer()))
-    if connect is not None:
-        sinks.append(rr.GrpcSink(connect))
-    if sinks:
-        rec.set_sinks(*sinks)
+    try:
+        if connect is not None:
+            sinks.append(rr.GrpcSink(connect))
+        if sinks:
+            rec.set_sinks(*sinks)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise ConfigError(f"recording: {exc}") from None
     return rec
 
 
@@ -129,13 +156,19 @@ def spawn_viewer(port: int = VIEWER_PORT, timeout: float = 20.0) -> str:
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
-def log_series(rec: rr.RecordingStream, entity: str, t: np.ndarray, values: np.ndarray) -> None:
-    """Send one scalar series (NaN samples left out) on the ``time`` timeline."""
+def log_series(
+    rec: rr.RecordingStream, entity: str, t: np.ndarray, values: np.ndarray, wall: np.ndarray | None = None
+) -> None:
+    """Send one scalar series (NaN samples left out) on the ``time`` timeline and, given the
+    wall-clock ``wall`` (UNIX s) of each sample, on the ``wall_time`` timeline too."""
     keep = ~np.isnan(values)
     if keep.any():
+        indexes = [rr.TimeColumn(TIMELINE, duration=t[keep])]
+        if wall is not None:
+            indexes.append(rr.TimeColumn(WALL_TIMELINE, timestamp=wall[keep]))
         rr.send_columns(
             entity,
-            indexes=[rr.TimeColumn(TIMELINE, duration=t[keep])],
+            indexes=indexes,
             columns=rr.Scalars.columns(scalars=values[keep]),
             recording=rec,
         )
@@ -150,15 +183,36 @@ class RerunSink:
 
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         # One entity per task: a send_columns call costs ~0.2 ms here, whatever its length.
-        t = rows[:, INDEX["t"]]
+        t, wall = rows[:, INDEX["t"]], rows[:, INDEX["wall_time"]]
         return [
-            functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]])
+            functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]], wall)
             for entity, column in ENTITIES.items()
         ]
 
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+        self.rec.flush()  # the stream stays open for the run's events (log_events)
+
+
+def log_events(rec: rr.RecordingStream, events: list[tuple[float, str, str, float]]) -> None:
+    """Events ``(t s, level, text, position m)`` as a text log on ``/events`` and as markers on
+    the position plot; then close the stream. Levels: rerun's ``INFO``, ``WARN``, ``ERROR``."""
+    if events:
+        t = np.array([e[0] for e in events])
+        rr.send_columns(
+            "/events",
+            indexes=[rr.TimeColumn(TIMELINE, duration=t)],
+            columns=rr.TextLog.columns(text=[e[2] for e in events], level=[e[1] for e in events]),
+            recording=rec,
+        )
+        rr.log(
+            "/events/markers",
+            rr.SeriesPoints(markers="cross", marker_sizes=8.0, colors=[230, 60, 60], names="event"),
+            static=True,
+            recording=rec,
+        )
+        log_series(rec, "/events/markers", t, np.array([e[3] for e in events]))
+    rec.flush()
+    rec.disconnect()
 
 
 def read_rrd(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -188,3 +242,21 @@ def read_rrd(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         order = np.argsort(t, kind="stable")
         series[entity] = (t[order], v[order])
     return series
+
+
+def read_events(path: Path) -> list[tuple[float, str, str]]:
+    """The ``/events`` text log of a recording: ``(t s, level, text)`` in time order."""
+    try:
+        chunks = list(rerun.chunk.RrdReader(str(path)).stream())
+    except Exception as exc:
+        raise ConfigError(f"{path}: not a readable rerun recording: {exc}") from None
+    events = []
+    for chunk in chunks:
+        if chunk.entity_path != "/events" or TIMELINE not in chunk.timeline_names:
+            continue
+        batch = chunk.to_record_batch()
+        t = batch.column(TIMELINE).cast("int64").to_numpy() * 1e-9
+        text = batch.column("TextLog:text").to_pylist()
+        level = batch.column("TextLog:level").to_pylist()
+        events += [(float(a), b[0], c[0]) for a, b, c in zip(t, level, text, strict=True)]
+    return sorted(events)

@@ -29,6 +29,7 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
     loop, steps = m["loop"], m["step_time_us"]
     rows = [
         ("scenario", f"{m['scenario']}  ({m['controller']} + {m['estimator']}, drive {m['drive']})"),
+        ("bench", f"{m['provenance']['bench']}  ({m['provenance']['bench_chosen_by']})"),
         ("ended", m["end_reason"]),
         ("t_f", _fmt(m["tf_s"], "s")),
         ("final position error", _fmt(m["final_position_error_m"], "mm", 1e3)),

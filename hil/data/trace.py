@@ -20,11 +20,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
-#: Columns of ``trace.csv`` (SI units: s, m, m/s, A, V, m, m, m, m/s, A; ``skipped``: periods
-#: the loop skipped before this one, after a stall).
-TRACE_COLUMNS = ("t", "x", "v", "i", "u", "target", "x_meas", "x_hat", "v_hat", "i_hat", "skipped")
+#: Columns of ``trace.csv``, SI units: ``t`` (s, the period's time on the control grid), true
+#: state ``x, v, i`` (simulation only), the command ``u`` (V, held until the next row), the
+#: move's ``target`` (m), the measured ``x_meas`` (m) and ``i_meas`` (A), the estimate ``x_hat,
+#: v_hat, i_hat``; ``skipped``: periods the loop skipped before this one after a stall;
+#: ``stale``: 1 where the period's sample was not used (stale, lost or rejected); ``wall_time``:
+#: when the period's measurement was read (UNIX time, s).
+TRACE_COLUMNS = (
+    "t", "x", "v", "i", "u", "target", "x_meas", "i_meas", "x_hat", "v_hat", "i_hat",
+    "skipped", "stale", "wall_time",
+)  # fmt: skip
 #: Extra per-period columns kept for metrics and the recording.
-EXTRA_COLUMNS = ("i_meas", "jitter_us", "step_us", "estimator_us", "controller_us", "u_demand")
+EXTRA_COLUMNS = ("jitter_us", "step_us", "estimator_us", "controller_us", "u_demand")
 COLUMNS = TRACE_COLUMNS + EXTRA_COLUMNS
 INDEX = {name: n for n, name in enumerate(COLUMNS)}
 
@@ -149,6 +156,7 @@ class CsvSink:
         self._file.write((",".join(TRACE_COLUMNS) + "\n").encode())
         self._n = len(TRACE_COLUMNS)
         self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
+        self._complete = self._file.tell()  # bytes of whole rows on disk
 
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         n = self.rows_per_task
@@ -158,11 +166,23 @@ class CsvSink:
         table = pa.table(
             {name: pa.array(rows[:, n], from_pandas=True) for n, name in enumerate(TRACE_COLUMNS)}
         )
-        pa_csv.write_csv(table, self._file, self._options)
-        self._file.flush()
+        try:
+            pa_csv.write_csv(table, self._file, self._options)
+            self._file.flush()
+        except OSError:
+            # A full filesystem: cut the file back to its last whole row (truncating needs no
+            # space), so that a reader never meets half a row; the sink is then dropped.
+            self._file.seek(self._complete)
+            self._file.truncate()
+            raise
+        self._complete = self._file.tell()
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError:  # buffered bytes that no longer fit: keep the whole rows
+            with open(self.path, "r+b") as f:
+                f.truncate(self._complete)
 
 
 def read_trace_csv(path: Path) -> dict[str, np.ndarray]:
