@@ -16,7 +16,7 @@ from typing import Annotated, ClassVar, Literal, cast
 import numpy as np
 from pydantic import Field
 
-from drivers.plant import PlantParams
+from drivers.plant import Limits, PlantParams
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 from hil.config.schema import Real
 from hil.config.toml import ConfigError, load_toml, resolve_packaged, validate
@@ -96,6 +96,10 @@ class Experiment:
     identify: IdentifySettings
     description: str = ""
     notes: tuple[str, ...] = field(default=())
+    #: The stroke, supply and clutch of the bench that produced the data (a run of this
+    #: toolkit), else ``None``: the model then has no end stops or clutch.
+    limits: Limits | None = None
+    substeps: int = 20
 
     @property
     def dt(self) -> float:
@@ -265,13 +269,19 @@ class ExperimentFile:
 
 
 def load_experiment(name_or_path: str) -> Experiment:
-    """Read an experiment file and its data, checked, in SI units.
+    """Read an experiment file and its data, checked, in SI units; or, directly, the bench's
+    own data: a run folder, its ``trace.csv`` or a CAN log (:func:`experiment_from_run`).
 
     Raises
     ------
     ConfigError
         One line naming the file and the key, or the data file and what is wrong in it.
     """
+    direct = Path(name_or_path)
+    if direct.is_dir() or (direct.is_file() and direct.suffix in (".csv", ".asc", ".blf")):
+        from hil.ident.run_data import experiment_from_run
+
+        return experiment_from_run(direct)
     path = resolve_experiment(name_or_path)
     doc = validate(ExperimentFile, load_toml(path), path)
     data = doc.data

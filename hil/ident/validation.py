@@ -22,24 +22,33 @@ class Simulated:
     force: np.ndarray  # force applied by the drive (N)
 
 
-def simulate(exp: Experiment, values: dict[str, float] | None = None, substeps: int = 20) -> Simulated:
-    """Run the model through the experiment.
+def initial_state(exp: Experiment) -> tuple[float, float, float]:
+    """The state the data start in, as far as they tell: the first position, a speed from a
+    quadratic through the first 20 samples (robust to noise and to a start under
+    acceleration), the first current (else 0)."""
+    head = min(20, len(exp.t))
+    v0 = float(np.polyfit(exp.t[:head] - exp.t[0], exp.position[:head], 2)[1])
+    i0 = float(exp.current[0]) if exp.current is not None else 0.0
+    return float(exp.position[0]), v0, i0
+
+
+def simulate(
+    exp: Experiment, values: dict[str, float] | None = None, x0: tuple[float, float, float] | None = None
+) -> Simulated:
+    """Run the model through the experiment from ``x0`` (default :func:`initial_state`).
 
     Open loop: the measured input drives the model. Closed loop: the measured reference drives
     the model through the experiment's controller (its gains, its 2-tap FIR speed, its
-    saturation), as the real loop ran. No end stops or supply limit beyond the controller's.
+    saturation), as the real loop ran. The stroke, supply and clutch are the experiment's
+    (a run's bench), else there are none beyond the controller's.
     """
     params, offset = exp.plant(values or {})
     dt = exp.dt
-    plant = PlantIntegrator(params, Limits(-1e9, 1e9, np.inf, np.inf), dt, substeps)
+    limits = exp.limits or Limits(-1e9, 1e9, np.inf, np.inf)
+    plant = PlantIntegrator(params, limits, dt, exp.substeps)
     n = len(exp.t)
-    q0 = float(exp.position[0])
-    # Initial speed: a quadratic through the first 20 samples, robust to sensor noise and to
-    # a start under acceleration.
-    head = min(20, n)
-    v0 = float(np.polyfit(exp.t[:head] - exp.t[0], exp.position[:head], 2)[1])
-    i0 = float(exp.current[0]) if exp.current is not None else 0.0
-    x = (q0, v0, i0)
+    x = x0 if x0 is not None else initial_state(exp)
+    q0, v0 = x[0], x[1]
     pos = np.empty(n)
     cur = np.empty(n)
     us = np.empty(n)

@@ -7,7 +7,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from drivers.can_protocol import COMMAND, STATUS, database, decode
+from drivers.can_protocol import COMMAND, STATUS, CanConfig, database, decode
 from hil.config import load_bench
 from hil.config.toml import ConfigError
 from hil.data.readers import READERS, Table
@@ -16,9 +16,14 @@ from hil.data.readers import READERS, Table
 @READERS.register(".asc", "a python-can log (ASC), decoded with actuator.dbc")
 @READERS.register(".blf", "a python-can log (BLF), decoded with actuator.dbc")
 def read_can_log(path: Path) -> Table:
+    """:func:`decode_can_log` with the frame IDs of the bench in force (``[can]``)."""
+    return decode_can_log(path, load_bench().can)
+
+
+def decode_can_log(path: Path, ids: CanConfig) -> Table:
     """Status frames (position, current) on their time stamps, each paired with the command
     that followed it (the one computed from it, applied until the next status). Columns
-    ``time``, ``position``, ``current``, ``voltage_setpoint``."""
+    ``time``, ``position``, ``current``, ``voltage_setpoint``; frame IDs those of ``ids``."""
     db = database()
     status, command = db.get_message_by_name(STATUS), db.get_message_by_name(COMMAND)
     t: list[float] = []
@@ -26,7 +31,6 @@ def read_can_log(path: Path) -> Table:
     cur: list[float] = []
     t_cmd: list[float] = []
     volts: list[float] = []
-    ids = load_bench().can  # the IDs of the bench in force ([can] node_id and base IDs)
     for msg in can.LogReader(str(path)):
         if msg.arbitration_id == ids.command_id and len(msg.data) == command.length:
             t_cmd.append(msg.timestamp)
