@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -11,28 +12,39 @@ from hil.cli.options import bad_input_exits_2, main, out_dir, out_option
 from hil.config import ConfigError
 
 
-def _values(identified: Path | None, settings: tuple[str, ...]) -> dict[str, float]:
-    """Parameter values from an ``identified.json`` and ``--set NAME=VALUE`` options."""
+def _values(identified: Path | None, settings: tuple[str, ...], option: str = "--set") -> dict[str, float]:
+    """Parameter values from an ``identified.json`` and ``NAME=VALUE`` options, each checked
+    against the model's own bounds (a negative mass is refused, not simulated).
+
+    Raises
+    ------
+    ConfigError
+        A file that is not an identified.json, a malformed option, a value out of bounds.
+    """
     import json
 
-    from hil.ident.experiment import MODEL_PARAMETERS
+    from hil.ident.experiment import MODEL_PARAMETERS, check_values
 
     values: dict[str, float] = {}
+    where = ""
     if identified is not None:
         try:
             values.update(json.loads(identified.read_text())["parameters"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ConfigError(f"{identified}: not an identified.json: {exc}") from None
+        where = str(identified)
+        check_values(values, f"{where}: parameters")
     for item in settings:
         name, sep, number = item.partition("=")
         if not sep or name not in MODEL_PARAMETERS:
             raise ConfigError(
-                f"--set {item}: expected NAME=VALUE with NAME one of {', '.join(MODEL_PARAMETERS)}"
+                f"{option} {item}: expected NAME=VALUE with NAME one of {', '.join(MODEL_PARAMETERS)}"
             )
         try:
             values[name] = float(number)
         except ValueError:
-            raise ConfigError(f"--set {item}: {number!r} is not a number") from None
+            raise ConfigError(f"{option} {item}: {number!r} is not a number") from None
+        check_values({name: values[name]}, f"{option} {item}")
     return values
 
 
@@ -75,6 +87,19 @@ def validate(
     log_validation(folder / "validation.rrd", exp, sim)
     plot_validation(folder / "validation.png", exp, sim, scores)
     click.echo(f"{exp.name}: {exp.description}")
+    for note in exp.notes:
+        click.echo(f"  note: {note}")
+    source = (
+        f"{identified} and --set"
+        if identified and settings
+        else (identified or ("--set" if settings else ""))
+    )
+    used = {**exp.model, **values}
+    click.echo(
+        "  parameters: "
+        + ", ".join(f"{k} = {v:.6g}{' *' if k in values else ''}" for k, v in used.items())
+        + (f"  (* from {source}; the rest the experiment's)" if values else "  (the experiment's)")
+    )
     _print_scores(scores)
     click.echo(f"  output folder {folder}")
 
@@ -86,6 +111,9 @@ def validate(
 @click.option(
     "--holdout", default=None, help="A second experiment to validate the fit on (data it did not fit)."
 )
+@click.option(
+    "--start", "starts", multiple=True, metavar="NAME=VALUE", help="A start value of the fit (repeatable)."
+)
 @out_option()
 @bad_input_exits_2
 def identify(
@@ -93,6 +121,7 @@ def identify(
     params: str | None,
     method: str | None,
     holdout: str | None,
+    starts: tuple[str, ...],
     out: Path | None,
     force: bool,
 ) -> None:
@@ -103,6 +132,9 @@ def identify(
     from hil.ident.identify import identify as run_identify
 
     exp = load_experiment(experiment)
+    start = _values(None, starts, "--start")
+    if start:
+        exp = dataclasses.replace(exp, model={**exp.model, **start})
     chosen = tuple(p.strip() for p in params.split(",")) if params else None
     for p in chosen or ():
         if p not in MODEL_PARAMETERS:
@@ -121,6 +153,8 @@ def identify(
     write_json(folder / "identified.json", report)
     (folder / "bench-fragment.toml").write_text(bench_fragment(result))
     click.echo(f"{exp.name}: {result.method}, {result.message}")
+    for note in exp.notes:
+        click.echo(f"  note: {note}")
     for name, value in result.parameters.items():
         std = result.std[name]
         relative = 100 * std / abs(value) if value else float("nan")

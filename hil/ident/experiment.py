@@ -8,6 +8,7 @@ and checked here, once; the rest of the toolkit receives an :class:`Experiment` 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -122,6 +123,28 @@ class Experiment:
         if self.current is not None:
             return self.model.get("kf", PlantParams().kf) * self.current
         return None
+
+
+def check_values(values: Mapping[str, object], where: str) -> None:
+    """Model parameter values within the model's bounds (:class:`PlantParams`; ``offset`` any
+    finite force, ``drive_gain`` positive), else a :class:`ConfigError` naming ``where``."""
+    for name, value in values.items():
+        if name not in MODEL_PARAMETERS:
+            raise ConfigError(f"{where}: unknown parameter {name!r} (known: {', '.join(MODEL_PARAMETERS)})")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(f"{where}: {name} = {value!r} is not a finite number")
+    plant = {k: float(v) for k, v in values.items() if k in PlantParams.names()}  # type: ignore[arg-type]
+    for name, value in plant.items():
+        defaults = {k: getattr(PlantParams(), k) for k in PlantParams.names()}
+        try:
+            validate(
+                PlantParams, {**defaults, "Fm": max(defaults["Fm"], plant.get("Fc", 0.0)), name: value}, where
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {str(exc).split(': ', 2)[-1]}") from None
+    gain = values.get("drive_gain")
+    if isinstance(gain, float | int) and gain <= 0:
+        raise ConfigError(f"{where}: drive_gain = {gain!r} must be positive")
 
 
 def experiment_dir() -> Path:

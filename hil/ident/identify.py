@@ -267,8 +267,12 @@ def _hac_std(jac: np.ndarray, r: np.ndarray, lag: int) -> np.ndarray:
 
 
 def fit_of(exp: Experiment, values: dict[str, float]) -> dict[str, float]:
-    """Fit % per scored signal of the model with ``values`` on ``exp``."""
-    return {name: s["fit_percent"] for name, s in score(exp, simulate(exp, values)).items()}
+    """Fit % per scored signal of the model with ``values`` on ``exp`` (empty: values the model
+    refuses, such as an estimate with Fc > Fm)."""
+    try:
+        return {name: s["fit_percent"] for name, s in score(exp, simulate(exp, values)).items()}
+    except ValueError:
+        return {}
 
 
 def report_of(exp: Experiment, result: Identified, holdout: Experiment | None = None) -> dict[str, Any]:
