@@ -289,19 +289,21 @@ def run_scenario(
     if options.connect is not None:
         check_viewer_url(options.connect)
     kind = drive_kind(options.drive)
-    out = claim_folder(options.out or new_run_dir(Path("runs"), scenario.name), options.force)
+    out = options.out or new_run_dir(Path("runs"), scenario.name)
     rows = round(scenario.duration * bench.loop.rate_hz) + 1
     files = ["trace.csv", *(["run.rrd"] if options.record and options.rrd is None else [])]
-    check_free_space(
-        out, rows * sum(BYTES_PER_ROW[f] for f in files + (["can.asc"] if kind.uses_bus else []))
-    )
-    write_json(
-        out / PROVENANCE,
-        provenance(scenario, options.bench_origin, options.bench_file, options=options.details()),
-    )
-    write_resolved(out, scenario)
+    claimed = loop_ran = False
     try:
         with stop_on_signals() as signals:
+            claim_folder(out, options.force)
+            claimed = True
+            per_row = sum(BYTES_PER_ROW[f] for f in files + (["can.asc"] if kind.uses_bus else []))
+            check_free_space(out, rows * per_row)
+            write_json(
+                out / PROVENANCE,
+                provenance(scenario, options.bench_origin, options.bench_file, options=options.details()),
+            )
+            write_resolved(out, scenario)
             with threadpool_limits(limits=1), assemble(scenario, options, out) as rig:
                 realtime = rig.clock.realtime
                 # Virtual time has no deadline: bigger chunks halve the CSV formatting cost per row.
@@ -321,8 +323,8 @@ def run_scenario(
                     # A signal ends the loop at a period boundary; none cuts the safe stop short.
                     result = rig.run(scenario, trace, on_progress=on_progress, signals=signals)
             if result.setup_error is not None:
-                shutil.rmtree(out, ignore_errors=True)  # nothing ran: leave nothing behind
                 raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
+            loop_ran = True
             supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
             if rec is not None:
                 try:
@@ -366,8 +368,11 @@ def run_scenario(
                 "bench_chosen_by": options.bench_origin,
             }
             write_json(out / "metrics.json", metrics)
-    except StopRunError:  # only before the loop began (after it, signals are handled)
-        shutil.rmtree(out, ignore_errors=True)  # nothing ran: leave nothing behind
+    except (StopRunError, ConfigError):
+        # Stopped, or refused, before the loop ran: nothing ran, leave nothing behind. (After
+        # it, signals are handled and a file that cannot be written keeps the rest.)
+        if claimed and not loop_ran:
+            shutil.rmtree(out, ignore_errors=True)
         raise
     return RunOutcome(out, metrics, result)
 

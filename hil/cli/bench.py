@@ -9,7 +9,7 @@ from typing import TypeVar
 
 import click
 
-from hil.bench.signals import StopRunError
+from hil.bench.signals import StopRunError, stop_on_signals
 from hil.cli.options import (
     POSITIVE,
     FiniteFloat,
@@ -118,7 +118,7 @@ def run(
     if kind.uses_bus:
         check_bus(bus or scen.bench.can.bus)
     n_steps = round(scen.duration * scen.bench.loop.rate_hz)
-    if realtime:
+    if realtime and sys.stderr.isatty():  # (a log file gets no bar)
         with click.progressbar(length=n_steps, label=f"{scen.name} (real time)", file=sys.stderr) as bar:
             last = [0]
 
@@ -177,9 +177,13 @@ def suite(
     )
     results = []
     interrupted = False
-    with click.progressbar(
-        parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
-    ) as bar:
+    # Signals between cases (and in a case's set-up) stop the suite here, cleanly.
+    with (
+        stop_on_signals(),
+        click.progressbar(
+            parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
+        ) as bar,
+    ):
         for scen in bar:
             options = RunOptions(
                 controller=controller,
@@ -192,7 +196,7 @@ def suite(
             )
             try:
                 results.append(run_case(scen, options))
-            except StopRunError:  # a signal before that case's loop began (its folder is gone)
+            except StopRunError:  # a signal outside a case's loop (that case's folder is gone)
                 interrupted = True
                 break
             if results[-1].interrupted:

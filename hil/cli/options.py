@@ -174,14 +174,25 @@ def check_bus(spec: str) -> None:
         raise ConfigError(f"--bus: {exc}") from None
     if interface == "virtual":
         return
+    import logging
+
     import can
 
     from drivers.can_protocol import CanConfig, open_bus
 
+    # python-can logs why an interface is unusable ("Kvaser canlib is unavailable."): gathered
+    # here into the one line, not printed beside it.
+    said: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: said.append(record.getMessage())  # type: ignore[method-assign]
+    logger = logging.getLogger("can")
+    logger.addHandler(handler)
     try:
         open_bus(CanConfig(bus=spec)).shutdown()
     except can.CanError as exc:
-        raise ConfigError(f"--bus: {exc}") from None
+        raise ConfigError(f"--bus: {exc}" + "".join(f" ({m.rstrip('.')})" for m in said)) from None
+    finally:
+        logger.removeHandler(handler)
 
 
 def out_dir(

@@ -1,0 +1,50 @@
+"""``hil plot`` and ``hil compare``: run folders as figures and tables, without a viewer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from hil.cli.options import bad_input_exits_2, main
+
+
+@main.command()
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="The figure, .png, .pdf or .svg (default: plot.png in the run folder).",
+)
+@bad_input_exits_2
+def plot(run: Path, out: Path | None) -> None:
+    """Plot RUN: position, speed, current and voltage against time, faults marked."""
+    from hil.data.report import plot_run, read_run
+
+    figure = out or run / "plot.png"
+    plot_run(read_run(run), figure)
+    click.echo(f"  figure {figure}")
+
+
+@main.command()
+@click.argument("runs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table", show_default=True
+)
+@click.option(
+    "--plot", "figure", type=click.Path(path_type=Path), default=None, help="Also overlay the traces here."
+)
+@bad_input_exits_2
+def compare(runs: tuple[Path, ...], fmt: str, figure: Path | None) -> None:
+    """Compare RUNS: their metrics side by side (differences to the first) and, with --plot, traces."""
+    from hil.config import ConfigError
+    from hil.data.report import comparison, format_comparison, plot_comparison, read_run
+
+    if len(runs) < 2:
+        raise ConfigError("compare: give two run folders or more")
+    loaded = [read_run(r) for r in runs]
+    click.echo(format_comparison(loaded, comparison(loaded), fmt), nl=False)
+    if figure is not None:
+        plot_comparison(loaded, figure)
+        click.echo(f"  figure {figure}", err=True)
