@@ -228,9 +228,9 @@ def test_ctrl_c_during_start_up_is_one_line(tmp_path, delay):
 
 
 def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path):
-    lines = ["duration = 400.0", "[limits]", "supply_voltage = 100.0"]
-    for k in range(200):
-        lines += ["[[moves]]", f"t = {2.0 * k}", f"target = {0.02 + 0.06 * (k % 2)}", "tf = 1.5"]
+    lines = ["duration = 150.0", "[limits]", "supply_voltage = 100.0"]
+    for k in range(100):
+        lines += ["[[moves]]", f"t = {1.5 * k}", f"target = {0.02 + 0.06 * (k % 2)}", "tf = 1.2"]
     path = tmp_path / "many.toml"
     path.write_text("\n".join(lines) + "\n")
     out = tmp_path / "run"
@@ -243,7 +243,7 @@ def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not _loop_done(out):
         time.sleep(0.05)
-    time.sleep(1.0)  # well into the analysis of 200 moves
+    time.sleep(1.0)  # well into the analysis of 100 moves (about 10 s of it)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=60)
@@ -252,18 +252,18 @@ def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path
     assert waited < 5.0  # within a second here, with margin for a loaded machine
     m = json.loads((out / "metrics.json").read_text())
     assert "analysis interrupted" in m["end_reason"] and m["passed"] is False
-    assert len(m["moves"]) == 200 and m["loop"]["steps"] == 400_000
+    assert len(m["moves"]) == 100 and m["loop"]["steps"] == 150_000
 
 
 def _loop_done(out: Path) -> bool:
-    """trace.csv holds the final row (t = 400 s): the loop is over, the analysis begins."""
+    """trace.csv holds the final row (t = 150 s): the loop is over, the analysis begins."""
     trace = out / "trace.csv"
     if not trace.exists() or trace.stat().st_size < 1000:
         return False
     with trace.open("rb") as f:
         f.seek(-300, os.SEEK_END)
         last = f.read().decode(errors="replace").strip().splitlines()[-1]
-    return last.startswith("400,")
+    return last.startswith("150,")
 
 
 # -- runs that say what made them ----------------------------------------------------------
