@@ -48,3 +48,14 @@ def test_feasibility_is_above_the_bound_and_the_same_from_every_paper_scenario(t
         assert "scan from the physical bound" in move["min_feasible_tf_method"]
         figures.add((move["min_feasible_tf_s"], move["min_time_bound_s"]))
     assert len(figures) == 1
+
+
+@pytest.mark.parametrize("offset", [-40, -3, -1, 0, 1, 2, 25])
+def test_a_guessed_horizon_gives_the_same_bound(offset):
+    """The guess (a similar move's answer) only shortens the search: the bound is the same."""
+    p, limits, dt = PlantParams(), Limits(supply_voltage=100.0), 1e-3
+    x0, target = (0.08, 0.0, 0.0), 0.03
+    plain = minimum_time(p, limits, x0, target, dt)
+    assert plain is not None
+    guessed = minimum_time(p, limits, x0, target, dt, guess=round(plain.time_s / dt) + offset)
+    assert guessed is not None and guessed.time_s == plain.time_s
