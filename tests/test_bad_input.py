@@ -160,10 +160,11 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     assert n == metrics["loop"]["steps"] + 1 < 4001
     assert tr["u"][-1] == 0.0  # the final 0 V command
     assert not np.any(np.isnan(tr["x"]))  # every row complete
-    from hil.data.recording import read_rrd
+    from hil.data.recording import read_events, read_rrd
 
     _t_u, u = read_rrd(out / "run.rrd")["/control/u"]  # the recording is complete too
     np.testing.assert_array_equal(u, tr["u"])
+    assert read_events(out / "run.rrd")[-1][2].startswith("end: interrupted")  # and says why it ended
 
 
 class _SinkSignalledOnItsThirdChunk:

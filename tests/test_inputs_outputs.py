@@ -9,13 +9,14 @@ import os
 import resource
 import signal
 import subprocess
+import time
 import tomllib
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import HIL, HIL_ENV, ROOT, wait_for_rows
+from helpers import HIL, HIL_ENV, ROOT, hil_process
 
 from hil.data.recording import read_events, read_rrd
 from hil.data.trace import TRACE_COLUMNS, read_trace_csv
@@ -194,15 +195,9 @@ def test_a_filesystem_too_small_for_the_run_is_refused(tmp_path):
 
 def test_sigint_while_a_suite_sets_a_case_up_exits_1_and_leaves_no_empty_folder(tmp_path):
     out = tmp_path / "suite"
-    proc = subprocess.Popen(
-        [*HIL, "suite", "paper-tf3", "paper-tf2", "--out", str(out)],
-        cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    deadline = 60.0
-    import time
-
+    proc = hil_process("suite", "paper-tf3", "paper-tf2", "--out", str(out), cwd=tmp_path)
     t0 = time.monotonic()
-    while not (out / "provenance.json").exists() and time.monotonic() - t0 < deadline:
+    while not (out / "provenance.json").exists() and time.monotonic() - t0 < 60.0:
         time.sleep(0.005)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
@@ -214,11 +209,7 @@ def test_sigint_while_a_suite_sets_a_case_up_exits_1_and_leaves_no_empty_folder(
 @pytest.mark.parametrize("delay", [0.1, 0.25, 0.4, 0.6])
 def test_ctrl_c_during_start_up_is_one_line(tmp_path, delay):
     """SIGINT while Python imports the CLI (half a second here): a line, never a traceback."""
-    import time
-
-    proc = subprocess.Popen(
-        [*HIL, "run", "paper-tf2", "--out", "r"], cwd=tmp_path, env=HIL_ENV, stderr=subprocess.PIPE, text=True
-    )
+    proc = hil_process("run", "paper-tf2", "--out", "r", cwd=tmp_path)
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
@@ -234,12 +225,7 @@ def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path
     path = tmp_path / "many.toml"
     path.write_text("\n".join(lines) + "\n")
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [*HIL, "run", str(path), "--out", str(out)],
-        cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    import time
-
+    proc = hil_process("run", str(path), "--out", str(out), cwd=tmp_path)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not _loop_done(out):
         time.sleep(0.05)
@@ -309,7 +295,7 @@ def test_trace_has_wall_time_and_stale_flags(tmp_path):
     out = tmp_path / "run"
     hil("run", "fault-sensor-dropout", "--out", str(out), cwd=tmp_path)
     tr = read_trace_csv(out / "trace.csv")
-    assert np.all(np.diff(tr["wall_time"]) >= 0) and abs(tr["wall_time"][0] - __import__("time").time()) < 600
+    assert np.all(np.diff(tr["wall_time"]) >= 0) and abs(tr["wall_time"][0] - time.time()) < 600
     m = json.loads((out / "metrics.json").read_text())
     assert tr["stale"][:-1].sum() == m["safety"]["stale_samples"] + m["safety"]["rejected_samples"]
 
@@ -404,16 +390,3 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
         json.loads((tmp_path / "val" / "validation.json").read_text())["signals"]["position"]["fit_percent"]
         > 99
     )
-
-
-def test_signal_mid_run_keeps_no_partial_recording(tmp_path):
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [*HIL, "run", "paper-tf3", "--realtime", "--out", str(out)],
-        cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    wait_for_rows(out)
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=60)
-    assert os.path.getsize(out / "run.rrd") > 0
-    assert read_events(out / "run.rrd")[-1][2].startswith("end: interrupted")

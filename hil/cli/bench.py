@@ -178,30 +178,29 @@ def suite(
     results = []
     interrupted = False
     # Signals between cases (and in a case's set-up) stop the suite here, cleanly.
-    with (
-        stop_on_signals(),
-        click.progressbar(
-            parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
-        ) as bar,
-    ):
-        for scen in bar:
-            options = RunOptions(
-                controller=controller,
-                estimator=estimator,
-                drive=drive,
-                bus=bus,
-                out=folder / scen.name,
-                bench_file=bench.source,
-                bench_origin=origin,
-            )
-            try:
+    try:
+        with (
+            stop_on_signals(),
+            click.progressbar(
+                parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
+            ) as bar,
+        ):
+            for scen in bar:
+                options = RunOptions(
+                    controller=controller,
+                    estimator=estimator,
+                    drive=drive,
+                    bus=bus,
+                    out=folder / scen.name,
+                    bench_file=bench.source,
+                    bench_origin=origin,
+                )
                 results.append(run_case(scen, options))
-            except StopRunError:  # a signal outside a case's loop (that case's folder is gone)
-                interrupted = True
-                break
-            if results[-1].interrupted:
-                interrupted = True
-                break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
+                if results[-1].interrupted:
+                    interrupted = True
+                    break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
+    except StopRunError:  # a signal outside a case's loop (a case stopped in set-up left no folder)
+        interrupted = True
     if not results:
         click.echo("interrupted before the first run started", err=True)
         sys.exit(1)
@@ -215,6 +214,8 @@ def suite(
     click.echo(f"{len(results) - failed} passed, {failed} failed")
     if len(results) < len(parsed):
         click.echo(f"interrupted: {len(parsed) - len(results)} of {len(parsed)} scenarios not run", err=True)
+    elif interrupted:
+        click.echo("interrupted (every scenario had run)", err=True)
     click.echo(f"  junit {folder / 'junit.xml'}")
     if failed or interrupted:
         sys.exit(1)
