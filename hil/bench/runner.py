@@ -232,7 +232,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
     except ValueError as exc:
         raise ConfigError(f"--bus: {exc}") from None
     setup = DriveSetup(
-        bench.plant,
+        bench.simulated_plant,  # the design model unless [simulation] plant says otherwise
         bench.limits,
         bench.sensor,
         can,
@@ -325,7 +325,7 @@ def run_scenario(
             if result.setup_error is not None:
                 raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
             loop_ran = True
-            supervisor, injector, backend = rig.supervisor, rig.injector, rig.backend
+            supervisor, injector = rig.supervisor, rig.injector
             if rec is not None:
                 try:
                     log_events(rec, run_events(trace, result, supervisor.events, injector.log))
@@ -340,26 +340,7 @@ def run_scenario(
                 metrics["analysis"] = f"interrupted ({exc}): per-move bounds and feasibility not computed"
                 metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted ({exc})"
             signals.defer()
-            metrics["safety"] = {
-                "events": [dataclasses.asdict(e) for e in supervisor.events],
-                "rejected_samples": supervisor.rejected_samples,
-                "stale_samples": supervisor.stale_samples,
-                "envelope_clamps": supervisor.envelope_clamps,
-                "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
-            }
-            metrics["criteria"] = evaluate_criteria(
-                scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
-            )
-            metrics["passed"] = (
-                all(c["passed"] for c in metrics["criteria"])
-                and not trace.errors
-                and "interrupted" not in result.reason
-            )
-            if isinstance(backend, CanDrive):
-                metrics["can"] = {
-                    **backend.can_metrics(),
-                    "bus_load": bus_load(backend.config, bench.loop.rate_hz),
-                }
+            metrics["passed"] = metrics["passed"] and not trace.errors and "interrupted" not in result.reason
             metrics["loop"]["scheduling"] = scheduling
             metrics["notes"] = list(scenario.notes)
             metrics["recording"] = str(rrd) if rrd is not None else None
@@ -385,8 +366,10 @@ def _metrics(
     result: LoopResult,
     analysis: bool,
 ) -> dict[str, Any]:
-    backend = rig.backend
-    return compute_metrics(
+    """The run's figures, safety record, criteria and verdict (``metrics.json`` less its
+    provenance)."""
+    backend, supervisor, injector = rig.backend, rig.supervisor, rig.injector
+    metrics = compute_metrics(
         scenario,
         rig.controller.name,
         options.estimator,
@@ -397,6 +380,40 @@ def _metrics(
         analysis=analysis,
         energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
     )
+    metrics["safety"] = {
+        "events": [dataclasses.asdict(e) for e in supervisor.events],
+        "rejected_samples": supervisor.rejected_samples,
+        "stale_samples": supervisor.stale_samples,
+        "envelope_clamps": supervisor.envelope_clamps,
+        "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
+    }
+    metrics["criteria"] = evaluate_criteria(
+        scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
+    )
+    metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
+    if isinstance(backend, CanDrive):
+        metrics["can"] = {
+            **backend.can_metrics(),
+            "bus_load": bus_load(backend.config, scenario.bench.loop.rate_hz),
+        }
+    return metrics
+
+
+def simulate_run(scenario: Scenario, options: RunOptions) -> tuple[dict[str, Any], TraceBuffer]:
+    """One run in memory, no files and no signal handling (a sweep's worker): its metrics, as
+    :func:`run_scenario` computes them, and its trace.
+
+    Raises
+    ------
+    ConfigError
+        An option the bench cannot serve.
+    """
+    with threadpool_limits(limits=1), assemble(scenario, options, None) as rig:
+        trace = TraceBuffer(chunk_rows=1000)
+        result = rig.run(scenario, trace)
+        if result.setup_error is not None:
+            raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
+        return _metrics(scenario, options, rig, trace, result, options.analysis), trace
 
 
 def run_events(

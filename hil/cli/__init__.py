@@ -4,7 +4,7 @@ The top layer: it parses input at the edge (files into :mod:`hil.config` objects
 the objects to the layers below; domain logic lives there, not here.
 """
 
-from hil.cli import bench, ident, listing, perf, report, rig, view  # noqa: F401  (each registers its commands)
+from hil.cli import bench, ident, listing, perf, report, rig, sweep, view  # noqa: F401  (each registers its commands)
 from hil.cli.options import main
 
 __all__ = ["main"]

@@ -108,6 +108,12 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         merged[table] = {**base_doc[table], **given}
     plant = validate(PlantParams, merged["plant"], file, "plant")
     symbols = {n: getattr(plant, n) for n in PlantParams.names()}
+    simulation = validate(SimulationConfig, merged["simulation"], file, "simulation")
+    true_plant = (
+        validate(PlantParams, {**merged["plant"], **simulation.plant}, file, "simulation.plant")
+        if simulation.plant
+        else None
+    )
     return Bench(
         source=str(file),
         plant=plant,
@@ -118,5 +124,6 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         controller=validate(ControllerConfig, merged["controller"], file, "controller", {"symbols": symbols}),
         can=validate(CanConfig, merged["can"], file, "can"),
         safety=validate(SafetyConfig, merged["safety"], file, "safety"),
-        substeps=validate(SimulationConfig, merged["simulation"], file, "simulation").substeps,
+        substeps=simulation.substeps,
+        true_plant=true_plant,
     )

@@ -65,11 +65,16 @@ class SimulationConfig:
     ----------
     substeps : int
         Sub-steps per period around stick-slip, end stops and the clutch.
+    plant : dict of str to float
+        The simulated actuator's parameters where they differ from ``[plant]``, the model the
+        controller and estimator are designed on (a production spread: the truth varies, the
+        design does not). Empty: the simulated actuator is ``[plant]``.
     """
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     substeps: Annotated[int, count(ge=1)] = 20
+    plant: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -268,6 +273,9 @@ class Bench:
         The file it was read from (or ``"(built-in)"``).
     substeps : int
         ``[simulation] substeps``.
+    true_plant : PlantParams or None
+        ``[plant]`` with ``[simulation] plant`` over it: the simulated actuator, where it
+        differs from the design model.
     """
 
     source: str
@@ -280,6 +288,12 @@ class Bench:
     can: CanConfig = field(default_factory=CanConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     substeps: int = 20
+    true_plant: PlantParams | None = None
+
+    @property
+    def simulated_plant(self) -> PlantParams:
+        """The parameters of the simulated actuator (``[plant]`` unless overridden)."""
+        return self.true_plant or self.plant
 
     def replace(self, **changes: Any) -> Bench:
         """A copy with some tables replaced."""
@@ -292,7 +306,10 @@ class Bench:
             "limits": _table(self.limits),
             "sensor": _table(self.sensor),
             "loop": _table(self.loop),
-            "simulation": {"substeps": self.substeps},
+            "simulation": {
+                "substeps": self.substeps,
+                **({"plant": _table(self.true_plant)} if self.true_plant is not None else {}),
+            },
             "estimator": _table(self.estimator),
             "controller": _table(self.controller),
             "can": {**_table(self.can), "options": dict(self.can.options)},

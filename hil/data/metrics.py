@@ -66,7 +66,8 @@ def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float],
     hundreds of milliseconds a move."""
     dt, tol = bench.loop.dt, bench.controller.arrival_tolerance
     nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
-    bound = bound_of(bench.plant, bench.limits, x0, m.target, dt, bench.substeps)
+    # The bound is the actuator's own: the simulated plant, where it differs from the model.
+    bound = bound_of(bench.simulated_plant, bench.limits, x0, m.target, dt, bench.substeps)
     fastest = (
         fastest_feasible_tf(
             design, bench.plant, bench.limits, x0, m.target, tol, bound.time_s, bench.substeps

@@ -1,0 +1,256 @@
+"""Sweep files: a base scenario, the axes to vary, and every point of the sweep, checked.
+
+A sweep file (``scenarios/sweeps/*.toml``)::
+
+    scenario = "paper-tf2"          # packaged name or path; bench = "..." optional
+    samples = 100                   # draws of the [random] axes per grid point (default 1)
+    seed = 1                        # the draws' seed: the same seed, the same sweep
+    controller = "fast-sdre"        # and estimator = "kf"; both may be axes too
+    analysis = false                # per-move bound and fastest t_f (slow; the map needs it)
+
+    [set]                           # fixed overrides
+    duration = 7.0
+    [grid]                          # a run for every combination
+    "limits.supply_voltage" = [24.0, 48.0, 100.0]
+    "moves.tf" = {start = 0.5, stop = 6.0, num = 12}
+    "controller.name" = ["fast-sdre", "lqr"]
+    [random]                        # drawn per sample
+    "plant.M" = {normal = [0.25, 0.025]}
+    "plant.Fc" = {uniform = [0.004, 0.006]}
+    "sensor.seed" = {integers = [1, 1000000]}
+    [criteria]                      # replaces the scenario's pass/fail criteria
+    final_error_max = 0.5e-3
+
+Keys: ``TABLE.KEY`` of any bench table (``plant.M``, ``limits.supply_voltage``); ``moves.tf``,
+``moves.target`` (every move of the scenario); ``duration``; ``controller.name`` and
+``estimator.name`` (registry names). Every point is parsed through the scenario and bench
+schema before anything runs, so a value the schema refuses is one line naming the sweep file.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from drivers.units import FORBID_EXTRA, FieldError, count
+from hil.config.bench import load_bench, parse_bench
+from hil.config.scenario import load_scenario, parse_scenario, resolve_packaged, scenario_document
+from hil.config.schema import BENCH_TABLES, Criteria, Real, Scenario
+from hil.config.toml import ConfigError, load_toml, validate
+
+OPTION_KEYS = ("controller.name", "estimator.name")
+MOVE_KEYS = ("moves.tf", "moves.target")
+
+
+@dataclass(frozen=True, slots=True)
+class Range:
+    """``{start, stop, num}``: ``num`` evenly spaced values, both ends included."""
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    start: Real
+    stop: Real
+    num: Annotated[int, count(ge=1)]
+
+    def values(self) -> list[float]:
+        return np.linspace(self.start, self.stop, self.num).tolist()
+
+
+@dataclass(frozen=True, slots=True)
+class Draw:
+    """One of ``{normal = [mean, std]}``, ``{uniform = [low, high]}``, ``{integers = [low, high]}``
+    (``high`` included)."""
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    normal: tuple[Real, Real] | None = None
+    uniform: tuple[Real, Real] | None = None
+    integers: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        given = [k for k in ("normal", "uniform", "integers") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise FieldError("normal", "give one of normal, uniform or integers")
+        if self.normal is not None and not self.normal[1] > 0:
+            raise FieldError("normal", "needs [mean, std] with std > 0")
+        for key in ("uniform", "integers"):
+            pair = getattr(self, key)
+            if pair is not None and not pair[0] < pair[1]:
+                raise FieldError(key, "needs [low, high] with low < high")
+
+    def draw(self, rng: np.random.Generator, n: int) -> list[Any]:
+        if self.normal is not None:
+            return rng.normal(self.normal[0], self.normal[1], n).tolist()
+        if self.uniform is not None:
+            return rng.uniform(self.uniform[0], self.uniform[1], n).tolist()
+        assert self.integers is not None
+        return rng.integers(self.integers[0], self.integers[1], n, endpoint=True).tolist()
+
+
+@dataclass(frozen=True, slots=True)
+class _SweepFile:
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    scenario: Annotated[str, Field(strict=True)]
+    bench: Annotated[str, Field(strict=True)] | None = None
+    description: Annotated[str, Field(strict=True)] = ""
+    samples: Annotated[int, count(ge=1)] = 1
+    seed: Annotated[int, count()] = 0
+    controller: Annotated[str, Field(strict=True)] = "fast-sdre"
+    estimator: Annotated[str, Field(strict=True)] = "kf"
+    analysis: Annotated[bool, Field(strict=True)] = False
+    set: dict[str, Any] = field(default_factory=dict)
+    grid: dict[str, list[Any] | Range] = field(default_factory=dict)
+    random: dict[str, Draw] = field(default_factory=dict)
+    criteria: Criteria | None = None
+
+
+@dataclass(frozen=True)
+class Point:
+    """One run of a sweep: its index, the values of its axes, and what it runs."""
+
+    index: int
+    values: dict[str, Any]
+    scenario: Scenario
+    controller: str
+    estimator: str
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep: its file, axes and every point."""
+
+    name: str
+    source: str
+    description: str
+    axes: tuple[str, ...]
+    grid_axes: tuple[str, ...]
+    points: tuple[Point, ...]
+    analysis: bool
+    seed: int
+    samples: int
+
+
+def sweep_dir() -> Path:
+    """Where the packaged sweeps are."""
+    from hil.config.scenario import scenario_dir
+
+    return scenario_dir() / "sweeps"
+
+
+def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
+    """Parse a sweep file and every one of its points (``samples`` overrides the file's).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the sweep file and the key (a value the schema refuses names the point).
+    """
+    path = resolve_packaged(name_or_path, sweep_dir(), "sweep")
+    spec = validate(_SweepFile, load_toml(path), path)
+    n_samples = samples if samples is not None else spec.samples
+    base_bench = load_bench(_beside(path, spec.bench) if spec.bench else None)
+    name = str(_beside(path, spec.scenario)) if spec.scenario.endswith(".toml") else spec.scenario
+    try:
+        base = load_scenario(name, base_bench)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: scenario: {exc}") from None
+    for table, keys in (("set", spec.set), ("grid", spec.grid), ("random", spec.random)):
+        for key in keys:
+            _check_key(path, table, key)
+    grid_values = {k: (v.values() if isinstance(v, Range) else list(v)) for k, v in spec.grid.items()}
+    for key, axis in grid_values.items():
+        if not axis:
+            raise ConfigError(f"{path}: grid.{key}: needs at least one value")
+    rng = np.random.default_rng(spec.seed)
+    draws = {k: d.draw(rng, n_samples) for k, d in spec.random.items()}
+    bench_doc = base.bench.document()
+    scen_doc = scenario_document(base)
+    if spec.criteria is not None:
+        scen_doc["criteria"] = _criteria_table(spec.criteria)
+    points = []
+    combos = list(itertools.product(*grid_values.values())) if grid_values else [()]
+    for g, combo in enumerate(combos):
+        for s in range(n_samples):
+            values = {**spec.set, **dict(zip(grid_values, combo, strict=True))}
+            values.update({k: v[s] for k, v in draws.items()})
+            index = g * n_samples + s
+            points.append(_point(path, index, values, bench_doc, scen_doc, base.name, spec))
+    return Sweep(
+        name=path.stem,
+        source=str(path),
+        description=spec.description,
+        axes=(*spec.grid, *spec.random),
+        grid_axes=tuple(spec.grid),
+        points=tuple(points),
+        analysis=spec.analysis,
+        seed=spec.seed,
+        samples=n_samples,
+    )
+
+
+def _beside(sweep: Path, name: str) -> Path:
+    candidate = sweep.parent / name
+    return candidate if candidate.exists() else Path(name)
+
+
+def _check_key(path: Path, table: str, key: str) -> None:
+    head, _, rest = key.partition(".")
+    if key == "duration" or key in OPTION_KEYS or key in MOVE_KEYS:
+        return
+    if head in BENCH_TABLES and rest:
+        return  # the schema checks the key itself, on the first point
+    known = ", ".join(("duration", *OPTION_KEYS, *MOVE_KEYS, *(f"{t}.KEY" for t in BENCH_TABLES)))
+    raise ConfigError(f"{path}: {table}.{key}: not a sweep key (known: {known})")
+
+
+def _criteria_table(criteria: Criteria) -> dict[str, Any]:
+    import dataclasses
+
+    return {
+        k: list(v) if isinstance(v, tuple) else v
+        for k, v in dataclasses.asdict(criteria).items()
+        if v is not None and v != () and v is not False
+    }
+
+
+def _point(
+    path: Path,
+    index: int,
+    values: dict[str, Any],
+    bench_doc: dict[str, Any],
+    scen_doc: dict[str, Any],
+    name: str,
+    spec: _SweepFile,
+) -> Point:
+    bench = copy.deepcopy(bench_doc)
+    scen = copy.deepcopy(scen_doc)
+    controller, estimator = spec.controller, spec.estimator
+    for key, value in values.items():
+        if key == "controller.name":
+            controller = value
+        elif key == "estimator.name":
+            estimator = value
+        elif key == "duration":
+            scen["duration"] = value
+        elif key in MOVE_KEYS:
+            for move in scen.get("moves", []):
+                move[key.split(".")[1]] = value
+        else:
+            table, *parents, last = key.split(".")
+            node = bench[table]
+            for part in parents:  # simulation.plant.M
+                node = node.setdefault(part, {})
+            node[last] = value
+    where = f"{path} (point {index}: {', '.join(f'{k} = {v!r}' for k, v in values.items())})"
+    scenario = parse_scenario(scen, Path(where), parse_bench(bench, where), name=name)
+    for kind, chosen in (("controller", controller), ("estimator", estimator)):
+        if not isinstance(chosen, str):
+            raise ConfigError(f"{where}: {kind}.name: must be a registry name (a string)")
+    return Point(index, values, scenario, str(controller), str(estimator))

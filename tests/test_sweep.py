@@ -1,0 +1,196 @@
+"""``hil sweep``: sweep files checked like scenario files, the same rows from every executor
+(this process, a local pool, a Dask cluster that loses a worker), resume after a stop, and the
+packaged sweeps."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from helpers import HIL, HIL_ENV, hil_process
+
+from hil.bench.sweep import CHUNKS, execute
+from hil.config import ConfigError
+from hil.config.sweep import load_sweep
+
+SMALL = """
+scenario = "paper-tf2"
+samples = 6
+seed = 3
+[grid]
+"limits.supply_voltage" = [48.0, 100.0]
+[random]
+"simulation.plant.M" = {normal = [0.25, 0.025]}
+"sensor.seed" = {integers = [1, 1000]}
+"""
+#: Columns that depend on the point alone (not measured times).
+STABLE = ("index", "final_position_error_m", "max_abs_voltage_v", "max_abs_current_a", "energy_delivered_j",
+          "cost_j", "passed", "end_reason", "param.simulation.plant.M", "param.sensor.seed",
+          "param.limits.supply_voltage")  # fmt: skip
+
+
+def small_sweep(tmp_path: Path, text: str = SMALL) -> Path:
+    path = tmp_path / "small.toml"
+    path.write_text(text)
+    return path
+
+
+def stable(folder: Path) -> dict[str, list]:
+    table = pq.read_table(folder / "results.parquet")
+    return {c: table.column(c).to_pylist() for c in STABLE if c in table.column_names}
+
+
+def hil(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*HIL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=HIL_ENV
+    )
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (('"sensor.seed"', '"plant.MM"'), "plant.MM: unknown key; did you mean 'M'?"),
+        (('"sensor.seed"', '"nonsense"'), "random.nonsense: not a sweep key"),
+        (("normal = [0.25, 0.025]", "normal = [0.25, -1.0]"), "std > 0"),
+        (("normal = [0.25, 0.025]", "poisson = 3"), "unknown key"),
+        (("[48.0, 100.0]", "[48.0, -100.0]"), "limits.supply_voltage: must be positive"),
+        (("samples = 6", "samples = 0"), "samples: must be at least 1"),
+        (('scenario = "paper-tf2"', 'scenario = "paper-tf9"'), "scenario: paper-tf9: unknown scenario"),
+        (("[grid]", 'controller = "mpc"\n[grid]'), "controller: 'mpc' is not one of"),
+    ],
+)
+def test_bad_sweep_files_are_one_line_and_start_nothing(tmp_path, edit, message):
+    old, new = edit
+    assert old in SMALL
+    path = small_sweep(tmp_path, SMALL.replace(old, new, 1))
+    r = hil("sweep", str(path), "--out", "s", cwd=tmp_path)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_same_seed_gives_the_same_points():
+    a, b = load_sweep("production-spread", samples=5), load_sweep("production-spread", samples=5)
+    assert [p.values for p in a.points] == [p.values for p in b.points]
+    masses = [p.scenario.bench.simulated_plant.M for p in a.points]
+    assert len(set(masses)) == 5 and all(p.scenario.bench.plant.M == 0.25 for p in a.points)  # design fixed
+
+
+def test_local_pool_gives_the_rows_of_one_process(tmp_path):
+    sweep = load_sweep(str(small_sweep(tmp_path)))
+    one, two = tmp_path / "one", tmp_path / "two"
+    execute(sweep, one)
+    run = execute(sweep, two, workers=2)
+    assert run.done == 12 and not run.interrupted
+    assert stable(one) == stable(two)
+    assert stable(one)["index"] == list(range(12))
+
+
+def test_dask_cluster_gives_the_same_rows_and_loses_no_run_when_a_worker_dies(tmp_path):
+    from distributed import Client, LocalCluster
+
+    text = SMALL.replace("samples = 6", "samples = 15")  # 30 runs: long enough to kill a worker mid-way
+    sweep = load_sweep(str(small_sweep(tmp_path, text)))
+    local = tmp_path / "local"
+    execute(sweep, local)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:  # fmt: skip
+        with Client(cluster) as client:
+            pids = list(client.run(os.getpid).values())
+        out = tmp_path / "dask"
+        killed: list[int] = []
+
+        def kill_one_worker() -> None:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and not list((out / CHUNKS).glob("chunk-*.parquet")):
+                time.sleep(0.01)
+            os.kill(pids[0], signal.SIGKILL)  # mid-sweep: a chunk is done, others are running
+            killed.append(pids[0])
+
+        killer = threading.Thread(target=kill_one_worker)
+        killer.start()
+        run = execute(sweep, out, scheduler=cluster.scheduler_address)
+        killer.join()
+    assert killed and run.done == 30 and not run.interrupted
+    assert stable(out) == stable(local)
+
+
+def test_sigterm_keeps_what_finished_and_resume_finishes_the_rest(tmp_path):
+    path = small_sweep(tmp_path, SMALL.replace("samples = 6", "samples = 20"))  # 40 runs
+    out = tmp_path / "s"
+    proc = hil_process("sweep", str(path), "--out", str(out), cwd=tmp_path)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((out / CHUNKS).glob("chunk-*.parquet"))) < 2:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "--resume" in stderr and "Traceback" not in stderr, stderr
+    partial = pq.read_table(out / "results.parquet").num_rows
+    assert 0 < partial < 40
+    r = hil("sweep", str(path), "--out", str(out), "--resume", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs_done"] == 40 and summary["runs_this_time"] == 40 - partial
+    fresh = tmp_path / "fresh"
+    assert hil("sweep", str(path), "--out", str(fresh), cwd=tmp_path).returncode == 0
+    assert stable(out) == stable(fresh)
+
+
+def test_resume_refuses_another_sweep(tmp_path):
+    path = small_sweep(tmp_path)
+    out = tmp_path / "s"
+    assert hil("sweep", str(path), "--out", str(out), "--samples", "1", cwd=tmp_path).returncode == 0
+    r = hil("sweep", str(path), "--out", str(out), "--resume", cwd=tmp_path)
+    assert r.returncode == 2 and "holds another sweep" in r.stderr
+
+
+def test_feasibility_map_runs_and_its_summary_is_its_results(tmp_path):
+    out = tmp_path / "map"
+    r = hil("sweep", "feasibility-map", "--out", str(out), "--workers", "2", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    table = pq.read_table(out / "results.parquet")
+    assert table.num_rows == 60
+    summary = json.loads((out / "summary.json").read_text())
+    passed = table.column("passed").to_pylist()
+    assert summary["pass_rate"] == pytest.approx(sum(passed) / 60)
+    errors = np.array(table.column("final_position_error_m").to_pylist())
+    assert summary["percentiles"]["final_position_error_m"]["max"] == pytest.approx(errors.max())
+    # Slow moves at a high supply arrive; a move faster than the physical bound cannot.
+    rows = table.to_pylist()
+    assert all(
+        r["passed"] for r in rows if r["param.limits.supply_voltage"] == 100.0 and r["param.moves.tf"] >= 2
+    )
+    assert not any(
+        r["passed"] for r in rows if r["param.limits.supply_voltage"] == 24.0 and r["param.moves.tf"] < 3.7
+    )
+    for png in ("feasibility-map.png", "histograms.png", "final-error-vs-moves.tf.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG", png
+
+
+@pytest.mark.parametrize("name", ["production-spread", "controllers"])
+def test_packaged_sweeps_run(tmp_path, name):
+    out = tmp_path / name
+    r = hil("sweep", name, "--samples", "2", "--out", str(out), "--workers", "2", "--keep-runs", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs_done"] == summary["runs_planned"] and summary["errors"] == 0
+    assert len(list((out / "runs").glob("*/metrics.json"))) == summary["runs_done"]
+
+
+def test_a_scheduler_that_is_not_there_is_one_line(tmp_path):
+    path = small_sweep(tmp_path)
+    r = hil("sweep", str(path), "--scheduler", "tcp://127.0.0.1:1", "--out", "s", cwd=tmp_path)
+    assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
+
+
+def test_load_sweep_refuses_a_value_the_schema_refuses(tmp_path):
+    with pytest.raises(ConfigError, match="point 0"):
+        load_sweep(str(small_sweep(tmp_path, SMALL.replace("[48.0, 100.0]", "[0.0]"))))
