@@ -16,7 +16,7 @@ class StopRunError(BaseException):
 
 
 class SignalGuard:
-    """What SIGTERM and SIGINT do, in three phases of a run.
+    """What SIGTERM and SIGINT do, in the four phases of a run.
 
     - Before the loop: the handler raises :class:`StopRunError` at once (a start-up waiting
       on a drive ends now).

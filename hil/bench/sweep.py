@@ -204,7 +204,7 @@ def _results(
         # as a rerun or python-can one, is not safe).
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures: list[Future[list[dict[str, Any]]]] = [
-                pool.submit(run_chunk, c, analysis) for c in chunks
+                pool.submit(run_chunk, c, analysis, keep) for c in chunks
             ]
             try:
                 for future in as_completed(futures):

@@ -26,6 +26,7 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
 
 
 def params_of(table: pa.Table) -> list[str]:
+    """The swept parameters' columns (``param.KEY``)."""
     return [c for c in table.column_names if c.startswith("param.")]
 
 
