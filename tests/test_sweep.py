@@ -189,6 +189,7 @@ def test_a_scheduler_that_is_not_there_is_one_line(tmp_path):
     path = small_sweep(tmp_path)
     r = hil("sweep", str(path), "--scheduler", "tcp://127.0.0.1:1", "--out", "s", cwd=tmp_path)
     assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "s").exists()
 
 
 def test_load_sweep_refuses_a_value_the_schema_refuses(tmp_path):

@@ -214,6 +214,17 @@ def _results(
                     future.cancel()
 
 
+def cluster_workers(scheduler: str) -> int:
+    """The number of workers of the Dask cluster at ``scheduler`` (at least 1).
+
+    Raises
+    ------
+    ConfigError
+        Nothing answers there.
+    """
+    return _cluster_workers(scheduler)
+
+
 def _cluster_workers(scheduler: str) -> int:
     client = _client(scheduler)
     try:
@@ -223,9 +234,15 @@ def _cluster_workers(scheduler: str) -> int:
 
 
 def _client(scheduler: str) -> Any:
+    import socket
+    from urllib.parse import urlsplit
+
     from distributed import Client
 
     try:
+        address = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
+        # A quick look first: Client() waits its whole timeout for an address with nothing on it.
+        socket.create_connection((address.hostname or "127.0.0.1", address.port or 8786), timeout=3).close()
         return Client(scheduler, timeout=10)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler: {exc}") from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 from pathlib import Path
@@ -36,7 +37,7 @@ def sweep(
     force: bool,
 ) -> None:
     """Run the sweep SPEC (a packaged name or a .toml): results.parquet, summary.json, plots."""
-    from hil.bench.sweep import check_names, execute, map_bounds
+    from hil.bench.sweep import check_names, cluster_workers, execute, map_bounds
     from hil.config.sweep import load_sweep
     from hil.data import sweep_report
     from hil.data.files import write_json
@@ -45,6 +46,8 @@ def sweep(
     check_names(plan)
     if scheduler is not None and workers != 1:
         raise ConfigError("--workers and --scheduler: give one (the cluster has its own workers)")
+    if scheduler is not None:
+        cluster_workers(scheduler)  # a cluster that is not there: one line, before any folder
     definition = {
         "sweep": plan.source,
         "seed": plan.seed,
@@ -64,7 +67,8 @@ def sweep(
     else:
         folder = out_dir(out, f"sweep-{plan.name}", force, None, **definition)
         write_json(folder / "sweep.json", definition)
-    with click.progressbar(length=len(plan.points), label=f"sweep {plan.name}", file=sys.stderr) as bar:
+    shown = sys.stderr if sys.stderr.isatty() else io.StringIO()  # (a log file gets no bar)
+    with click.progressbar(length=len(plan.points), label=f"sweep {plan.name}", file=shown) as bar:
         outcome = execute(
             plan,
             folder,
