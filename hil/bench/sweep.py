@@ -79,10 +79,12 @@ def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[st
         controller=point.controller, estimator=point.estimator, analysis=analysis, record=False
     )
     row: dict[str, Any] = {"index": point.index, **{f"param.{k}": v for k, v in point.values.items()}}
+    t0 = time.perf_counter()
     try:
         metrics, trace = simulate_run(point.scenario, options)
     except ConfigError as exc:
-        return {**row, "error": str(exc), "passed": False}
+        return {**row, "error": str(exc), "passed": False, "run_s": time.perf_counter() - t0}
+    row["run_s"] = time.perf_counter() - t0  # assembly, loop and metrics: the worker's time
     if keep is not None:
         folder = keep / f"{point.index:07d}"
         folder.mkdir(parents=True, exist_ok=True)
@@ -129,13 +131,20 @@ def join_chunks(folder: Path) -> pa.Table | None:
 
 @dataclass
 class SweepRun:
-    """How a sweep went: runs done now and before, whether it was interrupted, its wall time."""
+    """How a sweep went: runs done now and before, whether it was interrupted, its wall time,
+    the workers' time running points, and how many workers there were."""
 
     done: int
     skipped: int
     interrupted: bool
     wall_s: float
     worker_s: float
+    workers: int
+
+    @property
+    def busy_fraction(self) -> float | None:
+        """The share of the workers' time spent running points (the rest: start-up, scheduling)."""
+        return self.worker_s / (self.wall_s * self.workers) if self.wall_s else None
 
 
 def chunks_of(points: list[Point], workers: int) -> list[list[Point]]:
@@ -167,7 +176,8 @@ def execute(
     (folder / CHUNKS).mkdir(parents=True, exist_ok=True)
     done = done_indices(folder) if resume else set()
     todo = [p for p in sweep.points if p.index not in done]
-    chunks = chunks_of(todo, workers if scheduler is None else _cluster_workers(scheduler))
+    slots = workers if scheduler is None else _cluster_workers(scheduler)
+    chunks = chunks_of(todo, slots)
     t0 = time.perf_counter()
     finished = 0
     worker_s = 0.0
@@ -177,13 +187,13 @@ def execute(
             for rows in _results(chunks, sweep.analysis, keep, workers, scheduler):
                 write_chunk(folder, rows)
                 finished += len(rows)
-                worker_s += sum(float(r.get("wall_s") or 0.0) for r in rows)
+                worker_s += sum(float(r.get("run_s") or 0.0) for r in rows)
                 if on_progress is not None:
                     on_progress(len(rows))
         except StopRunError:
             interrupted = True
     join_chunks(folder)
-    return SweepRun(finished, len(done), interrupted, time.perf_counter() - t0, worker_s)
+    return SweepRun(finished, len(done), interrupted, time.perf_counter() - t0, worker_s, slots)
 
 
 def _results(

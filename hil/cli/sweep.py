@@ -86,11 +86,8 @@ def sweep(
     report["wall_s"] = outcome.wall_s
     report["runs_this_time"] = outcome.done
     report["runs_per_s"] = outcome.done / outcome.wall_s if outcome.wall_s else None
-    report["worker_busy_fraction"] = (
-        outcome.worker_s / (outcome.wall_s * (workers if scheduler is None else 1))
-        if outcome.wall_s
-        else None
-    )
+    report["workers"] = outcome.workers
+    report["worker_busy_fraction"] = outcome.busy_fraction
     report["plots"] = [str(p) for p in sweep_report.plot_all(table, folder, map_bounds(plan))]
     write_json(folder / "summary.json", report)
     rate = report["pass_rate"]
