@@ -333,8 +333,8 @@ def run_scenario(
                     trace.errors.append(f"recording events: {exc}")
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
-                if signals.requested:  # (one came in the loop's last period: it ended anyway)
-                    raise StopRunError(signals.requested)
+                if signals.requested and not result.reason.startswith("interrupted"):
+                    raise StopRunError(signals.requested)  # (it came in the loop's last period)
                 metrics = _metrics(scenario, options, rig, trace, result, options.analysis)
             except StopRunError as exc:
                 signals.defer()
