@@ -195,3 +195,9 @@ def test_a_scheduler_that_is_not_there_is_one_line(tmp_path):
 def test_load_sweep_refuses_a_value_the_schema_refuses(tmp_path):
     with pytest.raises(ConfigError, match="point 0"):
         load_sweep(str(small_sweep(tmp_path, SMALL.replace("[48.0, 100.0]", "[0.0]"))))
+
+
+def test_list_sweeps_names_the_packaged_ones(tmp_path):
+    r = hil("list", "sweeps", cwd=tmp_path)
+    names = [line.split()[0] for line in r.stdout.splitlines()]
+    assert r.returncode == 0 and names == ["controllers", "feasibility-map", "production-spread"]

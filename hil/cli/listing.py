@@ -26,16 +26,17 @@ REGISTRIES: dict[str, Registry[Any]] = {
 
 
 @main.command("list")
-@click.argument("kind", type=click.Choice(["scenarios", *REGISTRIES]), default="scenarios")
+@click.argument("kind", type=click.Choice(["scenarios", "sweeps", *REGISTRIES]), default="scenarios")
 @bad_input_exits_2
 def list_things(kind: str) -> None:
-    """List the packaged scenarios, or the registered KIND (controllers, drives, ...)."""
+    """List the packaged scenarios or sweeps, or the registered KIND (controllers, drives, ...)."""
     if kind == "scenarios":
-        rows = []
-        for name in scenario_names():
-            path = resolve_scenario(name)
-            description = load_toml(path).get("description", "")
-            rows.append((name, str(description)))
+        rows = [(n, str(load_toml(resolve_scenario(n)).get("description", ""))) for n in scenario_names()]
+    elif kind == "sweeps":
+        from hil.config.sweep import sweep_dir
+
+        paths = sorted(sweep_dir().glob("*.toml"))
+        rows = [(p.stem, str(load_toml(p).get("description", ""))) for p in paths]
     else:
         rows = [(e.name, e.summary) for e in REGISTRIES[kind].entries()]
     width = max(len(name) for name, _ in rows)
