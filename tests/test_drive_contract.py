@@ -108,6 +108,9 @@ class DriveContract:
             self.hold(drive, 12.0, 0.3)
             assert drive.read().position > before + 1e-4  # +12 V moves the stroke out
             drive.disable()
+            # Let the disable reach the drive and its status come back (over CAN a status may be
+            # a few periods old, more on a loaded machine) before taking the held position.
+            self.hold(drive, 0.0, 0.05)
             stopped = drive.read().position
             self.hold(drive, 12.0, 0.1)
             assert abs(drive.read().position - stopped) < 5e-5  # disabled: 0 V, brake

@@ -378,11 +378,15 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     r = hil("run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out), cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     db = cantools.database.load_file(out / "can.dbc")
-    stamps = []
+    stamps, sent = [], 0
     for msg in can.LogReader(str(out / "can.asc")):
         db.decode_message(msg.arbitration_id, bytes(msg.data))  # raises for an unknown ID
         stamps.append(msg.timestamp)
-    assert len(stamps) > 5000 and np.all(np.diff(stamps) >= 0)
+        sent += not msg.is_rx
+    m = json.loads((out / "metrics.json").read_text())
+    # Every frame the run counted is in the log (fewer under load: periods skipped after stalls).
+    assert sent == m["can"]["frames_sent"] and len(stamps) - sent >= m["can"]["frames_received"] > 1000
+    assert np.all(np.diff(stamps) >= 0)
     assert {m.frame_id for m in db.messages} == {0x205, 0x185}
     dbc = hil("dbc", "--node", "5", cwd=tmp_path)
     assert (
@@ -392,5 +396,8 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     v = hil("validate", str(out / "can.asc"), "--out", str(tmp_path / "val"), cwd=tmp_path)
     assert v.returncode == 0 and "CAN log" in v.stdout, v.stderr
     scores = json.loads((tmp_path / "val" / "validation.json").read_text())["signals"]
-    # (95 %: under load the real-time run's stalls shift commands against the emulated plant)
-    assert scores["position"]["fit_percent"] > 95
+    # A bench stall longer than the drive's watchdog lets the drive apply 0 V where the log
+    # holds the last command: the model then parts from the plant (seen under CPU hogs).
+    watchdog_ms = 1e3 * tomllib.loads(bench.read_text())["can"]["watchdog_timeout"]
+    expected = 95 if m["loop"]["longest_stall_ms"] < watchdog_ms else 50
+    assert scores["position"]["fit_percent"] > expected, (m["loop"], scores)
