@@ -30,10 +30,10 @@ from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario
 from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
 from hil.data.criteria import evaluate_criteria
-from hil.data.files import PROVENANCE, check_free_space, claim_folder, write_json
+from hil.data.files import check_free_space, write_json
 from hil.data.metrics import compute_metrics
 from hil.data.outcome import LoopResult, SafetyEvent
-from hil.data.provenance import provenance, write_resolved
+from hil.data.provenance import start_folder, write_resolved
 from hil.data.recording import RerunSink, check_viewer_url, log_events, open_recording
 from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 
@@ -295,14 +295,17 @@ def run_scenario(
     claimed = loop_ran = False
     try:
         with stop_on_signals() as signals:
-            claim_folder(out, options.force)
+            start_folder(
+                out,
+                options.force,
+                scenario,
+                options.bench_origin,
+                options.bench_file,
+                options=options.details(),
+            )
             claimed = True
             per_row = sum(BYTES_PER_ROW[f] for f in files + (["can.asc"] if kind.uses_bus else []))
             check_free_space(out, rows * per_row)
-            write_json(
-                out / PROVENANCE,
-                provenance(scenario, options.bench_origin, options.bench_file, options=options.details()),
-            )
             write_resolved(out, scenario)
             with threadpool_limits(limits=1), assemble(scenario, options, out) as rig:
                 realtime = rig.clock.realtime

@@ -88,7 +88,7 @@ def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[st
     if keep is not None:
         folder = keep / f"{point.index:07d}"
         folder.mkdir(parents=True, exist_ok=True)
-        csv = CsvSink(folder / "trace.csv", rows_per_task=trace.rows)
+        csv = CsvSink(folder / "trace.csv", rows_per_task=max(trace.rows, 1))
         for task in csv.tasks(trace.table()):
             task()
         csv.close()
@@ -176,7 +176,7 @@ def execute(
     (folder / CHUNKS).mkdir(parents=True, exist_ok=True)
     done = done_indices(folder) if resume else set()
     todo = [p for p in sweep.points if p.index not in done]
-    slots = workers if scheduler is None else _cluster_workers(scheduler)
+    slots = workers if scheduler is None else cluster_workers(scheduler)
     chunks = chunks_of(todo, slots)
     t0 = time.perf_counter()
     finished = 0
@@ -232,10 +232,6 @@ def cluster_workers(scheduler: str) -> int:
     ConfigError
         Nothing answers there.
     """
-    return _cluster_workers(scheduler)
-
-
-def _cluster_workers(scheduler: str) -> int:
     client = _client(scheduler)
     try:
         return max(1, len(client.scheduler_info()["workers"]))

@@ -201,10 +201,9 @@ def out_dir(
     """``--out``, or a new folder under ``runs/``: claimed (never overwritten without
     ``force``) and started with its ``provenance.json``."""
     from hil.bench.runner import new_run_dir
-    from hil.data.files import PROVENANCE, claim_folder, write_json
-    from hil.data.provenance import provenance
+    from hil.data.provenance import start_folder
 
-    path = claim_folder(out or new_run_dir(Path("runs"), label), force)
     origin, bench_file = details.pop("bench_origin", ""), details.pop("bench_file", "")
-    write_json(path / PROVENANCE, provenance(scenario, origin, bench_file, **details))
-    return path
+    return start_folder(
+        out or new_run_dir(Path("runs"), label), force, scenario, origin, bench_file, **details
+    )

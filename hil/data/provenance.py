@@ -20,7 +20,7 @@ import tomli_w
 
 from hil.config import Scenario
 from hil.config.scenario import scenario_document
-from hil.data.files import write_text
+from hil.data.files import PROVENANCE, claim_folder, write_json, write_text
 
 BENCH_RESOLVED = "bench.resolved.toml"
 SCENARIO_RESOLVED = "scenario.resolved.toml"
@@ -93,6 +93,27 @@ def provenance(
         info["files"] = {BENCH_RESOLVED: "the bench as run", SCENARIO_RESOLVED: "the scenario as run"}
     info.update(details)
     return info
+
+
+def start_folder(
+    folder: Path,
+    force: bool,
+    scenario: Scenario | None,
+    bench_origin: str,
+    bench_file: str = "",
+    **details: Any,
+) -> Path:
+    """Claim the output folder (:func:`hil.data.files.claim_folder`) and write its
+    ``provenance.json`` first: every output folder of hil starts so.
+
+    Raises
+    ------
+    ConfigError
+        The folder exists (without ``force``), is not ours, or cannot be written.
+    """
+    claim_folder(folder, force)
+    write_json(folder / PROVENANCE, provenance(scenario, bench_origin, bench_file, **details))
+    return folder
 
 
 def write_resolved(folder: Path, scenario: Scenario) -> None:
