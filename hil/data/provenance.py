@@ -104,7 +104,7 @@ def start_folder(
     **details: Any,
 ) -> Path:
     """Claim the output folder (:func:`hil.data.files.claim_folder`) and write its
-    ``provenance.json`` first: every output folder of hil starts so.
+    ``provenance.json`` first: every output folder of hil starts so, or is not left at all.
 
     Raises
     ------
@@ -112,7 +112,11 @@ def start_folder(
         The folder exists (without ``force``), is not ours, or cannot be written.
     """
     claim_folder(folder, force)
-    write_json(folder / PROVENANCE, provenance(scenario, bench_origin, bench_file, **details))
+    try:
+        write_json(folder / PROVENANCE, provenance(scenario, bench_origin, bench_file, **details))
+    except BaseException:  # a signal or a full disk while starting it: no half-started folder
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
     return folder
 
 
