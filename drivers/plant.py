@@ -30,6 +30,7 @@ the slip clutch) are redone in ``substeps`` sub-steps, so the event is located t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Annotated, ClassVar
 
@@ -121,7 +122,13 @@ class Limits:
 
 def stribeck_force(p: PlantParams, v: float) -> float:
     """Coulomb plus Stribeck friction magnitude ``Fcm(v) = Fc + (Fm - Fc) exp(-alpha |v|)`` (N)."""
-    return p.Fc + (p.Fm - p.Fc) * math.exp(-p.alpha * abs(v))
+    return stribeck_magnitude(p.Fc, p.Fm, p.alpha, v)
+
+
+def stribeck_magnitude(Fc: float, Fm: float, alpha: float, v: float) -> float:
+    """:func:`stribeck_force` of the parameters themselves (N): the one expression of eq. (3)'s
+    friction, compiled as it is for the batch path's kernels."""
+    return Fc + (Fm - Fc) * math.exp(-alpha * abs(v))
 
 
 def linear_matrices(p: PlantParams) -> tuple[np.ndarray, np.ndarray]:
@@ -179,17 +186,19 @@ def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.n
 #: held acceleration a are constant over the step): delivered u i, copper R i^2, screw loss
 #: (ke - kf) v i, viscous beta v^2, work against the held force -M a v.
 ENERGY_TERMS = ("delivered", "copper", "screw", "viscous", "held")
+#: What :class:`EnergyLedger` totals: the terms, the work against a load, the impacts.
+LEDGER_KEYS = (*ENERGY_TERMS, "load", "impact")
 
 
 def energy_weights(p: PlantParams, h: float) -> np.ndarray:
     """``W[n]`` (5, 5) with ``integral_0^h q_n(z(t)) dt = z(0)^T W[n] z(0)`` for each term of
     :data:`ENERGY_TERMS`, exact for the linear part with ``u`` and ``a`` held (Van Loan's
     ``expm([[-Ab^T, C], [0, Ab]] h)``)."""
-    A1, B = linear_matrices(p)
-    Ab = np.zeros((5, 5))
-    Ab[:3, :3] = A1
-    Ab[:3, 3] = B[:, 0]
-    Ab[1, 4] = 1.0
+    return energy_weights_of([p], h)[0]
+
+
+def energy_weights_of(plants: Sequence[PlantParams], h: float) -> np.ndarray:
+    """:func:`energy_weights` of many plants, ``(len(plants), 5, 5, 5)``, in one stacked ``expm``."""
     v, i, u, a = 1, 2, 3, 4  # indices in z = [x, v, i, u, a]
 
     def sym(j: int, k: int, c: float) -> np.ndarray:
@@ -198,16 +207,20 @@ def energy_weights(p: PlantParams, h: float) -> np.ndarray:
         C[k, j] += 0.5 * c
         return C
 
-    forms = [sym(u, i, 1.0), sym(i, i, p.R), sym(v, i, p.ke - p.kf), sym(v, v, p.beta), sym(a, v, -p.M)]
-    W = np.empty((len(forms), 5, 5))
-    for n, C in enumerate(forms):
-        big = np.zeros((10, 10))
-        big[:5, :5] = -Ab.T
-        big[:5, 5:] = C
-        big[5:, 5:] = Ab
-        F = scipy.linalg.expm(big * h)
-        W[n] = F[5:, 5:].T @ F[:5, 5:]
-    return W
+    big = np.zeros((len(plants), len(ENERGY_TERMS), 10, 10))
+    for r, p in enumerate(plants):
+        A1, B = linear_matrices(p)
+        Ab = np.zeros((5, 5))
+        Ab[:3, :3] = A1
+        Ab[:3, 3] = B[:, 0]
+        Ab[1, 4] = 1.0
+        forms = [sym(u, i, 1.0), sym(i, i, p.R), sym(v, i, p.ke - p.kf), sym(v, v, p.beta), sym(a, v, -p.M)]
+        for n, C in enumerate(forms):
+            big[r, n, :5, :5] = -Ab.T
+            big[r, n, :5, 5:] = C
+            big[r, n, 5:, 5:] = Ab
+    F = scipy.linalg.expm(big * h)
+    return np.swapaxes(F[..., 5:, 5:], -1, -2) @ F[..., :5, 5:]
 
 
 class EnergyLedger:
@@ -220,12 +233,19 @@ class EnergyLedger:
     stop, the brake or a stop at a zero crossing takes at once.
     """
 
-    def __init__(self, p: PlantParams, x0: tuple[float, float, float], steps: tuple[float, ...] = ()) -> None:
+    def __init__(
+        self,
+        p: PlantParams,
+        x0: tuple[float, float, float],
+        steps: tuple[float, ...] = (),
+        weights: dict[float, np.ndarray] | None = None,
+    ) -> None:
         self.p = p
-        self.totals = dict.fromkeys((*ENERGY_TERMS, "load", "impact"), 0.0)
+        self.totals = dict.fromkeys(LEDGER_KEYS, 0.0)
         self._start = x0
         self._steps = steps
-        self._weights = {h: energy_weights(p, h) for h in steps}  # before the loop: ~1 ms each
+        # Before the loop: ~1 ms each, unless given (a batch computes them for all its plants at once).
+        self._weights = weights if weights is not None else {h: energy_weights(p, h) for h in steps}
 
     def replant(self, p: PlantParams) -> None:
         """The plant changed (a fault): integrate its energies from now on."""
@@ -342,6 +362,11 @@ class PlantIntegrator:
         self._full = _Step(params, dt)
         self._sub = _Step(params, dt / substeps)
         self.ledger: EnergyLedger | None = None  # set to account for energy (costs ~5 us a step)
+
+    @property
+    def period_step(self) -> _Step:
+        """The precomputed full-period step (what a batch of drives vectorises)."""
+        return self._full
 
     def step(
         self,

@@ -77,6 +77,46 @@ class EstimatorSetup:
     truth: TrueStateSource | None = None
 
 
+class BatchEstimator(Protocol):
+    """An estimator for ``N`` runs at once (a sweep's batch path), arrays of length ``N``.
+
+    Called as the loop calls :class:`Estimator`, with masks where the loop would call it for some
+    runs only. ``unsupported`` marks runs that left what the batch form reproduces exactly (they
+    are run again on the protocol loop).
+    """
+
+    unsupported: np.ndarray
+
+    def predict(self, u: np.ndarray) -> None:
+        """Propagate every run one period under its voltage (V)."""
+
+    def update(self, z: np.ndarray, use: np.ndarray) -> None:
+        """Correct the runs ``use`` (a mask) with their measured positions (m)."""
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The estimates ``x (m), v (m/s), i (A)``."""
+
+    def brake(self, runs: np.ndarray) -> None:
+        """:meth:`Estimator.brake` for the runs ``runs``."""
+
+    def reset(self, runs: np.ndarray, z: np.ndarray) -> None:
+        """:meth:`Estimator.reset` for the runs ``runs``."""
+
+
+class BatchTruth(Protocol):
+    """The true states of a batch of simulated drives (``x, v, i`` arrays)."""
+
+    x: np.ndarray
+    v: np.ndarray
+    i: np.ndarray
+
+
+class BatchEstimatorFactory(Protocol):
+    """Builds the batch form of an estimator from each run's setup (``x0`` included)."""
+
+    def __call__(self, setups: list[EstimatorSetup], truth: BatchTruth) -> BatchEstimator: ...
+
+
 class EstimatorFactory(Protocol):
     """Builds an estimator; raises ``ValueError`` when the setup cannot serve it."""
 
@@ -85,3 +125,5 @@ class EstimatorFactory(Protocol):
 
 #: Estimators by ``--estimator`` name, found in the modules of ``estimators``.
 ESTIMATORS: Registry[EstimatorFactory] = Registry("estimator", discover=("estimators",))
+#: The estimators that have a batch form, by the same names (registered beside the estimator).
+BATCH_ESTIMATORS: Registry[BatchEstimatorFactory] = Registry("batch estimator", discover=("estimators",))

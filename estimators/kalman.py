@@ -14,13 +14,20 @@ Our code builds the filters' matrices from the plant model; filterpy does the fi
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
-from estimators.base import ESTIMATORS, EstimatorSetup
+from drivers.plant import (
+    Limits,
+    PlantIntegrator,
+    PlantParams,
+    stribeck_force,
+    zoh_matrices,
+)
+from estimators.base import BATCH_ESTIMATORS, ESTIMATORS, BatchTruth, EstimatorSetup
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -273,3 +280,122 @@ def nonlinear_ukf(setup: EstimatorSetup) -> NonlinearUKF:
     return NonlinearUKF(
         setup.params, setup.limits, setup.dt, setup.x0, setup.P0, setup.q, setup.r, setup.substeps
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _design(
+    params: PlantParams, dt: float, P0: tuple[float, ...], q: tuple[float, ...], r: float
+) -> LinearKF:
+    """One linear KF per design (its matrices and gain schedule), shared by a batch's runs."""
+    return LinearKF(params, dt, np.zeros(3), P0, q, r)  # type: ignore[arg-type]
+
+
+class LinearKFBatch:
+    """:class:`LinearKF` for ``N`` runs as arrays: the same matrices, gain schedule and
+    expressions, each run with its own schedule position.
+
+    Supported: the schedule's path (no skipped update before the gain has converged) and the
+    braked mode. A run whose update is skipped while its gain still settles would hand over to
+    filterpy's full filter in :class:`LinearKF`; it is marked ``unsupported``.
+    """
+
+    name = "kf"
+
+    def __init__(self, setups: list[EstimatorSetup]) -> None:
+        designs = [_design(s.params, s.dt, tuple(s.P0), tuple(s.q), s.r) for s in setups]
+        n = len(setups)
+
+        def arr(values: list[float]) -> np.ndarray:
+            return np.array(values, dtype=float)
+
+        from drivers import kernels  # (numba: only the batch path pays its import)
+
+        self._kernels = kernels
+        self.F = np.array([[d._F[r][c] for d in designs] for r in range(3) for c in range(3)])  # (9, N)
+        self.Bu = np.array([[d._B[r][0] for d in designs] for r in range(3)])
+        self.Ea = np.array([[d._B[r][1] for d in designs] for r in range(3)])
+        self._friction = np.array(
+            [[getattr(d.params, k) for d in designs] for k in ("Fc", "Fm", "alpha", "M")]
+        )
+        self.decay = arr([d._decay for d in designs])
+        # Every design's schedule in one table; a run's gain is row offset + min(n, length - 1).
+        offsets: dict[int, int] = {}
+        rows: list[tuple[float, float, float]] = []
+        for d in designs:
+            if id(d) not in offsets:
+                offsets[id(d)] = len(rows)
+                rows.extend(d._schedule)
+        table = np.array(rows)
+        self._K = (table[:, 0], table[:, 1], table[:, 2])
+        self._offset = np.array([offsets[id(d)] for d in designs])
+        self._last = np.array([len(d._schedule) - 1 for d in designs])
+        x0 = np.array([np.asarray(s.x0, dtype=float) for s in setups]).reshape(n, 3)
+        self.x, self.v, self.i = x0[:, 0].copy(), x0[:, 1].copy(), x0[:, 2].copy()
+        self._n = np.zeros(n, dtype=int)  # updates so far
+        self._since_update = np.ones(n, dtype=int)
+        self._braked = np.zeros(n, dtype=bool)
+        self.unsupported = np.zeros(n, dtype=bool)
+        self._steady: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each run's gain now; fixed once every schedule has converged."""
+        if self._steady is not None:
+            return self._steady
+        row = self._offset + np.minimum(self._n, self._last)
+        gains = (self._K[0][row], self._K[1][row], self._K[2][row])
+        if (self._n > self._last).all():
+            self._steady = gains
+        return gains
+
+    def predict(self, u: np.ndarray) -> None:
+        if self._steady is None:  # (LinearKF.steady is n > len(schedule) - 1)
+            skipped = (self._since_update > 0) & (self._n <= self._last)
+            self.unsupported |= skipped & ~self._braked
+        # In place: the arrays handed out by state() are the last period's (already recorded).
+        self._kernels.kf_predict(
+            self.x,
+            self.v,
+            self.i,
+            u,
+            self.F,
+            self.Bu,
+            self.Ea,
+            self._friction,
+            self.decay,
+            self._braked,
+            self._since_update,
+        )
+
+    def update(self, z: np.ndarray, use: np.ndarray) -> None:
+        x, v, i = self.x, self.v, self.i
+        y = z - x
+        k0, k1, k2 = self._gains()
+        sliding = use & ~self._braked
+        if sliding.all():  # (every period of a healthy run)
+            self.x, self.v, self.i = x + k0 * y, v + k1 * y, i + k2 * y
+            self._n += 1
+            self._since_update[:] = 0
+            return
+        self.x = np.where(use, x + k0 * y, x)
+        self.v = np.where(sliding, v + k1 * y, v)
+        self.i = np.where(sliding, i + k2 * y, i)
+        self._n = np.where(sliding, self._n + 1, self._n)
+        self._since_update = np.where(sliding, 0, self._since_update)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.x, self.v, self.i
+
+    def brake(self, runs: np.ndarray) -> None:
+        self._braked |= runs
+        self.v = np.where(runs, 0.0, self.v)
+
+    def reset(self, runs: np.ndarray, z: np.ndarray) -> None:
+        self.x = np.where(runs, z, self.x)
+        self.v = np.where(runs, 0.0, self.v)
+        self.i = np.where(runs, 0.0, self.i)
+
+
+@BATCH_ESTIMATORS.register("kf", "the linear KF for N runs as arrays (the sweep's batch path)")
+def linear_kf_batch(setups: list[EstimatorSetup], truth: BatchTruth) -> LinearKFBatch:
+    """The batch form of ``kf``."""
+    return LinearKFBatch(setups)

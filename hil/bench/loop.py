@@ -22,7 +22,7 @@ from collections.abc import Callable
 from drivers.base import Drive, DriveError, Measurement, TrueStateSource
 from estimators.base import Estimator
 from hil.bench.clock import Clock
-from hil.bench.safety import REACQUIRE, Supervisor
+from hil.bench.safety import REACQUIRE, Supervisor, estimate_cause
 from hil.bench.signals import SignalGuard, StopRunError
 from hil.config import Move, Scenario
 from hil.control import Controller
@@ -139,7 +139,7 @@ def run_loop(
             if not braked:
                 supervisor.check_plant(t, m, u, u_max)  # u: what was applied up to now
             if not (math.isfinite(xh) and math.isfinite(vh) and math.isfinite(ih)):
-                supervisor.trip(t, "software", f"the estimator produced {[xh, vh, ih]}")
+                supervisor.trip(t, "software", estimate_cause([xh, vh, ih]))
             if supervisor.state == "retreat" and t >= supervisor.retreat_until:
                 supervisor.trip(t, "retreat-done", "the retreat time is over")
             if supervisor.state == "braked":

@@ -8,6 +8,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 import numpy as np
@@ -17,6 +18,7 @@ from estimators.kalman import LinearKF
 from hil.bench.runner import RunOptions, make_estimator, run_scenario
 from hil.config import Bench, Move, load_bench, load_scenario
 from hil.control import ClassicSDRE, FastSDRE, actuator_sdc
+from hil.data.trace import INDEX
 
 
 def _stats(samples_ns: list[int]) -> tuple[float, float]:
@@ -137,6 +139,59 @@ def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dic
         "estimator_p99_us": steps["estimator_p99"],
         "step_p99_us": m["loop"]["step_p99_us"],
     }
+
+
+def batch_benchmark(sizes: tuple[int, ...], rounds: int, protocol_runs: int = 3) -> list[dict[str, Any]]:
+    """The batch path against the protocol loop on ``production-spread``'s points (passing-car
+    on drawn plants, the KF, fast-sdre), in alternating rounds: per-period wall time of the
+    protocol loop (from its ``wall_time`` column) and of a batch of ``N`` runs (median and p99),
+    and the overall run-periods per second of each (event periods and all).
+
+    A first batch of the largest size warms the process's trace buffers (memory touched for the
+    first time costs about 4 ms/MB here); its figures are kept apart as ``cold``.
+    """
+    from hil.bench.batch import simulate_batch
+    from hil.bench.runner import simulate_run
+    from hil.config.sweep import load_sweep
+
+    points = load_sweep("production-spread", max(max(sizes), protocol_runs)).points
+
+    def options(p: Any) -> RunOptions:
+        return RunOptions(controller=p.controller, estimator=p.estimator, analysis=False, record=False)
+
+    def batch(n: int) -> tuple[np.ndarray, float]:
+        pts = points[:n]
+        _, stats = simulate_batch([p.scenario for p in pts], [options(p) for p in pts], max_batch=n)
+        return np.concatenate(stats.period_ns), stats.periods / stats.step_s
+
+    rows: dict[str, dict[str, list[float]]] = {}
+
+    def add(name: str, period_ns: np.ndarray, n: int, overall: float) -> None:
+        row = rows.setdefault(
+            name, {"runs": [], "median_us": [], "p99_us": [], "median_rate": [], "overall_rate": []}
+        )
+        median, p99 = float(np.median(period_ns)) * 1e-3, float(np.percentile(period_ns, 99)) * 1e-3
+        row["runs"].append(n)
+        row["median_us"].append(median)
+        row["p99_us"].append(p99)
+        row["median_rate"].append(n / median * 1e6)
+        row["overall_rate"].append(overall)
+
+    cold, overall = batch(max(sizes))
+    add(f"batch N={max(sizes)} (cold)", cold, max(sizes), overall)
+    for _ in range(rounds):
+        gaps: list[np.ndarray] = []
+        periods, wall = 0, 0.0
+        for p in points[:protocol_runs]:
+            metrics, trace = simulate_run(p.scenario, options(p))
+            stamps = trace.table()[:-1, INDEX["wall_time"]]  # when each period read its measurement
+            gaps.append(np.diff(stamps) * 1e9)
+            periods, wall = periods + metrics["loop"]["steps"], wall + metrics["wall_s"]
+        add("protocol loop", np.concatenate(gaps), 1, periods / wall)
+        for n in sizes:
+            period_ns, overall = batch(n)
+            add(f"batch N={n}", period_ns, n, overall)
+    return [{"case": name, **{k: float(np.median(v)) for k, v in row.items()}} for name, row in rows.items()]
 
 
 def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7) -> None:

@@ -79,18 +79,12 @@ class RunOutcome:
     result: LoopResult
 
 
-def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> Estimator:
-    """Build the estimator registered as ``name``; its initial state from ``bench.toml`` or the
-    first measured position (at rest).
-
-    Raises
-    ------
-    ConfigError
-        An unknown name, or one the drive cannot serve (``none`` without a simulated drive).
-    """
+def estimator_setup(bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> EstimatorSetup:
+    """What the run's estimator is built from: the bench's model and noise, its initial state
+    from ``bench.toml`` or the first measured position (at rest)."""
     e = bench.estimator
     s = bench.sensor
-    setup = EstimatorSetup(
+    return EstimatorSetup(
         params=bench.plant,
         limits=bench.limits,
         dt=bench.loop.dt,
@@ -101,8 +95,18 @@ def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_me
         substeps=bench.substeps,
         truth=truth,
     )
+
+
+def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> Estimator:
+    """Build the estimator registered as ``name`` (see :func:`estimator_setup`).
+
+    Raises
+    ------
+    ConfigError
+        An unknown name, or one the drive cannot serve (``none`` without a simulated drive).
+    """
     try:
-        return ESTIMATORS.get(name)(setup)
+        return ESTIMATORS.get(name)(estimator_setup(bench, truth, x0_measured))
     except (UnknownNameError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
 
@@ -249,7 +253,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
                 f"--estimator none needs the simulated drive (the true state), not --drive {options.drive}"
             )
         controller = build_controller(scenario, options.controller)
-        design = _feasibility_design(scenario, controller)
+        design = feasibility_design(scenario, controller)
         try:
             injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
         except ValueError as exc:
@@ -334,14 +338,15 @@ def run_scenario(
                     log_events(rec, run_events(trace, result, supervisor.events, injector.log))
                 except Exception as exc:  # the recording's loss must not lose the metrics
                     trace.errors.append(f"recording events: {exc}")
+            parts = _parts(scenario, rig)
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
                 if signals.requested and not result.reason.startswith("interrupted"):
                     raise StopRunError(signals.requested)  # (it came in the loop's last period)
-                metrics = _metrics(scenario, options, rig, trace, result, options.analysis)
+                metrics = run_metrics(scenario, options, parts, trace, result, options.analysis)
             except StopRunError as exc:
                 signals.defer()
-                metrics = _metrics(scenario, options, rig, trace, result, analysis=False)
+                metrics = run_metrics(scenario, options, parts, trace, result, analysis=False)
                 metrics["analysis"] = f"interrupted ({exc}): per-move bounds and feasibility not computed"
                 metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted ({exc})"
             signals.defer()
@@ -363,44 +368,96 @@ def run_scenario(
     return RunOutcome(out, metrics, result)
 
 
-def _metrics(
+@dataclass
+class RunParts:
+    """What a run's metrics are computed from, besides its trace and loop result.
+
+    Attributes
+    ----------
+    controller_name, drive_name : str
+        As in ``metrics.json``.
+    design : FastSDRE or None
+        The design feasibility is judged on.
+    energy : dict or None
+        The simulated drive's energy balance (J).
+    events : list of SafetyEvent
+        Detected faults.
+    counts : dict
+        The supervisor's ``rejected_samples``, ``stale_samples`` and ``envelope_clamps``.
+    injected : list
+        Injected faults' ``(t, kind, edge)``.
+    has_truth : bool
+        The true state is known (simulation).
+    can : dict or None
+        A CAN drive's figures.
+    """
+
+    controller_name: str
+    drive_name: str
+    design: FastSDRE | None
+    energy: dict[str, float] | None
+    events: list[SafetyEvent]
+    counts: dict[str, int]
+    injected: list[tuple[float, str, str]] = dataclasses.field(default_factory=list)
+    has_truth: bool = False
+    can: dict[str, Any] | None = None
+
+
+def _parts(scenario: Scenario, rig: Assembly) -> RunParts:
+    """A protocol run's :class:`RunParts`, read off its assembly after the loop."""
+    backend, supervisor = rig.backend, rig.supervisor
+    can = None
+    if isinstance(backend, CanDrive):
+        can = {**backend.can_metrics(), "bus_load": bus_load(backend.config, scenario.bench.loop.rate_hz)}
+    return RunParts(
+        controller_name=rig.controller.name,
+        drive_name=backend.name,
+        design=rig.design,
+        energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
+        events=supervisor.events,
+        counts={
+            "rejected_samples": supervisor.rejected_samples,
+            "stale_samples": supervisor.stale_samples,
+            "envelope_clamps": supervisor.envelope_clamps,
+        },
+        injected=rig.injector.log,
+        has_truth=rig.truth is not None,
+        can=can,
+    )
+
+
+def run_metrics(
     scenario: Scenario,
     options: RunOptions,
-    rig: Assembly,
+    parts: RunParts,
     trace: TraceBuffer,
     result: LoopResult,
     analysis: bool,
 ) -> dict[str, Any]:
     """The run's figures, safety record, criteria and verdict (``metrics.json`` less its
-    provenance)."""
-    backend, supervisor, injector = rig.backend, rig.supervisor, rig.injector
+    provenance), from the protocol loop or the batch path alike."""
     metrics = compute_metrics(
         scenario,
-        rig.controller.name,
+        parts.controller_name,
         options.estimator,
-        backend.name,
+        parts.drive_name,
         trace,
         result,
-        rig.design,
+        parts.design,
         analysis=analysis,
-        energy=backend.energy() if isinstance(backend, SimulatedDrive) else None,
+        energy=parts.energy,
     )
     metrics["safety"] = {
-        "events": [dataclasses.asdict(e) for e in supervisor.events],
-        "rejected_samples": supervisor.rejected_samples,
-        "stale_samples": supervisor.stale_samples,
-        "envelope_clamps": supervisor.envelope_clamps,
-        "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in injector.log],
+        "events": [dataclasses.asdict(e) for e in parts.events],
+        **parts.counts,
+        "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in parts.injected],
     }
     metrics["criteria"] = evaluate_criteria(
-        scenario, trace, result, supervisor.events, injector.log, rig.truth is not None
+        scenario, trace, result, parts.events, parts.injected, parts.has_truth
     )
     metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
-    if isinstance(backend, CanDrive):
-        metrics["can"] = {
-            **backend.can_metrics(),
-            "bus_load": bus_load(backend.config, scenario.bench.loop.rate_hz),
-        }
+    if parts.can is not None:
+        metrics["can"] = parts.can
     return metrics
 
 
@@ -418,7 +475,7 @@ def simulate_run(scenario: Scenario, options: RunOptions) -> tuple[dict[str, Any
         result = rig.run(scenario, trace)
         if result.setup_error is not None:
             raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
-        return _metrics(scenario, options, rig, trace, result, options.analysis), trace
+        return run_metrics(scenario, options, _parts(scenario, rig), trace, result, options.analysis), trace
 
 
 def run_events(
@@ -443,7 +500,7 @@ def run_events(
     return sorted(events)
 
 
-def _feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
+def feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
     """The fast-SDRE design used for feasibility (shares tables with the run's, if it is one)."""
     if scenario.is_open_loop:
         return None

@@ -32,11 +32,52 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Callable
+
+import numpy as np
 
 from drivers.base import Fault, Measurement
 from drivers.plant import Limits, PlantParams
 from hil.config import Move, SafetyConfig
 from hil.data.outcome import SafetyEvent
+
+
+def implausible_cause(count: int, config: SafetyConfig) -> str:
+    """Why ``count`` rejected samples in a row are a fault."""
+    return f"{count} samples in a row farther than {config.spike_gate * 1e3:g} mm from the prediction"
+
+
+def fault_bits(overcurrent: bool, end_stop: bool) -> int:
+    """The fault bits of a simulated drive that reports these two."""
+    return (Fault.OVERCURRENT.value if overcurrent else 0) | (Fault.END_STOP.value if end_stop else 0)
+
+
+def drive_fault_cause(bits: int) -> str:
+    """The drive's tripping fault bits, named."""
+    return f"the drive reports {Fault(bits) & TRIPPING!r}"
+
+
+def overcurrent_cause(current: float, limits: Limits) -> str:
+    """A measured current beyond the clutch limit (A)."""
+    return f"measured current {current:.2f} A beyond {limits.clutch_current:g} A"
+
+
+def stall_cause(config: SafetyConfig, supply: float, moved: float) -> str:
+    """Pushing without moving: the stroke moved ``moved`` (m) in the stall window."""
+    return (
+        f"|u| >= {config.stall_voltage_fraction * supply:.0f} V for {config.stall_time:g} s"
+        f" and the stroke moved {1e3 * moved:.3f} mm (obstruction, end stop, stuck sensor or clutch)"
+    )
+
+
+def command_cause(u: float) -> str:
+    """A command that is not a finite number."""
+    return f"the controller produced {u}"
+
+
+def estimate_cause(x_hat: list[float]) -> str:
+    """An estimate that is not finite."""
+    return f"the estimator produced {x_hat}"
 
 
 class SampleUse(enum.IntEnum):
@@ -131,13 +172,7 @@ class Supervisor:
                 self.reacquired += 1
                 return SampleUse.REACQUIRE
             if self._implausible > self.config.implausible_periods and self.state == "normal":
-                self.trip(
-                    t,
-                    "sensor-implausible",
-                    f"{self._implausible} samples in a row farther than {self.config.spike_gate * 1e3:g} mm "
-                    "from the prediction",
-                    True,
-                )
+                self.trip(t, "sensor-implausible", implausible_cause(self._implausible, self.config), True)
             return SampleUse.REJECT
         self._implausible = 0
         self._stall_z.append(m.position)
@@ -148,14 +183,10 @@ class Supervisor:
         if self.state == "braked":
             return
         if int(m.faults) & _TRIPPING_MASK:  # int: IntFlag's own "&" costs microseconds
-            self.trip(t, "drive-fault", f"the drive reports {m.faults & TRIPPING!r}")
+            self.trip(t, "drive-fault", drive_fault_cause(int(m.faults)))
             return
         if m.current is not None and abs(m.current) > self.limits.clutch_current:
-            self.trip(
-                t,
-                "overcurrent",
-                f"measured current {m.current:.2f} A beyond {self.limits.clutch_current:g} A",
-            )
+            self.trip(t, "overcurrent", overcurrent_cause(m.current, self.limits))
             return
         if abs(u_applied) >= self.config.stall_voltage_fraction * supply:
             self._pushing += 1
@@ -164,18 +195,12 @@ class Supervisor:
         z = self._stall_z
         n = self._stall_window
         if self._pushing >= n and len(z) == n and max(z) - min(z) < self.config.stall_motion:
-            self.trip(
-                t,
-                "stall",
-                f"|u| >= {self.config.stall_voltage_fraction * supply:.0f} V for {self.config.stall_time:g} s"
-                f" and the stroke moved {1e3 * (max(z) - min(z)):.3f} mm"
-                " (obstruction, end stop, stuck sensor or clutch)",
-            )
+            self.trip(t, "stall", stall_cause(self.config, supply, max(z) - min(z)))
 
     def envelope(self, t: float, u: float, v_hat: float, x_hat: float, supply: float) -> float:
         """The command the drive may get: within supply, current limit and stroke."""
         if not math.isfinite(u):
-            self.trip(t, "software", f"the controller produced {u}")
+            self.trip(t, "software", command_cause(u))
             return 0.0
         # Conditionals rather than min/max: this runs every period.
         back_emf = self._ke * v_hat if math.isfinite(v_hat) else 0.0
@@ -195,3 +220,128 @@ class Supervisor:
         if clamped != u:
             self.envelope_clamps += 1
         return clamped
+
+
+class BatchSupervisor:
+    """:class:`Supervisor` for ``N`` runs as arrays: the same checks, in the same order, with the
+    same messages; a run's state is normal or braked.
+
+    A sensor loss in a run configured to retreat marks it ``unsupported`` (the retreat's
+    dead-reckoned move is the protocol loop's). Every run of a batch has the same stall window.
+    """
+
+    def __init__(
+        self, configs: list[SafetyConfig], params: list[PlantParams], limits: list[Limits], dt: float
+    ) -> None:
+        n = len(configs)
+        self.configs, self.limits = configs, limits
+
+        def arr(values: list[float]) -> np.ndarray:
+            return np.array(values, dtype=float)
+
+        windows = {max(2, round(c.stall_time / dt)) for c in configs}
+        assert len(windows) == 1, "a batch has one stall window"
+        self.window = windows.pop()
+        self.spike_gate = arr([c.spike_gate for c in configs])
+        self.implausible_periods = np.array([c.implausible_periods for c in configs])
+        self.stall_fraction = arr([c.stall_voltage_fraction for c in configs])
+        self.stall_motion = arr([c.stall_motion for c in configs])
+        self.retreats = np.array(
+            [c.on_sensor_loss == "retreat" and c.retreat_position is not None for c in configs]
+        )
+        self.ke = arr([p.ke for p in params])
+        self.current_span = arr([p.R * lim.clutch_current for p, lim in zip(params, limits, strict=True)])
+        self.clutch = arr([lim.clutch_current for lim in limits])
+        self.soft_min = arr([lim.stroke_min + c.soft_margin for lim, c in zip(limits, configs, strict=True)])
+        self.soft_max = arr([lim.stroke_max - c.soft_margin for lim, c in zip(limits, configs, strict=True)])
+        self.braked = np.zeros(n, dtype=bool)
+        self.unsupported = np.zeros(n, dtype=bool)
+        self.events: list[list[SafetyEvent]] = [[] for _ in range(n)]
+        self.rejected_samples = np.zeros(n, dtype=int)
+        self.envelope_clamps = np.zeros(n, dtype=int)
+        self.reacquired = np.zeros(n, dtype=int)
+        self._implausible = np.zeros(n, dtype=int)
+        self._pushing = np.zeros(n, dtype=int)
+        self._ring = np.zeros((self.window, n))  # the last used positions (Supervisor._stall_z)
+        self._used = np.zeros(n, dtype=int)
+        self._use, self._reacquire, self._persistent = (np.zeros(n, dtype=bool) for _ in range(3))
+        self._verdict, self._moved = np.zeros(n, dtype=np.int8), np.zeros(n)
+        from drivers import kernels  # (numba: only the batch path pays its import)
+
+        self._kernels = kernels
+
+    def trip(
+        self, t: float, runs: np.ndarray, kind: str, cause: Callable[[int], str], sensor_loss: bool = False
+    ) -> None:
+        """Record a fault in the runs ``runs`` (a mask) that are not braked yet; brake them."""
+        for r in np.flatnonzero(runs & ~self.braked).tolist():
+            if sensor_loss and self.retreats[r]:
+                self.unsupported[r] = True
+            self.events[r].append(SafetyEvent(t, kind, cause(r), "brake"))
+            self.braked[r] = True
+
+    def use_measurement(self, t: float, z: np.ndarray, x_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`Supervisor.use_measurement` (every sample is new: no latency, no dropouts);
+        returns the masks of samples to use and of those that restart the estimator."""
+        use, reacquire, persistent = self._use, self._reacquire, self._persistent
+        self._kernels.use_samples(
+            z, x_pred, self.spike_gate, self.implausible_periods, self.braked, self._implausible,
+            self.rejected_samples, self.reacquired, self._ring, self._used, use, reacquire, persistent,
+        )  # fmt: skip
+        if persistent.any():
+            count = self._implausible.copy()
+            self.trip(
+                t,
+                persistent,
+                "sensor-implausible",
+                lambda r: implausible_cause(int(count[r]), self.configs[r]),
+                True,
+            )
+        return use, reacquire
+
+    def check_plant(
+        self,
+        t: float,
+        faults: tuple[np.ndarray, np.ndarray],
+        current: np.ndarray,
+        u_applied: np.ndarray,
+        supply: np.ndarray,
+    ) -> None:
+        """:meth:`Supervisor.check_plant` of the runs not braked; ``faults`` are the masks of the
+        drives' overcurrent and end-stop bits (the tripping bits a simulated drive sets)."""
+        overcurrent, end_stop = faults
+        verdict, moved = self._verdict, self._moved
+        found = self._kernels.plant_checks(
+            self.braked, overcurrent, end_stop, current, u_applied, supply, self.clutch, self.stall_fraction,
+            self.stall_motion, self._pushing, self._ring, self._used, verdict, moved,
+        )  # fmt: skip
+        if not found:
+            return
+        self.trip(
+            t,
+            verdict == 1,
+            "drive-fault",
+            lambda r: drive_fault_cause(fault_bits(overcurrent[r], end_stop[r])),
+        )
+        self.trip(
+            t, verdict == 2, "overcurrent", lambda r: overcurrent_cause(float(current[r]), self.limits[r])
+        )
+        self.trip(
+            t,
+            verdict == 3,
+            "stall",
+            lambda r: stall_cause(self.configs[r], float(supply[r]), float(moved[r])),
+        )
+
+    def envelope(
+        self, t: float, u: np.ndarray, v_hat: np.ndarray, x_hat: np.ndarray, supply: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`Supervisor.envelope` of the runs not braked (0 V for the braked ones)."""
+        out = np.empty(len(u))
+        bad = self._kernels.envelope(
+            u, v_hat, x_hat, supply, self.ke, self.current_span, self.soft_min, self.soft_max, self.braked,
+            self.envelope_clamps, out,
+        )  # fmt: skip
+        if bad:
+            self.trip(t, ~np.isfinite(u), "software", lambda r: command_cause(float(u[r])))
+        return out

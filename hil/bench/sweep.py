@@ -10,6 +10,7 @@ rows.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -23,19 +24,23 @@ import pyarrow.parquet as pq
 
 from drivers.registry import Registry
 from estimators.base import ESTIMATORS
+from hil.bench.batch import simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
 from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import ConfigError
 from hil.config.sweep import Point, Sweep
 from hil.control import CONTROLLERS
 from hil.data.files import write_json
-from hil.data.trace import CsvSink
+from hil.data.trace import CsvSink, TraceBuffer
 
 CHUNKS = "chunks"
 RESULTS = "results.parquet"
 #: Chunks per worker: enough to balance the load and to lose little to a killed worker, few
-#: enough that scheduling stays well under 5 % of the work (a run takes 50 ms or more).
-CHUNKS_PER_WORKER = 8
+#: enough that scheduling stays well under 5 % of the work (a run takes 10 ms or more) and
+#: that the batch path steps many runs together.
+CHUNKS_PER_WORKER = 4
+#: The most runs in a chunk (a batch's memory, and the work a killed worker loses).
+MAX_CHUNK = 500
 
 
 def check_names(sweep: Sweep) -> None:
@@ -72,19 +77,15 @@ def flatten(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return row
 
 
-def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[str, Any]:
-    """One point, run: a row of its axis values (``param.KEY``) and its metrics; with ``keep``,
-    its ``trace.csv`` and ``metrics.json`` in ``keep/NNNNNNN/`` too."""
-    options = RunOptions(
-        controller=point.controller, estimator=point.estimator, analysis=analysis, record=False
-    )
-    row: dict[str, Any] = {"index": point.index, **{f"param.{k}": v for k, v in point.values.items()}}
-    t0 = time.perf_counter()
-    try:
-        metrics, trace = simulate_run(point.scenario, options)
-    except ConfigError as exc:
-        return {**row, "error": str(exc), "passed": False, "run_s": time.perf_counter() - t0}
-    row["run_s"] = time.perf_counter() - t0  # assembly, loop and metrics: the worker's time
+def _options(point: Point, analysis: bool) -> RunOptions:
+    return RunOptions(controller=point.controller, estimator=point.estimator, analysis=analysis, record=False)
+
+
+def _row(
+    point: Point, metrics: dict[str, Any], trace: TraceBuffer, run_s: float, keep: Path | None
+) -> dict[str, Any]:
+    """A point's row: its axis values (``param.KEY``), how long it took, its metrics; with
+    ``keep``, its ``trace.csv`` and ``metrics.json`` in ``keep/NNNNNNN/`` too."""
     if keep is not None:
         folder = keep / f"{point.index:07d}"
         folder.mkdir(parents=True, exist_ok=True)
@@ -93,12 +94,44 @@ def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[st
             task()
         csv.close()
         write_json(folder / "metrics.json", {"point": point.values, **metrics})
-    return {**row, "error": None, **flatten(metrics)}
+    params = {f"param.{k}": v for k, v in point.values.items()}
+    return {"index": point.index, **params, "run_s": run_s, "error": None, **flatten(metrics)}
 
 
-def run_chunk(points: list[Point], analysis: bool, keep: Path | None = None) -> list[dict[str, Any]]:
-    """A chunk of points, in a worker (a pool process or a Dask worker)."""
-    return [run_point(p, analysis, keep) for p in points]
+def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[str, Any]:
+    """One point, run on the protocol loop: its row (see :func:`_row`)."""
+    t0 = time.perf_counter()
+    try:
+        metrics, trace = simulate_run(point.scenario, _options(point, analysis))
+    except ConfigError as exc:
+        params = {f"param.{k}": v for k, v in point.values.items()}
+        return {
+            "index": point.index,
+            **params,
+            "error": str(exc),
+            "passed": False,
+            "run_s": time.perf_counter() - t0,
+        }
+    # run_s: assembly, loop and metrics, the worker's time
+    return _row(point, metrics, trace, time.perf_counter() - t0, keep)
+
+
+def run_chunk(
+    points: list[Point], analysis: bool, keep: Path | None = None, batch: bool = True
+) -> list[dict[str, Any]]:
+    """A chunk of points, in a worker (a pool process or a Dask worker): on the batch path
+    (:mod:`hil.bench.batch`) where it can, else one by one on the protocol loop."""
+    if not batch:
+        return [run_point(p, analysis, keep) for p in points]
+    t0 = time.perf_counter()
+    try:
+        outcomes, _stats = simulate_batch(
+            [p.scenario for p in points], [_options(p, analysis) for p in points]
+        )
+    except ConfigError:
+        return [run_point(p, analysis, keep) for p in points]  # (each point's own error row)
+    share = (time.perf_counter() - t0) / max(len(points), 1)  # a batched run's time is a share
+    return [_row(p, m, trace, share, keep) for p, (m, trace) in zip(points, outcomes, strict=True)]
 
 
 def done_indices(folder: Path) -> set[int]:
@@ -149,7 +182,7 @@ class SweepRun:
 
 def chunks_of(points: list[Point], workers: int) -> list[list[Point]]:
     """Contiguous chunks, about :data:`CHUNKS_PER_WORKER` per worker."""
-    size = max(1, math.ceil(len(points) / (max(workers, 1) * CHUNKS_PER_WORKER)))
+    size = min(MAX_CHUNK, max(1, math.ceil(len(points) / (max(workers, 1) * CHUNKS_PER_WORKER))))
     return [points[k : k + size] for k in range(0, len(points), size)]
 
 
@@ -161,12 +194,14 @@ def execute(
     scheduler: str | None = None,
     resume: bool = False,
     keep: Path | None = None,
+    batch: bool = True,
     on_progress: Callable[[int], None] | None = None,
 ) -> SweepRun:
     """Run the points not yet on disk (all of them unless ``resume``) and join the results.
 
     ``workers`` processes of a local pool (1: this process), or the Dask cluster at
-    ``scheduler``. SIGINT and SIGTERM stop it: the finished chunks stay and are joined.
+    ``scheduler``; in each, a chunk's simulated runs on the batch path unless ``batch`` is
+    false. SIGINT and SIGTERM stop it: the finished chunks stay and are joined.
 
     Raises
     ------
@@ -184,7 +219,8 @@ def execute(
     interrupted = False
     with stop_on_signals():
         try:
-            for rows in _results(chunks, sweep.analysis, keep, workers, scheduler):
+            job = functools.partial(run_chunk, analysis=sweep.analysis, keep=keep, batch=batch)
+            for rows in _results(chunks, job, workers, scheduler):
                 write_chunk(folder, rows)
                 finished += len(rows)
                 worker_s += sum(float(r.get("run_s") or 0.0) for r in rows)
@@ -197,25 +233,26 @@ def execute(
 
 
 def _results(
-    chunks: list[list[Point]], analysis: bool, keep: Path | None, workers: int, scheduler: str | None
+    chunks: list[list[Point]],
+    job: Callable[[list[Point]], list[dict[str, Any]]],
+    workers: int,
+    scheduler: str | None,
 ) -> Iterator[list[dict[str, Any]]]:
     """Each chunk's rows as it finishes (in completion order)."""
     if not chunks:
         return
     if scheduler is not None:
-        yield from _dask(chunks, analysis, keep, scheduler)
+        yield from _dask(chunks, job, scheduler)
     elif workers <= 1:
         for chunk in chunks:
-            yield run_chunk(chunk, analysis, keep)
+            yield job(chunk)
     else:
         import multiprocessing
 
         # spawn: a fresh interpreter per worker (a forked copy of a process with threads, such
         # as a rerun or python-can one, is not safe).
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures: list[Future[list[dict[str, Any]]]] = [
-                pool.submit(run_chunk, c, analysis, keep) for c in chunks
-            ]
+            futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
             try:
                 for future in as_completed(futures):
                     yield future.result()
@@ -255,7 +292,7 @@ def _client(scheduler: str) -> Any:
 
 
 def _dask(
-    chunks: list[list[Point]], analysis: bool, keep: Path | None, scheduler: str
+    chunks: list[list[Point]], job: Callable[[list[Point]], list[dict[str, Any]]], scheduler: str
 ) -> Iterator[list[dict[str, Any]]]:
     """The chunks on a Dask cluster: a chunk whose worker dies is run again elsewhere (Dask's
     own rescheduling), so no run is lost."""
@@ -263,7 +300,7 @@ def _dask(
 
     client = _client(scheduler)
     try:
-        futures = [client.submit(run_chunk, c, analysis, keep, pure=False, retries=2) for c in chunks]
+        futures = [client.submit(job, c, pure=False, retries=2) for c in chunks]
         try:
             for future in dask_completed(futures):
                 yield future.result()

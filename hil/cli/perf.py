@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import click
 
 from drivers.base import DriveError
 from hil.cli.options import POSITIVE, bad_input_exits_2, main
+from hil.config import ConfigError
 
 
 @main.command()
@@ -31,11 +33,34 @@ from hil.cli.options import POSITIVE, bad_input_exits_2, main
     default=None,
     help="Instead: a CAN exchange over remote for this long.",
 )
+@click.option(
+    "--batch",
+    "batch_sizes",
+    default=None,
+    metavar="N,N,...",
+    help="Instead: the sweep's batch path at these batch sizes against the protocol loop (1,10,100,1000).",
+)
+@click.option(
+    "--rounds", type=click.IntRange(min=1), default=3, show_default=True, help="Rounds of the --batch cases."
+)
 @bad_input_exits_2
-def perf(seconds: float, repeats: int, runs: int, can_seconds: float | None) -> None:
+def perf(
+    seconds: float, repeats: int, runs: int, can_seconds: float | None, batch_sizes: str | None, rounds: int
+) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
-    from hil.bench.perf import can_benchmark, run_benchmarks
+    from hil.bench.perf import batch_benchmark, can_benchmark, run_benchmarks
 
+    if batch_sizes is not None:
+        try:
+            sizes = tuple(sorted({int(n) for n in batch_sizes.split(",")}))
+        except ValueError:
+            raise ConfigError(
+                f"--batch: {batch_sizes!r} is not a list of batch sizes (1,10,100,1000)"
+            ) from None
+        if not sizes or sizes[0] < 1:
+            raise ConfigError("--batch: batch sizes are whole numbers of runs, at least 1")
+        _print_batch(batch_benchmark(sizes, rounds), rounds)
+        return
     if can_seconds is None:
         run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs)
         return
@@ -47,3 +72,23 @@ def perf(seconds: float, repeats: int, runs: int, can_seconds: float | None) -> 
         sys.exit(1)
     for key, value in figures.items():
         click.echo(f"  {key:<20} {value}")
+
+
+def _print_batch(rows: list[dict[str, Any]], rounds: int) -> None:
+    click.echo(
+        "batch path vs protocol loop, production-spread (passing-car, 8 s at 1 kHz), "
+        f"median of {rounds} rounds:"
+    )
+    click.echo(
+        f"  {'case':<26} {'period median':>14} {'p99':>10} {'run-periods/s':>14} {'overall':>10} {'ratio':>7}"
+    )
+    base = next(r for r in rows if r["case"] == "protocol loop")
+    for r in rows:
+        click.echo(
+            f"  {r['case']:<26} {r['median_us']:11.1f} us {r['p99_us']:7.0f} us {r['median_rate']:14.3g}"
+            f" {r['overall_rate']:10.3g} {r['overall_rate'] / base['overall_rate']:6.1f}x"
+        )
+    click.echo(
+        "  (run-periods/s: runs / median period; overall: all run-periods / the time stepping them,"
+        " event periods included; ratio: overall against the protocol loop's)"
+    )

@@ -24,6 +24,11 @@ from hil.config import ConfigError
     "--samples", type=click.IntRange(min=1), default=None, help="Draws per grid point (the file's)."
 )
 @click.option("--keep-runs", is_flag=True, help="Also keep each run's trace.csv and metrics.json.")
+@click.option(
+    "--no-batch",
+    is_flag=True,
+    help="Every run on the protocol loop, one at a time (the batch path's cross-check; slower).",
+)
 @out_option("Sweep folder")
 @bad_input_exits_2
 def sweep(
@@ -33,6 +38,7 @@ def sweep(
     resume: bool,
     samples: int | None,
     keep_runs: bool,
+    no_batch: bool,
     out: Path | None,
     force: bool,
 ) -> None:
@@ -76,6 +82,7 @@ def sweep(
             scheduler=scheduler,
             resume=resume,
             keep=folder / "runs" if keep_runs else None,
+            batch=not no_batch,
             on_progress=bar.update,
         )
     table = sweep_report.read_results(folder)

@@ -4,7 +4,9 @@ Above the configuration, below the bench: it imports ``drivers`` and ``hil.confi
 """
 
 from hil.control.base import (
+    BATCH_CONTROLLERS,
     CONTROLLERS,
+    BatchController,
     Controller,
     ControllerFactory,
     SDCModel,
@@ -20,8 +22,10 @@ from hil.control.open_loop import OpenLoop
 from hil.control.riccati import DesignError
 
 __all__ = [
+    "BATCH_CONTROLLERS",
     "CONTROLLERS",
     "PID",
+    "BatchController",
     "ClassicSDRE",
     "Controller",
     "ControllerFactory",

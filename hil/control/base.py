@@ -90,8 +90,35 @@ class ControllerFactory(Protocol):
     ) -> Controller: ...
 
 
+class BatchController(Protocol):
+    """A controller for ``N`` runs at once (a sweep's batch path), arrays of length ``N``.
+
+    Built from each run's own :class:`Controller` (its design, its tables), so the batch form
+    computes what the run's controller would. ``unsupported`` marks runs it cannot reproduce
+    exactly (they are run again on the protocol loop).
+    """
+
+    unsupported: np.ndarray
+
+    def plan(self, run: int, move: Move, x_hat: np.ndarray) -> None:
+        """:meth:`Controller.plan` for run ``run`` (moves start in a few periods of a run)."""
+
+    def command(self, t: float, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> np.ndarray:
+        """Every run's voltage (V) from ``t`` (s), unclamped, from the estimates ``x, v, i``."""
+
+
+class BatchControllerFactory(Protocol):
+    """Builds the batch form from the runs' controllers (one per run, shared where equal)."""
+
+    def __call__(self, controllers: list[Controller]) -> BatchController: ...
+
+
 #: Controllers by ``--controller`` name: one module each in :mod:`hil.control.controllers`.
 CONTROLLERS: Registry[ControllerFactory] = Registry("controller", discover=("hil.control.controllers",))
+#: The controllers that have a batch form, by the same names (registered in the same module).
+BATCH_CONTROLLERS: Registry[BatchControllerFactory] = Registry(
+    "batch controller", discover=("hil.control.controllers",)
+)
 
 
 def make_controller(

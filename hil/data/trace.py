@@ -70,6 +70,14 @@ class TraceBuffer:
         self._tasks_per_chunk = 1
         self.forced_tasks = 0  # tasks run without slack because the backlog was too long
 
+    @classmethod
+    def from_table(cls, table: np.ndarray) -> TraceBuffer:
+        """A finished trace holding ``table`` (rows of :data:`COLUMNS`), with no sinks."""
+        trace = cls(chunk_rows=1)
+        trace._chunks.append(table)
+        trace.rows_written = len(table)
+        return trace
+
     def append(self, row: tuple[float, ...]) -> bool:
         """Add a row of :data:`COLUMNS`; return True when a chunk is full and :meth:`flush` is due."""
         self._chunk[self._n] = row
@@ -138,6 +146,8 @@ class TraceBuffer:
 
     def table(self) -> np.ndarray:
         """All committed rows as one array (flushed ones and the open chunk)."""
+        if len(self._chunks) == 1 and not self._n:
+            return self._chunks[0]  # (a finished trace of one piece: no copy)
         parts = [*self._chunks, self._chunk[: self._n]]
         return np.vstack(parts) if parts else np.empty((0, len(COLUMNS)))
 

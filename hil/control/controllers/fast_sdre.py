@@ -6,7 +6,7 @@ import numpy as np
 
 from drivers.plant import PlantParams
 from hil.config import ControllerConfig, Move, Weights
-from hil.control.base import CONTROLLERS, SDCModel, actuator_sdc, linear_sdc
+from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller, SDCModel, actuator_sdc, linear_sdc
 from hil.control.riccati import care, check_controllable, dre_backward, input_gain_matrix
 
 
@@ -108,6 +108,64 @@ class FiniteHorizonLQR(FastSDRE):
     name = "lqr"
 
 
+class FastSDREBatch:
+    """:class:`FastSDRE` (and ``lqr``) for ``N`` runs: each run's own gain table, stacked, and the
+    same look-up and expression as :meth:`FastSDRE.command`. Runs whose ``K2`` is not zero
+    are ``unsupported`` (for this actuator it always is zero)."""
+
+    def __init__(self, controllers: list[Controller]) -> None:
+        self.controllers = [c for c in controllers if isinstance(c, FastSDRE)]
+        assert len(self.controllers) == len(controllers), "fast-sdre's batch form needs FastSDRE controllers"
+        from drivers import kernels  # (numba: only the batch path pays its import)
+
+        self._kernels = kernels
+        n = len(controllers)
+        self.dt = self.controllers[0].dt
+        self.unsupported = np.array([c.k2_active for c in self.controllers])
+        self._tables: dict[int, int] = {}  # id(gain table) -> its first row in the stack
+        self._rows: list[tuple[float, float, float]] = []
+        self._stack = np.zeros((1, 3))  # (row 0 serves runs not in a move: their gain is not used)
+        self._offset = np.zeros(n, dtype=int)
+        self._last = np.zeros(n, dtype=int)
+        self._target = np.zeros(n)
+        self._t_end = np.zeros(n)
+        self._active = np.zeros(n, dtype=bool)
+        self._hold = np.array([c._hold for c in self.controllers]).reshape(n, 3)
+
+    def plan(self, run: int, move: Move, x_hat: np.ndarray) -> None:
+        c = self.controllers[run]
+        c.plan(move, x_hat)
+        table = c._gains
+        if id(table) not in self._tables:
+            self._tables[id(table)] = len(self._rows)
+            self._rows.extend(table)
+            self._stack = np.array(self._rows)
+        self._offset[run] = self._tables[id(table)]
+        self._last[run] = len(table) - 1
+        self._target[run] = c._target
+        self._t_end[run] = move.t_end
+        self._active[run] = True
+
+    def command(self, t: float, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> np.ndarray:
+        u = np.empty(len(x))
+        self._kernels.gain_command(
+            t,
+            self.dt,
+            self._t_end,
+            self._active,
+            self._offset,
+            self._last,
+            self._stack,
+            self._hold,
+            self._target,
+            x,
+            v,
+            i,
+            u,
+        )
+        return u
+
+
 @CONTROLLERS.register("fast-sdre", "the paper's fast finite-time SDRE: K1(t) from one DRE solve, K2 = G+ A2")
 def fast_sdre(
     params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
@@ -122,3 +180,9 @@ def lqr(
 ) -> FiniteHorizonLQR:
     """Finite-horizon LQR on the linear part."""
     return FiniteHorizonLQR(linear_sdc(params), config.weights, dt, horizon)
+
+
+BATCH_CONTROLLERS.register("fast-sdre", "the fast SDRE for N runs: the runs' gain tables, stacked")(
+    FastSDREBatch
+)
+BATCH_CONTROLLERS.register("lqr", "finite-horizon LQR for N runs (the fast SDRE's batch form)")(FastSDREBatch)

@@ -1,0 +1,249 @@
+"""Many simulated drives stepped together: :class:`~drivers.simulated.SimulatedDrive` as arrays.
+
+A sweep runs hundreds of simulated actuators through the same scenario in virtual time. Run one
+at a time, each control period costs ~20 us of Python; here one period of ``N`` drives is a few
+dozen numpy operations on arrays of length ``N``.
+
+The physics is not forked. Each run keeps its own :class:`~drivers.plant.PlantIntegrator`, and
+the arrays use that integrator's own ZOH step (its matrices, :data:`~drivers.plant.V_STICK`, the
+same expressions in the same order). Only the two common cases are vectorised:
+
+- **smooth**: the full-period step of a sliding mass that touches no event (no zero crossing,
+  no end stop, no clutch slip);
+- **stuck**: a mass at rest, or braked, that stays put for the whole period.
+
+A period that fails both trials (a breakaway, a stop at zero, an end stop, the clutch) is handed
+to that run's integrator, which locates the event with its sub-steps exactly as the single
+drive does. The energy ledger follows the same split: array totals on the vectorised steps, the
+run's own :class:`~drivers.plant.EnergyLedger` on the others, summed in the same order.
+
+The sensor draws its noise from the same generator, in the same blocks and the same order as
+the single drive, so run ``j`` of a batch sees the same samples as the same run on its own.
+Supported: no latency, the nominal supply, no load force (the batch path is for runs without
+injected faults; :func:`refusal` says why a run cannot be batched).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from drivers.kernels import PLANT_ROWS, trial_steps
+from drivers.plant import (
+    LEDGER_KEYS,
+    EnergyLedger,
+    Limits,
+    PlantIntegrator,
+    PlantParams,
+    energy_weights_of,
+)
+from drivers.simulated import SensorConfig
+
+#: Noise values the single drive draws at a time (:meth:`SimulatedDrive.read`).
+NOISE_BLOCK = 2000
+# The monomials of z = (v, i, u, a) (position does not enter the energy integrals).
+_PAIRS = tuple((j, k) for j in range(1, 5) for k in range(j, 5))
+
+
+def refusal(sensor: SensorConfig) -> str | None:
+    """Why a run with this sensor cannot be batched (``None``: it can)."""
+    if sensor.latency:
+        return "sensor latency"
+    return None
+
+
+class SimulatedDrives:
+    """``N`` simulated drives on one control grid, from rest in virtual time.
+
+    Parameters
+    ----------
+    params, limits, sensors : sequences of PlantParams, Limits, SensorConfig
+        Each run's actuator, envelope and sensor.
+    dt : float
+        The control period (s), common to all.
+    x0 : (N, 3) array
+        Initial true states ``(x, v, i)`` (m, m/s, A).
+    substeps : sequence of int
+        Each run's sub-steps around events.
+    """
+
+    def __init__(
+        self,
+        params: Sequence[PlantParams],
+        limits: Sequence[Limits],
+        sensors: Sequence[SensorConfig],
+        dt: float,
+        x0: np.ndarray,
+        substeps: Sequence[int],
+    ) -> None:
+        n = len(params)
+        self.n = n
+        self.dt = dt
+        self.params = list(params)
+        self.integrators = [
+            PlantIntegrator(p, lim, dt, s) for p, lim, s in zip(params, limits, substeps, strict=True)
+        ]
+
+        def arr(values: Sequence[float]) -> np.ndarray:
+            return np.array(values, dtype=float)
+
+        self.M, self.kf = arr([p.M for p in params]), arr([p.kf for p in params])
+        self.Fc, self.Fm = arr([p.Fc for p in params]), arr([p.Fm for p in params])
+        self.alpha, self.R = arr([p.alpha for p in params]), arr([p.R for p in params])
+        self.stroke_min = arr([lim.stroke_min for lim in limits])
+        self.stroke_max = arr([lim.stroke_max for lim in limits])
+        self.clutch = arr([lim.clutch_current for lim in limits])
+        self.supply = arr([lim.supply_voltage for lim in limits])
+        steps = [g.period_step for g in self.integrators]
+        self.A = [[arr([s.A[r][c] for s in steps]) for c in range(3)] for r in range(3)]
+        self.Bu = [arr([s.Bu[r] for s in steps]) for r in range(3)]
+        self.Ea = [arr([s.Ea[r] for s in steps]) for r in range(3)]
+        self.decay, self.gain = arr([s.decay for s in steps]), arr([s.gain for s in steps])
+        # The stuck step's closed-form integrals (EnergyLedger.stuck), per run.
+        tau = arr([p.L / p.R for p in params])
+        self._T = tau
+        self._e1 = arr([-math.expm1(-dt / t) for t in tau])
+        self._e2 = arr([-math.expm1(-2 * dt / t) for t in tau])
+        x0 = np.asarray(x0, dtype=float)
+        self.x, self.v, self.i = x0[:, 0].copy(), x0[:, 1].copy(), x0[:, 2].copy()
+        self.u = np.zeros(n)
+        self.enabled = np.zeros(n, dtype=bool)
+        self.load_force = np.zeros(n)
+        # Energy: the period's weights as coefficients of the monomials of (v, i, u, a); the
+        # sub-step's for the runs' own ledgers.
+        W = energy_weights_of(params, dt)
+        self._coef = np.ascontiguousarray(
+            np.stack(
+                [W[:, :, j, k] + W[:, :, k, j] if j != k else W[:, :, j, j] for j, k in _PAIRS], axis=2
+            ).transpose(1, 2, 0)
+        )  # (terms, pairs, N)
+        sub = {h: energy_weights_of(params, dt / h) for h in sorted(set(substeps))}
+        self.ledgers = [
+            EnergyLedger(p, tuple(x0[r]), (dt, dt / s), {dt: W[r], dt / s: sub[s][r]})
+            for r, (p, s) in enumerate(zip(params, substeps, strict=True))
+        ]
+        self.totals = np.zeros((len(LEDGER_KEYS), n))
+        for g, ledger in zip(self.integrators, self.ledgers, strict=True):
+            g.ledger = ledger
+        self.event_steps = 0  # periods handed to the runs' own integrators
+        self._events = np.zeros(n, dtype=np.int64)
+        # What the kernel reads, packed by row: the plant and its envelope, and the ZOH step.
+        rows = {"M": self.M, "kf": self.kf, "Fc": self.Fc, "Fm": self.Fm, "alpha": self.alpha,
+                "R": self.R, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
+                "clutch": self.clutch, "decay": self.decay, "gain": self.gain, "tau": self._T,
+                "e1": self._e1, "e2": self._e2}  # fmt: skip
+        self._plant = np.array([rows[name] for name in PLANT_ROWS])
+        self._zoh = np.array([*(a for row in self.A for a in row), *self.Bu, *self.Ea])
+        self._any_braked = True
+        # The sensor: each run's generator, drawn in the single drive's blocks and used from the
+        # end of each block, position first, then current.
+        self.noise_std = arr([s.noise_std for s in sensors])
+        self.resolution = arr([s.resolution for s in sensors])
+        self.current_noise_std = arr([s.current_noise_std for s in sensors])
+        self._flags = np.array(
+            [[s.noise_std != 0.0, s.resolution != 0.0, s.measure_current] for s in sensors]
+        ).reshape(n, 3)
+        self._same_flags = bool((self._flags == self._flags[:1]).all())
+        self._rngs = [np.random.default_rng(s.seed) for s in sensors]
+        self._noise = np.zeros((NOISE_BLOCK, n))
+        self._used = np.full(n, NOISE_BLOCK)  # values of each run's block used so far
+        self._rows = np.arange(n)
+
+    # The loop's calls -------------------------------------------------------------------
+    def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Measured positions (m), currents (A; NaN where not measured), and the masks of the
+        overcurrent and end-stop fault bits, now."""
+        for r in np.flatnonzero(self._used >= NOISE_BLOCK).tolist():
+            self._noise[:, r] = self._rngs[r].standard_normal(NOISE_BLOCK)[::-1]
+            self._used[r] = 0
+        if self._same_flags:
+            noisy, quantised, measured = self._flags[0].tolist()
+            used = int(self._used[0])  # (every run draws alike: one row of the blocks)
+            position = self.x + self.noise_std * self._noise[used] if noisy else self.x
+            if quantised:
+                position = np.rint(position / self.resolution) * self.resolution
+            used += noisy
+            current = (
+                self.i + self.current_noise_std * self._noise[min(used, NOISE_BLOCK - 1)]
+                if measured
+                else np.full(self.n, np.nan)
+            )
+            self._used += noisy + measured
+        else:
+            noisy, quantised, measured = self._flags.T
+            draw = self._noise[np.minimum(self._used, NOISE_BLOCK - 1), self._rows]
+            position = np.where(noisy, self.x + self.noise_std * draw, self.x)
+            self._used += noisy
+            position = np.where(
+                quantised,
+                np.rint(position / np.where(quantised, self.resolution, 1.0)) * self.resolution,
+                position,
+            )
+            draw = self._noise[np.minimum(self._used, NOISE_BLOCK - 1), self._rows]
+            current = np.where(measured, self.i + self.current_noise_std * draw, np.nan)
+            self._used += measured
+        overcurrent = np.abs(self.i) > self.clutch
+        end_stop = (self.x <= self.stroke_min) | (self.x >= self.stroke_max)
+        return position, current, overcurrent, end_stop
+
+    def command(self, voltage: np.ndarray) -> None:
+        """Saturated to each supply; 0 V where disabled."""
+        v_max = self.supply
+        u = np.minimum(np.maximum(voltage, -v_max), v_max)
+        self.u = np.where(self.enabled, u, 0.0) if self._any_braked else u
+
+    def enable(self) -> None:
+        self.enabled[:] = True
+        self._any_braked = False
+
+    def disable(self, runs: np.ndarray) -> None:
+        """Disable the drives ``runs`` (a mask): 0 V, the brake holds."""
+        self.enabled &= ~runs
+        self.u = np.where(runs, 0.0, self.u)
+        self._any_braked = not self.enabled.all()
+
+    def energy(self, r: int) -> dict[str, float]:
+        """Run ``r``'s energy balance so far (J), as :meth:`SimulatedDrive.energy`."""
+        ledger = self.ledgers[r]
+        ledger.totals = dict(zip(LEDGER_KEYS, self.totals[:, r].tolist(), strict=True))
+        return ledger.report((float(self.x[r]), float(self.v[r]), float(self.i[r])))
+
+    # One period -------------------------------------------------------------------------
+    def step(self) -> None:
+        """Advance every drive one period under its applied voltage (as PlantIntegrator.step):
+        the compiled trials (:func:`drivers.kernels.trial_steps`), the rest by each run's integrator."""
+        x, v, i, u = self.x.copy(), self.v.copy(), self.i.copy(), self.u
+        events = self._events
+        count = trial_steps(
+            self.x,
+            self.v,
+            self.i,
+            u,
+            self.enabled,
+            self.load_force,
+            self._plant,
+            self._zoh,
+            self._coef,
+            self.totals,
+            self.dt,
+            events,
+        )
+        if count:
+            self._event_steps(events[:count].tolist(), x, v, i, u, ~self.enabled)
+
+    def _event_steps(
+        self, runs: list[int], x: np.ndarray, v: np.ndarray, i: np.ndarray, u: np.ndarray, braked: np.ndarray
+    ) -> None:
+        """The periods with an event, by each run's own integrator and ledger."""
+        self.event_steps += len(runs)
+        for r in runs:
+            ledger = self.ledgers[r]
+            ledger.totals = dict(zip(LEDGER_KEYS, self.totals[:, r].tolist(), strict=True))
+            state = (float(x[r]), float(v[r]), float(i[r]))
+            nxt = self.integrators[r].step(
+                state, float(u[r]), load_force=float(self.load_force[r]), braked=bool(braked[r])
+            )
+            self.x[r], self.v[r], self.i[r] = nxt
+            self.totals[:, r] = [ledger.totals[k] for k in LEDGER_KEYS]

@@ -1,0 +1,315 @@
+"""The batch path's compiled kernels (numba): one loop over the runs instead of a few dozen
+numpy calls a period, for the parts of a period that every run takes.
+
+Each kernel is the vectorised twin of a scalar method, with the same expressions in the same
+order (numba, like Python, calls the C library's ``exp`` and ``tanh`` and does not fuse or
+reorder floating-point operations), so a batch run is bit-for-bit or within rounding of the
+same run on the protocol loop; ``tests/test_batch.py`` checks it to 1e-9. Imported only by the
+batch path: numba's own import costs about 0.2 s, which ``hil run`` does not pay.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from drivers.plant import ENERGY_TERMS, LEDGER_KEYS, V_STICK, stribeck_magnitude
+
+#: Rows of the plant array that :func:`trial_steps` reads (one column per run).
+PLANT_ROWS = (
+    "M",
+    "kf",
+    "Fc",
+    "Fm",
+    "alpha",
+    "R",
+    "stroke_min",
+    "stroke_max",
+    "clutch",
+    "decay",
+    "gain",
+    "tau",
+    "e1",
+    "e2",
+)
+_M, _KF, _FC, _FM, _ALPHA, _R, _SMIN, _SMAX, _CLUTCH, _DECAY, _GAIN, _TAU, _E1, _E2 = range(len(PLANT_ROWS))
+_IMPACT = LEDGER_KEYS.index("impact")
+_LOAD = LEDGER_KEYS.index("load")
+_DELIVERED, _COPPER = ENERGY_TERMS.index("delivered"), ENERGY_TERMS.index("copper")
+#: The plant's friction law, compiled from its one definition.
+_stribeck = numba.njit(cache=True)(stribeck_magnitude)
+
+
+@numba.njit(cache=True)
+def trial_steps(
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    u: np.ndarray,
+    enabled: np.ndarray,
+    load: np.ndarray,
+    plant: np.ndarray,
+    zoh: np.ndarray,
+    coef: np.ndarray,
+    totals: np.ndarray,
+    dt: float,
+    events: np.ndarray,
+) -> int:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
+    """PlantIntegrator's full-period trials for every run, in place: ``_stuck_step`` (at rest
+    or braked, staying put) and ``_smooth_step`` (sliding, touching no event), with the same
+    expressions in the same order, and their energy (EnergyLedger.impact/stuck/smooth). Runs
+    that pass neither are listed in ``events``; returns how many."""
+    count = 0
+    for r in range(x.shape[0]):
+        xr, vr, ir, ur, lr = x[r], v[r], i[r], u[r], load[r]
+        braked = not enabled[r]
+        clutch = plant[_CLUTCH, r]
+        if braked or abs(vr) <= V_STICK:
+            i_next = plant[_DECAY, r] * ir + plant[_GAIN, r] * ur
+            stays = True
+            if not braked:
+                for current in (ir, i_next):
+                    force = plant[_KF, r] * min(max(current, -clutch), clutch) - lr
+                    held = (xr <= plant[_SMIN, r] and force <= 0.0) or (
+                        xr >= plant[_SMAX, r] and force >= 0.0
+                    )
+                    if abs(force) > plant[_FM, r] and not held:
+                        stays = False
+            if stays:
+                R, T, e1 = plant[_R, r], plant[_TAU, r], plant[_E1, r]
+                a = ur / R
+                d = ir - a
+                int_i = a * dt + d * T * e1
+                int_i2 = a * a * dt + 2 * a * d * T * e1 + d * d * T / 2 * plant[_E2, r]
+                totals[_IMPACT, r] += 0.5 * plant[_M, r] * (vr * vr - 0.0 * 0.0)
+                totals[_DELIVERED, r] += ur * int_i
+                totals[_COPPER, r] += R * int_i2
+                v[r] = 0.0
+                i[r] = i_next
+                continue
+        elif abs(ir) <= clutch:
+            friction = _stribeck(plant[_FC, r], plant[_FM, r], plant[_ALPHA, r], vr)
+            accel = -(friction * math.copysign(1.0, vr) + lr) / plant[_M, r]
+            nx = zoh[0, r] * xr + zoh[1, r] * vr + zoh[2, r] * ir + zoh[9, r] * ur + zoh[12, r] * accel
+            nv = zoh[3, r] * xr + zoh[4, r] * vr + zoh[5, r] * ir + zoh[10, r] * ur + zoh[13, r] * accel
+            ni = zoh[6, r] * xr + zoh[7, r] * vr + zoh[8, r] * ir + zoh[11, r] * ur + zoh[14, r] * accel
+            if nv * vr > 0.0 and abs(ni) <= clutch and plant[_SMIN, r] < nx < plant[_SMAX, r]:
+                z = (vr, ir, ur, accel)
+                for t in range(coef.shape[0]):
+                    value = 0.0
+                    p = 0
+                    for j in range(4):
+                        for k in range(j, 4):
+                            value += coef[t, p, r] * z[j] * z[k]
+                            p += 1
+                    totals[t, r] += value
+                totals[_LOAD, r] += lr * (nx - xr)
+                x[r], v[r], i[r] = nx, nv, ni
+                continue
+        events[count] = r
+        count += 1
+    return count
+
+
+@numba.njit(cache=True)
+def kf_predict(
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    u: np.ndarray,
+    F: np.ndarray,
+    Bu: np.ndarray,
+    Ea: np.ndarray,
+    friction: np.ndarray,
+    decay: np.ndarray,
+    braked: np.ndarray,
+    since_update: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """LinearKF.predict of every run, in place: ``x <- F x + B u + E a(v)`` with the friction
+    input ``a = -Fcm(v) tanh(v / 1 mm/s) / M`` (``friction``: rows Fc, Fm, alpha, M); braked:
+    the stroke held, the current decaying."""
+    for r in range(x.shape[0]):
+        if braked[r]:
+            v[r] = 0.0
+            i[r] = i[r] * decay[r]
+            continue
+        xr, vr, ir, ur = x[r], v[r], i[r], u[r]
+        a = (
+            -_stribeck(friction[0, r], friction[1, r], friction[2, r], vr)
+            * math.tanh(vr * 1e3)
+            / friction[3, r]
+        )
+        x[r] = F[0, r] * xr + F[1, r] * vr + F[2, r] * ir + Bu[0, r] * ur + Ea[0, r] * a
+        v[r] = F[3, r] * xr + F[4, r] * vr + F[5, r] * ir + Bu[1, r] * ur + Ea[1, r] * a
+        i[r] = F[6, r] * xr + F[7, r] * vr + F[8, r] * ir + Bu[2, r] * ur + Ea[2, r] * a
+        since_update[r] += 1
+
+
+@numba.njit(cache=True)
+def gain_command(
+    t: float,
+    dt: float,
+    t_end: np.ndarray,
+    active: np.ndarray,
+    offset: np.ndarray,
+    last: np.ndarray,
+    stack: np.ndarray,
+    hold: np.ndarray,
+    target: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """FastSDRE.command of every run: the gain of the time-to-go from the run's table
+    (``stack`` rows from ``offset``), the holding gain after t_f, 0 V before the first move."""
+    for r in range(x.shape[0]):
+        if not active[r]:
+            out[r] = 0.0
+            continue
+        to_go = t_end[r] - t
+        if to_go > -0.5 * dt:
+            row = offset[r] + min(int(np.rint(to_go / dt)), last[r])
+            g0, g1, g2 = stack[row, 0], stack[row, 1], stack[row, 2]
+        else:
+            g0, g1, g2 = hold[r, 0], hold[r, 1], hold[r, 2]
+        out[r] = -(g0 * (x[r] - target[r]) + g1 * v[r] + g2 * i[r])
+
+
+@numba.njit(cache=True)
+def use_samples(
+    z: np.ndarray,
+    x_pred: np.ndarray,
+    gate: np.ndarray,
+    limit: np.ndarray,
+    braked: np.ndarray,
+    implausible: np.ndarray,
+    rejected: np.ndarray,
+    reacquired: np.ndarray,
+    ring: np.ndarray,
+    used: np.ndarray,
+    use: np.ndarray,
+    reacquire: np.ndarray,
+    persistent: np.ndarray,
+) -> bool:  # pragma: no cover - compiled (numba)
+    """Supervisor.use_measurement of every run (every sample new): ``use``, ``reacquire``, and
+    ``persistent`` (a sensor fault, where not braked); returns whether any sample was not used."""
+    window = ring.shape[0]
+    rejects = False
+    for r in range(z.shape[0]):
+        zr = z[r]
+        use[r] = reacquire[r] = persistent[r] = False
+        if not math.isfinite(zr):
+            rejected[r] += 1
+            rejects = True
+            continue
+        if abs(zr - x_pred[r]) > gate[r]:
+            rejects = True
+            implausible[r] += 1
+            rejected[r] += 1
+            if braked[r] and implausible[r] >= limit[r]:
+                implausible[r] = 0
+                reacquired[r] += 1
+                reacquire[r] = use[r] = True
+            elif implausible[r] > limit[r] and not braked[r]:
+                persistent[r] = True
+            continue
+        implausible[r] = 0
+        ring[used[r] % window, r] = zr
+        used[r] += 1
+        use[r] = True
+    return rejects
+
+
+@numba.njit(cache=True)
+def plant_checks(
+    braked: np.ndarray,
+    overcurrent: np.ndarray,
+    end_stop: np.ndarray,
+    current: np.ndarray,
+    u: np.ndarray,
+    supply: np.ndarray,
+    clutch: np.ndarray,
+    fraction: np.ndarray,
+    motion: np.ndarray,
+    pushing: np.ndarray,
+    ring: np.ndarray,
+    used: np.ndarray,
+    verdict: np.ndarray,
+    moved: np.ndarray,
+) -> bool:  # pragma: no cover - compiled (numba)
+    """Supervisor.check_plant of the runs not braked: ``verdict`` 1 a drive fault bit, 2 an
+    overcurrent, 3 a stall (``moved``: the stroke's span in the window); returns whether any."""
+    window = ring.shape[0]
+    found = False
+    for r in range(u.shape[0]):
+        verdict[r] = 0
+        if braked[r]:
+            continue
+        if overcurrent[r] or end_stop[r]:
+            verdict[r] = 1
+            found = True
+            continue
+        if abs(current[r]) > clutch[r]:
+            verdict[r] = 2
+            found = True
+            continue
+        if abs(u[r]) >= fraction[r] * supply[r]:
+            pushing[r] += 1
+        else:
+            pushing[r] = 0
+        if pushing[r] >= window and used[r] >= window:
+            low = high = ring[0, r]
+            for w in range(1, window):
+                low = min(low, ring[w, r])
+                high = max(high, ring[w, r])
+            if high - low < motion[r]:
+                verdict[r] = 3
+                moved[r] = high - low
+                found = True
+    return found
+
+
+@numba.njit(cache=True)
+def envelope(
+    u: np.ndarray,
+    v_hat: np.ndarray,
+    x_hat: np.ndarray,
+    supply: np.ndarray,
+    ke: np.ndarray,
+    span: np.ndarray,
+    soft_min: np.ndarray,
+    soft_max: np.ndarray,
+    braked: np.ndarray,
+    clamps: np.ndarray,
+    out: np.ndarray,
+) -> bool:  # pragma: no cover - compiled (numba)
+    """Supervisor.envelope of the runs not braked (0 V for the others); returns whether a
+    command was not a finite number (0 V there too)."""
+    bad = False
+    for r in range(u.shape[0]):
+        ur = u[r]
+        if braked[r] or not math.isfinite(ur):
+            bad = bad or not braked[r]
+            out[r] = 0.0
+            continue
+        back_emf = ke[r] * v_hat[r] if math.isfinite(v_hat[r]) else 0.0
+        low = back_emf - span[r]
+        if low < -supply[r]:
+            low = -supply[r]
+        high = back_emf + span[r]
+        if high > supply[r]:
+            high = supply[r]
+        if x_hat[r] >= soft_max[r] and high > 0.0:
+            high = 0.0
+        if x_hat[r] <= soft_min[r] and low < 0.0:
+            low = 0.0
+        if low > high:
+            low = high = 0.0
+        clamped = low if ur < low else high if ur > high else ur
+        if clamped != ur:
+            clamps[r] += 1
+        out[r] = clamped
+    return bad

@@ -1,0 +1,373 @@
+"""The batch path: many simulated runs of the fixed-rate loop stepped together, as arrays.
+
+:func:`~hil.bench.loop.run_loop` runs one scenario against one drive through the protocols,
+about 20 us of Python a period. A sweep's simulated runs in virtual time need none of that
+generality, so here ``N`` runs advance one period together: :class:`drivers.batch.SimulatedDrives`,
+the estimator's and the controller's batch forms (``BATCH_ESTIMATORS``, ``BATCH_CONTROLLERS``,
+registered beside the scalar ones and built from each run's own design) and
+:class:`~hil.bench.safety.BatchSupervisor`. A period is the loop's period, in the same order::
+
+    truth -> read -> predict(u_{k-1}) -> sample checks -> update -> plan due moves
+    -> plant checks -> command -> envelope -> brake if tripped -> drive command -> row k
+
+and each run's trace, metrics and verdict come from the same code as a protocol run's. A run
+the batch path cannot reproduce exactly (see :func:`refusal`, and the batch forms'
+``unsupported``: a retreat, a KF whose gain schedule breaks) is run again on the protocol loop.
+A test runs sweep points both ways and compares traces to 1e-9 m and metrics to 1e-9.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from drivers import batch as drive_batch
+from estimators.base import BATCH_ESTIMATORS
+from hil.bench.runner import (
+    RunOptions,
+    RunParts,
+    build_controller,
+    estimator_setup,
+    feasibility_design,
+    horizon_for,
+    run_metrics,
+    simulate_run,
+)
+from hil.bench.safety import BatchSupervisor, estimate_cause
+from hil.config import Move, Scenario
+from hil.control import BATCH_CONTROLLERS, Controller, FastSDRE
+from hil.data.outcome import LoopResult
+from hil.data.trace import COLUMNS, INDEX, TraceBuffer
+
+#: Columns the batch records per period (the others are constant or timing).
+RECORDED = ("x", "v", "i", "u", "target", "x_meas", "i_meas", "x_hat", "v_hat", "i_hat", "stale", "u_demand")
+#: Memory for a batch's recorded columns; larger groups are split (bytes).
+BATCH_BYTES = 512 * 2**20
+
+
+class _Pool:
+    """Buffers reused from batch to batch in a process: on this VM, memory touched for the
+    first time costs about 4 ms/MB (page faults), 20x the cost of writing it again."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """An uninitialised array of ``shape`` over the buffer ``name`` (grown if need be)."""
+        size = math.prod(shape)
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.size < size:
+            buffer = self._buffers[name] = np.empty(size)
+        return buffer[:size].reshape(shape)
+
+
+_POOL = _Pool()
+
+
+def refusal(scenario: Scenario, options: RunOptions) -> str | None:
+    """Why this run needs the protocol loop (``None``: the batch path runs it)."""
+    if options.drive != "sim":
+        return f"--drive {options.drive}"
+    if options.realtime:
+        return "real time"
+    if scenario.faults:
+        return "injected faults"
+    if scenario.is_open_loop:
+        return "open loop"
+    if options.controller not in BATCH_CONTROLLERS:
+        return f"controller {options.controller} has no batch form"
+    if options.estimator not in BATCH_ESTIMATORS:
+        return f"estimator {options.estimator} has no batch form"
+    return drive_batch.refusal(scenario.bench.sensor)
+
+
+@dataclass
+class BatchStats:
+    """How a set of runs went through the batch path.
+
+    Attributes
+    ----------
+    runs : int
+        Runs asked for.
+    batched : int
+        Runs whose results come from the batch path.
+    protocol : dict
+        Runs that went through the protocol loop, by reason.
+    periods : int
+        Run-periods stepped by the batch path.
+    step_s : float
+        Time in the batch path's periods (s): ``periods / step_s`` is its throughput.
+    event_steps : int
+        Run-periods handed to a run's own plant integrator (stick-slip, end stops, clutch).
+    period_ns : list of ndarray
+        Each batch group's wall time per period (ns), for the benchmark.
+    """
+
+    runs: int = 0
+    batched: int = 0
+    protocol: dict[str, int] = field(default_factory=dict)
+    periods: int = 0
+    step_s: float = 0.0
+    event_steps: int = 0
+    period_ns: list[np.ndarray] = field(default_factory=list)
+
+    def note(self, reason: str) -> None:
+        self.protocol[reason] = self.protocol.get(reason, 0) + 1
+
+
+Result = tuple[dict[str, Any], TraceBuffer]
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario], options: Sequence[RunOptions], max_batch: int | None = None
+) -> tuple[list[Result], BatchStats]:
+    """Every run's metrics and trace, as :func:`~hil.bench.runner.simulate_run` computes them:
+    on the batch path where it can, on the protocol loop where not.
+
+    ``max_batch`` caps the runs stepped together (default: what :data:`BATCH_BYTES` holds).
+
+    Raises
+    ------
+    ConfigError
+        An option the bench cannot serve (as :func:`simulate_run`).
+    """
+    stats = BatchStats(runs=len(scenarios))
+    results: list[Result | None] = [None] * len(scenarios)
+    groups: dict[tuple[Any, ...], list[int]] = {}
+    for r, (s, o) in enumerate(zip(scenarios, options, strict=True)):
+        reason = refusal(s, o)
+        if reason is not None:
+            stats.note(reason)
+            results[r] = simulate_run(s, o)
+            continue
+        dt = s.bench.loop.dt
+        key = (
+            dt,
+            round(s.duration / dt),
+            o.controller,
+            o.estimator,
+            max(2, round(s.bench.safety.stall_time / dt)),
+        )
+        groups.setdefault(key, []).append(r)
+    for (_, periods, *_), members in groups.items():
+        size = max_batch or max(1, BATCH_BYTES // ((periods + 1) * len(RECORDED) * 8))
+        for start in range(0, len(members), size):
+            part = members[start : start + size]
+            with threadpool_limits(limits=1):
+                done = _run_group([scenarios[r] for r in part], [options[r] for r in part], stats)
+            for r, outcome in zip(part, done, strict=True):
+                if outcome is None:
+                    stats.note("left the batch path's envelope")
+                    outcome = simulate_run(scenarios[r], options[r])
+                else:
+                    stats.batched += 1
+                results[r] = outcome
+    return [r for r in results if r is not None], stats
+
+
+#: Controllers and feasibility designs built so far in this process, by their design inputs.
+_DESIGNS: dict[bytes, tuple[Controller, FastSDRE | None]] = {}
+
+
+def _design(scenario: Scenario, name: str) -> tuple[Controller, FastSDRE | None]:
+    """The run's controller and feasibility design, shared by the runs with the same inputs
+    (plant, settings, period, horizon, supply): one backward Riccati solve per design."""
+    b = scenario.bench
+    key = pickle.dumps(
+        (name, b.plant, b.controller, b.loop.dt, horizon_for(scenario), b.limits.supply_voltage)
+    )
+    found = _DESIGNS.get(key)
+    if found is None:
+        if len(_DESIGNS) >= 256:
+            _DESIGNS.clear()
+        controller = build_controller(scenario, name)
+        found = _DESIGNS[key] = (controller, feasibility_design(scenario, controller))
+    return found
+
+
+def _run_group(
+    scenarios: list[Scenario], options: list[RunOptions], stats: BatchStats
+) -> list[Result | None]:
+    """Runs with one period, length, controller and estimator, stepped together."""
+    n = len(scenarios)
+    benches = [s.bench for s in scenarios]
+    dt = benches[0].loop.dt
+    n_steps = round(scenarios[0].duration / dt)
+    t_wall = time.perf_counter()
+    drives = drive_batch.SimulatedDrives(
+        [b.simulated_plant for b in benches],
+        [b.limits for b in benches],
+        [b.sensor for b in benches],
+        dt,
+        np.array([s.initial_state for s in scenarios], dtype=float),
+        [b.substeps for b in benches],
+    )
+    z0 = drives.read()[0]  # the first measurement, that the estimator starts from
+    setups = [estimator_setup(b, None, float(z0[r])) for r, b in enumerate(benches)]
+    estimator = BATCH_ESTIMATORS.get(options[0].estimator)(setups, drives)
+    designs = [_design(s, o.controller) for s, o in zip(scenarios, options, strict=True)]
+    controller = BATCH_CONTROLLERS.get(options[0].controller)([d[0] for d in designs])
+    supervisor = BatchSupervisor(
+        [b.safety for b in benches], [b.plant for b in benches], [b.limits for b in benches], dt
+    )
+    supply = np.array([b.limits.supply_voltage for b in benches])
+    drives.enable()
+
+    rec = dict(zip(RECORDED, _POOL.get("by period", (len(RECORDED), n_steps + 1, n)), strict=True))
+    moves = [list(s.moves) for s in scenarios]
+    next_move = [0] * n
+    next_start = np.array([m[0].t_start if m else math.inf for m in moves])
+    planned: list[Move | None] = [None] * n
+    planning_us: list[list[float]] = [[] for _ in range(n)]
+    target = np.full(n, np.nan)
+    u = np.zeros(n)
+    period_ns = np.empty(n_steps, dtype=np.int64)
+    perf = time.perf_counter_ns
+    t_loop = time.perf_counter()
+    for k in range(n_steps):
+        p0 = perf()
+        t = k * dt
+        rec["x"][k], rec["v"][k], rec["i"][k] = drives.x, drives.v, drives.i
+        z, current, overcurrent, end_stop = drives.read()
+        if k:
+            estimator.predict(u)
+        use, reacquire = supervisor.use_measurement(t, z, estimator.state()[0])
+        if reacquire.any():
+            estimator.reset(reacquire, z)
+        estimator.update(z, use)
+        xh, vh, ih = estimator.state()
+        due = np.flatnonzero(next_start <= t + 1e-12)
+        for r in due.tolist():
+            _plan_due(
+                r,
+                t,
+                moves[r],
+                next_move,
+                next_start,
+                planned,
+                planning_us,
+                target,
+                supervisor,
+                controller,
+                xh,
+                vh,
+                ih,
+            )
+        supervisor.check_plant(t, (overcurrent, end_stop), current, u, supply)
+        bad = ~np.isfinite(xh + vh + ih)  # (a sum is finite where all three are)
+        if bad.any():
+            estimates: list[list[float]] = np.column_stack([xh, vh, ih]).tolist()
+            supervisor.trip(t, bad, "software", _cause_of(estimates))
+        braked = supervisor.braked.copy()  # (the loop asks no command of a braked run)
+        u_demand = controller.command(t, xh, vh, ih)
+        u = supervisor.envelope(t, u_demand, vh, xh, supply)  # 0 V where it trips
+        if supervisor.braked.any():
+            u_demand = np.where(braked, 0.0, u_demand)
+            u = np.where(braked, 0.0, u)
+            newly = supervisor.braked & drives.enabled
+            if newly.any():
+                drives.disable(newly)
+                estimator.brake(newly)
+        drives.command(u)
+        row = rec
+        row["u"][k], row["target"][k], row["x_meas"][k], row["i_meas"][k] = u, target, z, current
+        row["x_hat"][k], row["v_hat"][k], row["i_hat"][k] = xh, vh, ih
+        row["stale"][k], row["u_demand"][k] = ~use, u_demand
+        drives.step()
+        period_ns[k] = perf() - p0
+    stats.step_s += time.perf_counter() - t_loop
+    stats.periods += n * n_steps
+    stats.event_steps += drives.event_steps
+    stats.period_ns.append(period_ns)
+    # The safe stop's row: 0 V, the state the last period ended in, the estimate not predicted.
+    drives.disable(np.ones(n, dtype=bool))
+    end = n_steps
+    rec["x"][end], rec["v"][end], rec["i"][end] = drives.x, drives.v, drives.i
+    rec["u"][end], rec["u_demand"][end], rec["stale"][end] = 0.0, 0.0, 1.0
+    rec["x_meas"][end], rec["i_meas"][end] = np.nan, np.nan
+    rec["target"][end] = [m.target if m is not None else math.nan for m in planned]
+    rec["x_hat"][end], rec["v_hat"][end], rec["i_hat"][end] = estimator.state()
+    by_run = dict(zip(RECORDED, _POOL.get("by run", (len(RECORDED), n, n_steps + 1)), strict=True))
+    for name in RECORDED:
+        by_run[name][...] = rec[name].T  # (each run's rows contiguous, for its trace)
+    wall_each = (time.perf_counter() - t_wall) / n
+    unsupported = supervisor.unsupported | estimator.unsupported | controller.unsupported
+    out: list[Result | None] = []
+    for r in range(n):
+        if unsupported[r]:
+            out.append(None)
+            continue
+        trace = TraceBuffer.from_table(_table(by_run, r, n_steps, dt))
+        result = LoopResult(steps=n_steps, wall_s=wall_each, planning_us=planning_us[r])
+        events = supervisor.events[r]
+        result.faults = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in events]
+        if events:
+            result.reason = f"safe stop: {events[0].kind} at {events[0].t:.3f} s"
+        parts = RunParts(
+            controller_name=designs[r][0].name,
+            drive_name="sim",
+            design=designs[r][1],
+            energy=drives.energy(r),
+            events=events,
+            counts={
+                "rejected_samples": int(supervisor.rejected_samples[r]),
+                "stale_samples": 0,
+                "envelope_clamps": int(supervisor.envelope_clamps[r]),
+            },
+            has_truth=True,
+        )
+        out.append((run_metrics(scenarios[r], options[r], parts, trace, result, options[r].analysis), trace))
+    return out
+
+
+def _cause_of(estimates: list[list[float]]) -> Callable[[int], str]:
+    """The software fault's cause of run ``r``: its estimate."""
+    return lambda r: estimate_cause(estimates[r])
+
+
+def _plan_due(
+    r: int,
+    t: float,
+    moves: list[Move],
+    next_move: list[int],
+    next_start: np.ndarray,
+    planned: list[Move | None],
+    planning_us: list[list[float]],
+    target: np.ndarray,
+    supervisor: BatchSupervisor,
+    controller: Any,
+    xh: np.ndarray,
+    vh: np.ndarray,
+    ih: np.ndarray,
+) -> None:
+    """Run ``r``'s moves that start now (the loop's re-plan: a move starting before the last
+    ended replaces it, within this period)."""
+    while next_move[r] < len(moves) and moves[next_move[r]].t_start <= t + 1e-12:
+        move = moves[next_move[r]]
+        planned[r] = move
+        next_move[r] += 1
+        if not supervisor.braked[r]:
+            t0 = time.perf_counter_ns()
+            controller.plan(r, move, np.array([xh[r], vh[r], ih[r]]))
+            planning_us[r].append((time.perf_counter_ns() - t0) * 1e-3)
+            target[r] = move.target
+    next_start[r] = moves[next_move[r]].t_start if next_move[r] < len(moves) else math.inf
+
+
+def _table(rec: dict[str, np.ndarray], r: int, n_steps: int, dt: float) -> np.ndarray:
+    """Run ``r``'s trace as the protocol loop writes it (``rec``: each column by run, then row;
+    the timing columns are not measured per run)."""
+    table = np.full((n_steps + 1, len(COLUMNS)), np.nan)
+    table[:, INDEX["t"]] = np.arange(n_steps + 1) * dt
+    for name in RECORDED:
+        table[:, INDEX[name]] = rec[name][r]
+    table[:, INDEX["skipped"]] = 0.0
+    table[:-1, INDEX["jitter_us"]] = 0.0  # virtual time: every tick on time
+    return table

@@ -1,0 +1,154 @@
+"""The batch path against the protocol loop: sweep points run both ways give the same traces (to
+1e-9 in SI units) and the same metrics (to 1e-9 relative), events included (stick-slip, end
+stops, the clutch, trips and the brake), and runs it cannot reproduce go through the loop."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.bench.batch import refusal, simulate_batch
+from hil.bench.runner import RunOptions, simulate_run
+from hil.config.sweep import Point, load_sweep
+from hil.data.trace import INDEX
+
+#: Columns measured per period by the protocol loop (wall time, step times): not the model's.
+TIMING_COLUMNS = {"wall_time", "step_us", "estimator_us", "controller_us"}
+#: Metrics of measured time, not of the run.
+TIMING_METRICS = ("wall_s", "jitter", "step_p", "step_time_us", "planning_us_max")
+
+
+def points(tmp_path: Path, text: str, samples: int | None = None) -> list[Point]:
+    path = tmp_path / "batch.toml"
+    path.write_text(text)
+    return list(load_sweep(str(path), samples).points)
+
+
+def options(p: Point) -> RunOptions:
+    return RunOptions(controller=p.controller, estimator=p.estimator, analysis=False, record=False)
+
+
+def flat(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in flat(item, f"{prefix}{key}.").items()}
+    if isinstance(value, list):
+        return {k: v for n, item in enumerate(value) for k, v in flat(item, f"{prefix}{n}.").items()}
+    return {prefix.rstrip("."): value}
+
+
+def assert_same(batch: tuple[dict, Any], protocol: tuple[dict, Any], label: str) -> None:
+    (m1, t1), (m2, t2) = batch, protocol
+    a, b = t1.table(), t2.table()
+    assert a.shape == b.shape, label
+    for name, col in INDEX.items():
+        if name in TIMING_COLUMNS or name == "jitter_us":
+            continue
+        x, y = a[:, col], b[:, col]
+        assert np.array_equal(np.isnan(x), np.isnan(y)), f"{label}: {name} NaN pattern"
+        diff = np.abs(x - y)[~np.isnan(x)]
+        assert diff.max(initial=0.0) <= 1e-9, f"{label}: {name} differs by {diff.max()}"
+    f1, f2 = flat(m1), flat(m2)
+    assert f1.keys() == f2.keys(), label
+    delivered = abs(f2.get("energy.delivered_j") or 0.0)
+    for key, y in f2.items():
+        x = f1[key]
+        if any(part in key for part in TIMING_METRICS):
+            continue
+        if isinstance(y, float) and not isinstance(x, bool):
+            if math.isnan(y):
+                assert math.isnan(x), f"{label}: {key}"
+                continue
+            # The energy balance's residual is a difference of joule-sized sums (rounding, ~1e-13 J):
+            # relative to the energy delivered, not to itself.
+            scale = delivered if key == "energy.residual_j" else max(abs(x), abs(y))
+            assert abs(x - y) <= 1e-9 * scale + 1e-300, f"{label}: {key} {x} != {y}"
+        else:
+            assert x == y, f"{label}: {key} {x!r} != {y!r}"
+
+
+def compare(pts: list[Point]) -> Any:
+    batch, stats = simulate_batch([p.scenario for p in pts], [options(p) for p in pts])
+    for p, outcome in zip(pts, batch, strict=True):
+        assert_same(outcome, simulate_run(p.scenario, options(p)), f"point {p.index} {p.values}")
+    return stats
+
+
+def test_production_spread_sample_agrees_with_the_protocol_loop(tmp_path):
+    """Passing-car moves (re-plans included) on drawn plants and sensor seeds, the KF."""
+    pts = list(load_sweep("production-spread", 6).points)
+    stats = compare(pts)
+    assert stats.batched == 6 and stats.event_steps > 0  # stick-slip went through the integrator
+
+
+def test_every_batch_controller_and_estimator_agrees(tmp_path):
+    pts = points(
+        tmp_path,
+        """
+scenario = "paper-tf2"
+[set]
+duration = 2.6
+[grid]
+"controller.name" = ["fast-sdre", "lqr", "pid"]
+"estimator.name" = ["kf", "none"]
+"limits.supply_voltage" = [24.0, 100.0]
+""",
+    )
+    stats = compare(pts)
+    assert stats.batched == len(pts) == 12
+
+
+@pytest.mark.parametrize(
+    ("edit", "kind"),
+    [
+        ('"simulation.plant.Fm" = [5.0]\n"simulation.plant.Fc" = [4.0]', "stall"),  # never breaks away
+        ('"limits.clutch_current" = [6.0]', "overcurrent"),  # the clutch slips at the end of the move
+        (
+            '"controller.name" = ["pid"]\n"limits.stroke_min" = [-0.0001]',
+            "drive-fault",
+        ),  # overshoots into the stop
+        (
+            '"simulation.plant.beta" = [0.2]\n"limits.stroke_min" = [-0.0003]',
+            None,
+        ),  # the soft margin holds it
+        ('"moves.target" = [0.1495]\n"controller.name" = ["pid"]', None),  # a target inside the soft margin
+        # Beyond the spike gate: braked, then reacquired (the true state as estimate: the KF would
+        # leave its gain schedule, which only the protocol loop follows).
+        ('"sensor.noise_std" = [2e-2]\n"estimator.name" = ["none"]', "sensor-implausible"),
+    ],
+)
+def test_events_trips_and_the_brake_agree(tmp_path, edit, kind):
+    pts = points(tmp_path, f'scenario = "paper-tf2"\n[set]\nduration = 2.6\n[grid]\n{edit}\n')
+    batch, stats = simulate_batch([p.scenario for p in pts], [options(p) for p in pts])
+    assert stats.batched == 1
+    assert_same(batch[0], simulate_run(pts[0].scenario, options(pts[0])), edit)
+    events = [e["kind"] for e in batch[0][0]["safety"]["events"]]
+    assert stats.event_steps > 0 or kind == "stall"  # (stuck throughout: no event to locate)
+    assert events[:1] == ([kind] if kind else [])
+    if kind is not None:
+        assert batch[0][1].table()[-2, INDEX["u"]] == 0.0  # braked: 0 V to the end
+
+
+def test_runs_the_batch_path_cannot_reproduce_go_through_the_loop(tmp_path):
+    """An estimator without a batch form and a retreat (found only in the run) end up on the
+    protocol loop, with the same results as if run there alone."""
+    pts = points(
+        tmp_path,
+        """
+scenario = "paper-tf2"
+[set]
+duration = 2.6
+"safety.on_sensor_loss" = "retreat"
+"safety.retreat_position" = 0.05
+[grid]
+"estimator.name" = ["ukf", "none"]
+"sensor.noise_std" = [10e-6, 2e-2]
+""",
+    )
+    assert refusal(pts[0].scenario, options(pts[0])) == "estimator ukf has no batch form"
+    stats = compare(pts)
+    assert stats.protocol == {"estimator ukf has no batch form": 2, "left the batch path's envelope": 1}
+    assert stats.batched == 1
