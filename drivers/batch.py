@@ -155,9 +155,10 @@ class SimulatedDrives:
     def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Measured positions (m), currents (A; NaN where not measured), and the masks of the
         overcurrent and end-stop fault bits, now."""
-        for r in np.flatnonzero(self._used >= NOISE_BLOCK).tolist():
-            self._noise[:, r] = self._rngs[r].standard_normal(NOISE_BLOCK)[::-1]
-            self._used[r] = 0
+        if not self._same_flags or self._used[0] >= NOISE_BLOCK:  # (alike runs use their blocks alike)
+            for r in np.flatnonzero(self._used >= NOISE_BLOCK).tolist():
+                self._noise[:, r] = self._rngs[r].standard_normal(NOISE_BLOCK)[::-1]
+                self._used[r] = 0
         if self._same_flags:
             noisy, quantised, measured = self._flags[0].tolist()
             used = int(self._used[0])  # (every run draws alike: one row of the blocks)

@@ -221,14 +221,10 @@ def _run_group(
     drives.enable()
 
     rec = dict(zip(RECORDED, _POOL.get("by period", (len(RECORDED), n_steps + 1, n)), strict=True))
-    moves = [list(s.moves) for s in scenarios]
-    next_move = [0] * n
-    next_start = np.array([m[0].t_start if m else math.inf for m in moves])
-    planned: list[Move | None] = [None] * n
-    planning_us: list[list[float]] = [[] for _ in range(n)]
-    target = np.full(n, np.nan)
+    schedule = _Moves([list(s.moves) for s in scenarios])
     u = np.zeros(n)
     period_ns = np.empty(n_steps, dtype=np.int64)
+    no_run = np.zeros(n, dtype=bool)
     perf = time.perf_counter_ns
     t_loop = time.perf_counter()
     for k in range(n_steps):
@@ -243,32 +239,18 @@ def _run_group(
             estimator.reset(reacquire, z)
         estimator.update(z, use)
         xh, vh, ih = estimator.state()
-        due = np.flatnonzero(next_start <= t + 1e-12)
-        for r in due.tolist():
-            _plan_due(
-                r,
-                t,
-                moves[r],
-                next_move,
-                next_start,
-                planned,
-                planning_us,
-                target,
-                supervisor,
-                controller,
-                xh,
-                vh,
-                ih,
-            )
+        if t + 1e-12 >= schedule.next_due:
+            schedule.start_due(t, supervisor, controller, xh, vh, ih)
         supervisor.check_plant(t, (overcurrent, end_stop), current, u, supply)
         bad = ~np.isfinite(xh + vh + ih)  # (a sum is finite where all three are)
         if bad.any():
             estimates: list[list[float]] = np.column_stack([xh, vh, ih]).tolist()
             supervisor.trip(t, bad, "software", _cause_of(estimates))
-        braked = supervisor.braked.copy()  # (the loop asks no command of a braked run)
+        # (the loop asks no command of a run braked before it)
+        braked = supervisor.braked.copy() if supervisor.braked.any() else no_run
         u_demand = controller.command(t, xh, vh, ih)
         u = supervisor.envelope(t, u_demand, vh, xh, supply)  # 0 V where it trips
-        if supervisor.braked.any():
+        if braked is not no_run or supervisor.braked.any():
             u_demand = np.where(braked, 0.0, u_demand)
             u = np.where(braked, 0.0, u)
             newly = supervisor.braked & drives.enabled
@@ -277,7 +259,7 @@ def _run_group(
                 estimator.brake(newly)
         drives.command(u)
         row = rec
-        row["u"][k], row["target"][k], row["x_meas"][k], row["i_meas"][k] = u, target, z, current
+        row["u"][k], row["target"][k], row["x_meas"][k], row["i_meas"][k] = u, schedule.target, z, current
         row["x_hat"][k], row["v_hat"][k], row["i_hat"][k] = xh, vh, ih
         row["stale"][k], row["u_demand"][k] = ~use, u_demand
         drives.step()
@@ -292,7 +274,7 @@ def _run_group(
     rec["x"][end], rec["v"][end], rec["i"][end] = drives.x, drives.v, drives.i
     rec["u"][end], rec["u_demand"][end], rec["stale"][end] = 0.0, 0.0, 1.0
     rec["x_meas"][end], rec["i_meas"][end] = np.nan, np.nan
-    rec["target"][end] = [m.target if m is not None else math.nan for m in planned]
+    rec["target"][end] = [m.target if m is not None else math.nan for m in schedule.planned]
     rec["x_hat"][end], rec["v_hat"][end], rec["i_hat"][end] = estimator.state()
     by_run = dict(zip(RECORDED, _POOL.get("by run", (len(RECORDED), n, n_steps + 1)), strict=True))
     for name in RECORDED:
@@ -305,7 +287,7 @@ def _run_group(
             out.append(None)
             continue
         trace = TraceBuffer.from_table(_table(by_run, r, n_steps, dt))
-        result = LoopResult(steps=n_steps, wall_s=wall_each, planning_us=planning_us[r])
+        result = LoopResult(steps=n_steps, wall_s=wall_each, planning_us=schedule.planning_us[r])
         events = supervisor.events[r]
         result.faults = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in events]
         if events:
@@ -332,33 +314,43 @@ def _cause_of(estimates: list[list[float]]) -> Callable[[int], str]:
     return lambda r: estimate_cause(estimates[r])
 
 
-def _plan_due(
-    r: int,
-    t: float,
-    moves: list[Move],
-    next_move: list[int],
-    next_start: np.ndarray,
-    planned: list[Move | None],
-    planning_us: list[list[float]],
-    target: np.ndarray,
-    supervisor: BatchSupervisor,
-    controller: Any,
-    xh: np.ndarray,
-    vh: np.ndarray,
-    ih: np.ndarray,
-) -> None:
-    """Run ``r``'s moves that start now (the loop's re-plan: a move starting before the last
-    ended replaces it, within this period)."""
-    while next_move[r] < len(moves) and moves[next_move[r]].t_start <= t + 1e-12:
-        move = moves[next_move[r]]
-        planned[r] = move
-        next_move[r] += 1
-        if not supervisor.braked[r]:
-            t0 = time.perf_counter_ns()
-            controller.plan(r, move, np.array([xh[r], vh[r], ih[r]]))
-            planning_us[r].append((time.perf_counter_ns() - t0) * 1e-3)
-            target[r] = move.target
-    next_start[r] = moves[next_move[r]].t_start if next_move[r] < len(moves) else math.inf
+class _Moves:
+    """Each run's moves: which is next, which was planned last, the target it drives to."""
+
+    def __init__(self, moves: list[list[Move]]) -> None:
+        n = len(moves)
+        self.moves = moves
+        self.next = [0] * n
+        self.next_start = np.array([m[0].t_start if m else math.inf for m in moves])
+        self.next_due = float(self.next_start.min())  # the earliest start still to come (s)
+        self.planned: list[Move | None] = [None] * n
+        self.planning_us: list[list[float]] = [[] for _ in range(n)]
+        self.target = np.full(n, np.nan)
+
+    def start_due(
+        self,
+        t: float,
+        supervisor: BatchSupervisor,
+        controller: Any,
+        xh: np.ndarray,
+        vh: np.ndarray,
+        ih: np.ndarray,
+    ) -> None:
+        """Plan the moves that start now, as the loop does: a move starting before the last
+        ended replaces it, within this period; a braked run plans nothing."""
+        for r in np.flatnonzero(self.next_start <= t + 1e-12).tolist():
+            moves = self.moves[r]
+            while self.next[r] < len(moves) and moves[self.next[r]].t_start <= t + 1e-12:
+                move = moves[self.next[r]]
+                self.planned[r] = move
+                self.next[r] += 1
+                if not supervisor.braked[r]:
+                    t0 = time.perf_counter_ns()
+                    controller.plan(r, move, np.array([xh[r], vh[r], ih[r]]))
+                    self.planning_us[r].append((time.perf_counter_ns() - t0) * 1e-3)
+                    self.target[r] = move.target
+            self.next_start[r] = moves[self.next[r]].t_start if self.next[r] < len(moves) else math.inf
+        self.next_due = float(self.next_start.min())
 
 
 def _table(rec: dict[str, np.ndarray], r: int, n_steps: int, dt: float) -> np.ndarray:
