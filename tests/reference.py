@@ -95,3 +95,62 @@ def bang_bang_time(V: float, x0: float, i0: float, target: float, p: dict[str, f
 
     t_switch = brentq(lambda ts: (end(ts)[1] - target) * s, 0.05, 10.0, xtol=1e-7)
     return end(t_switch)[0]
+
+
+def shooting_optimum(
+    p: dict[str, float], supply: float, Q, R: float, S, x0, target: float, tf: float, dt: float
+) -> tuple[float, np.ndarray]:
+    """Cost (7)'s minimum on the grid by single shooting: the nonlinear model (ZOH of the linear
+    part, the friction of eq. (3) held over each period as a function of the period's speed),
+    its exact gradient by the adjoint recursion, and L-BFGS-B with the supply as bounds; cold
+    started from u = 0. A different method from the direct QPs under test; returns the cost on
+    this model and the input."""
+    import numba
+    import scipy.linalg
+    from scipy.optimize import minimize
+
+    M, kf, Fc, Fm, al, beta, Rw, L, ke = (
+        p[k] for k in ("M", "kf", "Fc", "Fm", "alpha", "beta", "R", "L", "ke")
+    )
+    A = np.array([[0, 1, 0], [0, -beta / M, kf / M], [0, -ke / L, -Rw / L]], dtype=float)
+    big = np.zeros((5, 5))
+    big[:3, :3] = A
+    big[2, 3] = 1 / L  # u
+    big[1, 4] = 1.0  # a held acceleration
+    E = scipy.linalg.expm(big * dt)
+    Ad, Bd, Ed = E[:3, :3].copy(), E[:3, 3].copy(), E[:3, 4].copy()
+    N = round(tf / dt)
+    e0 = np.asarray(x0, dtype=float) - np.array([target, 0.0, 0.0])
+    Qd, Rd = np.asarray(Q, dtype=float) * dt, R * dt
+    S = np.asarray(S, dtype=float)
+
+    @numba.njit(cache=False)
+    def cost_grad(w: np.ndarray) -> tuple[float, np.ndarray]:
+        u = w * supply
+        e = np.empty((N + 1, 3))
+        dadv = np.empty(N)
+        e[0] = e0
+        J = 0.0
+        for k in range(N):
+            v = e[k, 1]
+            s = np.sign(v)
+            fcm = Fc + (Fm - Fc) * np.exp(-al * abs(v))
+            a = -fcm * s / M
+            dadv[k] = al * (Fm - Fc) * np.exp(-al * abs(v)) / M if v != 0.0 else 0.0
+            J += 0.5 * (e[k] @ Qd @ e[k] + Rd * u[k] * u[k])
+            e[k + 1] = Ad @ e[k] + Bd * u[k] + Ed * a
+        J += 0.5 * e[N] @ S @ e[N]
+        lam = S @ e[N]
+        g = np.empty(N)
+        for k in range(N - 1, -1, -1):
+            g[k] = (Rd * u[k] + Bd @ lam) * supply
+            jac = Ad.copy()
+            jac[:, 1] += Ed * dadv[k]
+            lam = Qd @ e[k] + jac.T @ lam
+        return J, g
+
+    res = minimize(
+        cost_grad, np.zeros(N), jac=True, method="L-BFGS-B", bounds=[(-1.0, 1.0)] * N,
+        options={"maxiter": 20000, "maxfun": 40000, "ftol": 1e-15, "gtol": 1e-12, "maxcor": 50},
+    )  # fmt: skip
+    return float(res.fun), res.x * supply

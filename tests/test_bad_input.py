@@ -51,7 +51,7 @@ BAD_BENCHES = [
     ("[loop]", "[loop\n", "not valid TOML"),
     ('Q = [0, "beta", "R"]', 'Q = [0, "gamma", "R"]', "unknown symbol 'gamma'"),
     ("S = [1e9, 1e6, 0]", "S = [1e9, 1e6]", "controller.S: must be 3 rows of 3 numbers"),
-    ("process_noise = [1e-12, 1e-3, 1e2]", "process_noise = [1e-12, -1e-3, 1e2]", "estimator.process_noise:"),
+    ("process_noise = [1e-12, 1e-5, 1e1]", "process_noise = [1e-12, -1e-5, 1e1]", "estimator.process_noise:"),
     ("[safety]", "[safty]", "safty: unknown table or key; did you mean 'safety'?"),
     ("rate_hz = 1000.0", "rate_hz = 1e9", "loop.rate_hz: must be at most"),
 ]

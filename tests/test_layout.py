@@ -77,7 +77,7 @@ def test_no_module_imports_a_layer_above_it() -> None:
 
 
 def test_every_registry_is_populated_from_its_package() -> None:
-    assert set(CONTROLLERS.names()) == {"fast-sdre", "lqr", "sdre", "pid"}
+    assert set(CONTROLLERS.names()) == {"fast-sdre", "lqr", "sdre", "pid", "friction-lqr"}
     assert set(ESTIMATORS.names()) == {"kf", "ukf", "none"}
     assert set(DRIVES.names()) == {"sim", "can"}
     assert set(SCENARIO_KINDS.names()) == {"moves", "passing_car", "open_loop"}

@@ -209,8 +209,8 @@ def _run_group(
         np.array([s.initial_state for s in scenarios], dtype=float),
         [b.substeps for b in benches],
     )
-    z0 = drives.read()[0]  # the first measurement, that the estimator starts from
-    setups = [estimator_setup(b, None, float(z0[r])) for r, b in enumerate(benches)]
+    z0, i0, _, _ = drives.read()  # the first measurement, that the estimator starts from
+    setups = [estimator_setup(b, None, float(z0[r]), float(i0[r])) for r, b in enumerate(benches)]
     estimator = BATCH_ESTIMATORS.get(options[0].estimator)(setups, drives)
     designs = [_design(s, o.controller) for s, o in zip(scenarios, options, strict=True)]
     controller = BATCH_CONTROLLERS.get(options[0].controller)([d[0] for d in designs])

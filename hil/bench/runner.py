@@ -29,12 +29,13 @@ from hil.bench.safety import Supervisor
 from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario
 from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.control.optimum import optimal_move
 from hil.data.criteria import evaluate_criteria
-from hil.data.files import check_free_space, write_json
+from hil.data.files import check_free_space, write_json, write_text
 from hil.data.metrics import compute_metrics
 from hil.data.outcome import LoopResult, SafetyEvent
 from hil.data.provenance import start_folder, write_resolved
-from hil.data.recording import RerunSink, check_viewer_url, log_events, open_recording
+from hil.data.recording import RerunSink, check_viewer_url, log_events, log_series, open_recording
 from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 
 
@@ -57,6 +58,8 @@ class RunOptions:
     analysis: bool = True
     #: Replace an existing output folder of hil at ``out``.
     force: bool = False
+    #: Also write each move's optimal trajectory (``optimal.csv``, ``/optimal/*`` in run.rrd).
+    optimum: bool = False
     #: The bench file, and how it was chosen (``--bench``, ``./bench.toml``, the packaged
     #: default); the scenario's bench may override some of its tables.
     bench_file: str = ""
@@ -64,7 +67,7 @@ class RunOptions:
 
     def details(self) -> dict[str, Any]:
         """The options that shape the run, for its provenance."""
-        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis")
+        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis", "optimum")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -79,16 +82,20 @@ class RunOutcome:
     result: LoopResult
 
 
-def estimator_setup(bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> EstimatorSetup:
+def estimator_setup(
+    bench: Bench, truth: TrueStateSource | None, x0_measured: float, i0_measured: float | None = None
+) -> EstimatorSetup:
     """What the run's estimator is built from: the bench's model and noise, its initial state
-    from ``bench.toml`` or the first measured position (at rest)."""
+    from ``bench.toml`` or the first measurement: its position, at rest, and its current where
+    the drive measures one (a move may start under current: the paper's starts at 2.5 A)."""
     e = bench.estimator
     s = bench.sensor
+    i0 = i0_measured if i0_measured is not None and math.isfinite(i0_measured) else 0.0
     return EstimatorSetup(
         params=bench.plant,
         limits=bench.limits,
         dt=bench.loop.dt,
-        x0=np.array(e.initial_state if e.initial_state is not None else (x0_measured, 0.0, 0.0)),
+        x0=np.array(e.initial_state if e.initial_state is not None else (x0_measured, 0.0, i0)),
         P0=e.P0,
         q=e.process_noise,
         r=e.measurement_noise or max(s.noise_std**2 + s.resolution**2 / 12.0, 1e-14),
@@ -97,7 +104,13 @@ def estimator_setup(bench: Bench, truth: TrueStateSource | None, x0_measured: fl
     )
 
 
-def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_measured: float) -> Estimator:
+def make_estimator(
+    name: str,
+    bench: Bench,
+    truth: TrueStateSource | None,
+    x0_measured: float,
+    i0_measured: float | None = None,
+) -> Estimator:
     """Build the estimator registered as ``name`` (see :func:`estimator_setup`).
 
     Raises
@@ -106,7 +119,7 @@ def make_estimator(name: str, bench: Bench, truth: TrueStateSource | None, x0_me
         An unknown name, or one the drive cannot serve (``none`` without a simulated drive).
     """
     try:
-        return ESTIMATORS.get(name)(estimator_setup(bench, truth, x0_measured))
+        return ESTIMATORS.get(name)(estimator_setup(bench, truth, x0_measured, i0_measured))
     except (UnknownNameError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
 
@@ -263,7 +276,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
             controller = FaultyController(controller, injector)
 
         def estimator_for(m: Measurement) -> Estimator:
-            est = make_estimator(options.estimator, bench, truth, m.position)
+            est = make_estimator(options.estimator, bench, truth, m.position, m.current)
             return FaultyEstimator(est, injector) if scenario.faults else est
 
         supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
@@ -333,6 +346,8 @@ def run_scenario(
                 raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
             loop_ran = True
             supervisor, injector = rig.supervisor, rig.injector
+            if options.optimum and rig.truth is not None:
+                write_optimum(out, scenario, trace, rec)
             if rec is not None:
                 try:
                     log_events(rec, run_events(trace, result, supervisor.events, injector.log))
@@ -452,6 +467,10 @@ def run_metrics(
         **parts.counts,
         "injected": [{"t": t, "kind": kind, "edge": edge} for t, kind, edge in parts.injected],
     }
+    if analysis and parts.has_truth and not scenario.is_open_loop:
+        until = parts.events[0].t if parts.events else math.inf
+        noise, peak = command_noise(scenario, options.controller, trace, until)
+        metrics["command_noise_v"], metrics["max_abs_command_true_state_v"] = noise, peak
     metrics["criteria"] = evaluate_criteria(
         scenario, trace, result, parts.events, parts.injected, parts.has_truth
     )
@@ -459,6 +478,72 @@ def run_metrics(
     if parts.can is not None:
         metrics["can"] = parts.can
     return metrics
+
+
+def optimal_trajectories(scenario: Scenario, trace: TraceBuffer) -> np.ndarray:
+    """Each move's optimum from the true state it started in (:mod:`hil.control.optimum`), as
+    rows ``t, x, v, i, u, move`` (SI units; ``u`` held over the period; NaN ``u`` on a move's
+    last row)."""
+    bench = scenario.bench
+    w = bench.controller.weights
+    table = trace.table()
+    t = table[:, INDEX["t"]]
+    pieces = []
+    for n, m in enumerate(scenario.moves):
+        if m.t_start > t[-1]:
+            break
+        start = int(np.argmin(np.abs(t - m.t_start)))
+        x, v, i = (float(table[start, INDEX[c]]) for c in ("x", "v", "i"))
+        best = optimal_move(
+            bench.simulated_plant, bench.limits, w.Q, float(w.R[0, 0]), w.S, (x, v, i), m.target, m.tf,
+            bench.loop.dt, bench.substeps,
+        )  # fmt: skip
+        if best is None:
+            continue
+        rows = np.full((len(best.x), 6), np.nan)
+        rows[:, 0] = m.t_start + np.arange(len(best.x)) * bench.loop.dt
+        rows[:, 1:4] = best.x
+        rows[:-1, 4] = best.u
+        rows[:, 5] = n
+        pieces.append(rows)
+    return np.vstack(pieces) if pieces else np.empty((0, 6))
+
+
+def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Any) -> None:
+    """``optimal.csv`` and, in the recording, ``/optimal/x`` and ``/optimal/u`` beside the run's own."""
+    rows = optimal_trajectories(scenario, trace)
+    header = "t,x,v,i,u,move"
+    write_text(
+        out / "optimal.csv", header + "\n" + "".join(",".join(f"{v:.17g}" for v in r) + "\n" for r in rows)
+    )
+    if rec is not None and len(rows):
+        log_series(rec, "/optimal/x", rows[:, 0], rows[:, 1])
+        log_series(rec, "/optimal/u", rows[:, 0], rows[:, 4])
+
+
+def command_noise(
+    scenario: Scenario, controller: str, trace: TraceBuffer, until: float
+) -> tuple[float, float]:
+    """The command's noise: the RMS (V) of the difference between what the controller asked
+    for (``u_demand``, on the estimate) and what a copy of it asks for on the true state over
+    the same run (planned at the same instants), and the latter's peak |u| (V); up to the first
+    detected fault (``until``, s)."""
+    table = trace.table()[:-1]  # (the final row is the stop)
+    t = table[:, INDEX["t"]]
+    rows = t < until - 1e-12
+    if not rows.any():
+        return math.nan, math.nan
+    shadow = build_controller(scenario, controller)
+    x_true = table[:, [INDEX["x"], INDEX["v"], INDEX["i"]]]
+    u_true = np.empty(int(rows.sum()))
+    moves, next_move = scenario.moves, 0
+    for k in range(len(u_true)):
+        while next_move < len(moves) and moves[next_move].t_start <= t[k] + 1e-12:
+            shadow.plan(moves[next_move], x_true[k])
+            next_move += 1
+        u_true[k] = shadow.command(float(t[k]), x_true[k])
+    diff = table[: len(u_true), INDEX["u_demand"]] - u_true
+    return float(np.sqrt(np.mean(diff * diff))), float(np.max(np.abs(u_true)))
 
 
 def simulate_run(scenario: Scenario, options: RunOptions) -> tuple[dict[str, Any], TraceBuffer]:

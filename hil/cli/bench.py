@@ -69,6 +69,11 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     default=None,
     help="Save the recording here (default: run.rrd in the run folder).",
 )
+@click.option(
+    "--optimum",
+    is_flag=True,
+    help="Also the optimal trajectory of each move (J*): optimal.csv, /optimal/x and /optimal/u in run.rrd.",
+)
 @out_option("Run folder")
 @bad_input_exits_2
 def run(
@@ -82,6 +87,7 @@ def run(
     spawn: bool,
     connect: str | None,
     rrd: Path | None,
+    optimum: bool,
     out: Path | None,
     force: bool,
 ) -> None:
@@ -110,6 +116,7 @@ def run(
         spawn=spawn,
         connect=connect,
         force=force,
+        optimum=optimum,
         bench_file=bench.source,
         bench_origin=bench_origin(bench_file),
     )

@@ -97,7 +97,7 @@ class EstimatorConfig:
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     P0: Triple = (1e-8, 1e-4, 4.0)
-    process_noise: Triple = (1e-12, 1e-3, 1e2)
+    process_noise: Triple = (1e-12, 1e-5, 1e1)
     measurement_noise: Annotated[float, quantity("m^2", gt=0)] | None = None
     initial_state: Triple | None = None
 

@@ -10,6 +10,7 @@ import numpy as np
 from hil.config import Bench, Move, Scenario
 from hil.control import FastSDRE
 from hil.control.feasibility import bound_of, fastest_feasible_tf, nominal_move
+from hil.control.optimum import optimal_move
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, TraceBuffer
 
@@ -57,6 +58,11 @@ MOVE_ANALYSIS = (
     "min_feasible_tf_s",
     "min_feasible_tf_resolution_s",
     "min_feasible_tf_method",
+    "optimal_cost_j",
+    "cost_ratio",
+    "optimal_peak_voltage_v",
+    "optimal_peak_current_a",
+    "optimal_method",
 )
 
 
@@ -75,7 +81,26 @@ def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float],
         if bound
         else None
     )
+    w = bench.controller.weights
+    optimum = optimal_move(
+        bench.simulated_plant,
+        bench.limits,
+        w.Q,
+        float(w.R[0, 0]),
+        w.S,
+        x0,
+        m.target,
+        m.tf,
+        dt,
+        bench.substeps,
+    )
     return {
+        "optimal_cost_j": optimum.cost if optimum else None,
+        "optimal_peak_voltage_v": optimum.peak_voltage if optimum else None,
+        "optimal_peak_current_a": optimum.peak_current if optimum else None,
+        "optimal_method": optimum.method
+        if optimum
+        else "none: Q or S is indefinite, cost (7) has no minimum",
         "nominal_peak_voltage_v": nominal.peak_voltage,
         "nominal_final_error_m": nominal.final_error,
         "nominal_settled_error_m": nominal.settled_error,
@@ -132,6 +157,8 @@ def compute_metrics(
             entry.update(dict.fromkeys(MOVE_ANALYSIS))
             if analysis and all(map(math.isfinite, x0)):
                 entry.update(analyse_move(design, bench, x0, m))
+                if entry.get("cost_j") is not None and entry["optimal_cost_j"]:
+                    entry["cost_ratio"] = entry["cost_j"] / entry["optimal_cost_j"]
         moves.append(entry)
 
     last = moves[-1] if moves else None
@@ -163,6 +190,13 @@ def compute_metrics(
         "copper_loss_j": energy["copper_j"] if energy else _integral(bench.plant.R * cur**2, dt),
         "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
+        # J* of every move (analysis), and the run's J against it (moves whose J* exists).
+        "optimal_cost_j": _total(moves, "optimal_cost_j"),
+        "cost_ratio": (
+            sum(m["cost_j"] for m in moves if m.get("cost_ratio")) / _total(moves, "optimal_cost_j")
+            if has_truth and _total(moves, "optimal_cost_j")
+            else None
+        ),
         "tf_feasible": (
             all(m["tf_feasible"] for m in moves)
             if moves and design and all(m["tf_feasible"] is not None for m in moves)
@@ -201,6 +235,12 @@ def compute_metrics(
         "wall_s": result.wall_s,
     }
     return metrics
+
+
+def _total(moves: list[dict[str, Any]], key: str) -> float | None:
+    """The sum of a per-move figure over the moves that have it (``None``: none has)."""
+    values = [m[key] for m in moves if m.get(key) is not None]
+    return float(sum(values)) if values else None
 
 
 def _estimation_rms(col: dict[str, np.ndarray]) -> dict[str, float]:

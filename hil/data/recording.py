@@ -72,13 +72,20 @@ def run_blueprint() -> rrb.Blueprint:
             rrb.TimeSeriesView(
                 name="position (m)",
                 origin="/",
-                contents=["/plant/x", "/measured/x", "/estimate/x", "/target/x", "/events/markers"],
+                contents=[
+                    "/plant/x",
+                    "/measured/x",
+                    "/estimate/x",
+                    "/target/x",
+                    "/optimal/x",
+                    "/events/markers",
+                ],
             ),
             rrb.TimeSeriesView(name="speed (m/s)", origin="/", contents=["/plant/v", "/estimate/v"]),
             rrb.TimeSeriesView(
                 name="current (A)", origin="/", contents=["/plant/i", "/measured/i", "/estimate/i"]
             ),
-            rrb.TimeSeriesView(name="voltage (V)", origin="/", contents=["/control/u"]),
+            rrb.TimeSeriesView(name="voltage (V)", origin="/", contents=["/control/u", "/optimal/u"]),
             rrb.TimeSeriesView(name="loop timing (us)", origin="/loop"),
             rrb.TextLogView(name="events", origin="/events"),
         ),

@@ -37,7 +37,16 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         ("max |i|", _fmt(m["max_abs_current_a"], "A")),
         ("energy delivered", _fmt(m["energy_delivered_j"], "J")),
         ("copper loss", _fmt(m["copper_loss_j"], "J")),
-        ("cost J (7)", _fmt(m["cost_j"])),
+        (
+            "cost J (7)",
+            _fmt(m["cost_j"])
+            + (
+                f"  (optimum J* {_fmt(m.get('optimal_cost_j'))}:"
+                f" J/J* = {_fmt(m.get('cost_ratio'), digits=5)})"
+                if m.get("optimal_cost_j") is not None
+                else ""
+            ),
+        ),
         (
             "t_f feasible",
             _fmt(m["tf_feasible"]) + f"  (fastest feasible {_fmt(m['min_feasible_tf_s'], 's', digits=4)})",
