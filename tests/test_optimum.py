@@ -10,10 +10,11 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.linalg
+from helpers import ROOT
 from reference import TABLE1, shooting_optimum
 
 from hil.bench.runner import RunOptions, simulate_run
-from hil.config import load_bench, load_scenario, scenario_names
+from hil.config import ConfigError, load_bench, load_scenario, scenario_names
 from hil.control.optimum import GridProblem, grid_cost, optimal_move
 from hil.data.metrics import move_cost
 from hil.data.trace import INDEX
@@ -177,3 +178,30 @@ def test_friction_lqr_is_no_worse_than_fast_sdre_elsewhere():
             cost[controller] = m["cost_j"]
             assert m["passed"], (name, controller, m["criteria"])
         assert cost["friction-lqr"] <= cost["fast-sdre"], (name, cost)
+
+
+@pytest.mark.parametrize("supply", [24.0, 48.0, 100.0])
+def test_minimum_time_moves_arrive_within_2_percent_of_the_bound_and_stay(tmp_path, supply):
+    """``tf = "min"`` on the paper move: t_f within 2 % of the physical bound (as the run reports
+    it), at rest within the arrival tolerance at t_f and at the end, on the true state and with
+    the Kalman filter."""
+    path = tmp_path / "min.toml"
+    text = (ROOT / "scenarios" / "paper-min-time.toml").read_text()
+    path.write_text(text + f"\n[limits]\nsupply_voltage = {supply}\n")
+    scenario = load_scenario(str(path), load_bench())
+    (move,) = scenario.moves
+    assert move.minimum_time
+    tol = scenario.bench.controller.arrival_tolerance
+    for est in ("none", "kf"):
+        m, trace = simulate_run(scenario, RunOptions(controller="friction-lqr", estimator=est, record=False))
+        assert m["tf_ratio_to_bound"] <= 1.02, m["tf_ratio_to_bound"]
+        assert m["final_position_error_m"] <= tol
+        assert abs(trace.table()[-1, INDEX["x"]] - move.target) <= tol  # and it stays
+        assert m["passed"], m["criteria"]
+
+
+def test_a_tf_that_is_neither_a_time_nor_min_is_one_line(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('duration = 3.0\n[[moves]]\ntarget = 0.0\ntf = "fast"\n')
+    with pytest.raises(ConfigError, match=r"moves\[0\]\.tf"):
+        load_scenario(str(path), load_bench())

@@ -17,7 +17,7 @@ from typing import Annotated, Any, ClassVar, Protocol
 
 from pydantic import Field
 
-from drivers.plant import Limits
+from drivers.plant import Limits, PlantParams
 from drivers.registry import Registry
 from drivers.units import FORBID_EXTRA, quantity
 from hil.config.bench import check_tables, parse_bench
@@ -131,6 +131,7 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
     if plan.open_loop and plan.moves:
         raise ConfigError(f"{file}: open_loop: a scenario is open loop or has moves, not both")
     plan.moves.sort(key=lambda m: m.t_start)
+    plan.moves = resolve_minimum_times(plan.moves, header.initial_state, scenario_bench, file)
     faults = parse_faults(document.get("faults", []), file)
     _check_timing(file, header.duration, scenario_bench.loop.rate_hz, plan, faults)
     return Scenario(
@@ -146,6 +147,61 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         criteria=validate(Criteria, document.get("criteria", {}), file, "criteria"),
         source=str(file),
     )
+
+
+class MinimumTimeFinder(Protocol):
+    """The minimum time of a move (s; ``None``: none within the search), as
+    :func:`hil.control.bound.minimum_time` computes it (registered there: the control layer is
+    above this one)."""
+
+    def __call__(
+        self,
+        p: PlantParams,
+        limits: Limits,
+        x0: tuple[float, float, float],
+        target: float,
+        dt: float,
+        substeps: int,
+    ) -> Any: ...
+
+
+#: The bound that ``tf = "min"`` is resolved with, found in :mod:`hil.control` at first use.
+BOUNDS: Registry[MinimumTimeFinder] = Registry("bound", discover=("hil.control",))
+
+#: A minimum-time move's t_f over the bound: the feedback's share of the supply (the plan keeps
+#: |u| below the supply by about this much), and what the goal allows (2 %).
+MIN_TIME_MARGIN = 0.015
+
+
+def resolve_minimum_times(
+    moves: list[Move], x0: tuple[float, float, float], bench: Bench, file: Path
+) -> list[Move]:
+    """The ``tf = "min"`` moves with their t_f: the minimum time of the move on the bench's model
+    (:func:`hil.control.bound.minimum_time`: supply and clutch limits, friction) from where it is
+    planned to start (the initial state, or the previous move's target at rest), times ``1 +``
+    :data:`MIN_TIME_MARGIN`, in whole periods.
+
+    Raises
+    ------
+    ConfigError
+        No such move within the bound's search (30 s).
+    """
+    minimum_time = BOUNDS.get("physical")
+    dt = bench.loop.dt
+    resolved = []
+    start = x0
+    for n, m in enumerate(moves):
+        if m.minimum_time:
+            bound = minimum_time(bench.plant, bench.limits, start, m.target, dt, bench.substeps)
+            if bound is None:
+                raise ConfigError(
+                    f"{file}: moves[{n}].tf: no move from {start[0]:g} m to {m.target:g} m within 30 s"
+                )
+            periods = math.ceil(round(bound.time_s / dt) * (1 + MIN_TIME_MARGIN))
+            m = Move(m.t_start, m.target, periods * dt, minimum_time=True)
+        resolved.append(m)
+        start = (m.target, 0.0, 0.0)
+    return resolved
 
 
 def _check_timing(
@@ -194,7 +250,10 @@ def scenario_document(scenario: Scenario) -> dict[str, Any]:
     if scenario.open_loop:
         doc["open_loop"] = {"steps": [list(step) for step in scenario.open_loop]}
     else:
-        doc["moves"] = [{"t": m.t_start, "target": m.target, "tf": m.tf} for m in scenario.moves]
+        doc["moves"] = [
+            {"t": m.t_start, "target": m.target, "tf": "min" if m.minimum_time else m.tf}
+            for m in scenario.moves
+        ]
     doc["faults"] = [
         {
             "kind": f.kind,

@@ -338,11 +338,17 @@ BENCH_TABLES = ("plant", "limits", "sensor", "loop", "estimator", "controller", 
 
 @dataclass(frozen=True, slots=True)
 class Move:
-    """Go to ``target`` (m), starting at ``t_start`` (s), arriving ``tf`` (s) later."""
+    """Go to ``target`` (m), starting at ``t_start`` (s), arriving ``tf`` (s) later.
+
+    ``minimum_time``: the move asked for ``tf = "min"``; ``tf`` is then the bench's fastest move
+    (the physical bound of the model from the move's planned start, plus a margin for the
+    feedback), and a controller that can plans a minimum-time move.
+    """
 
     t_start: float
     target: float
     tf: float
+    minimum_time: bool = False
 
     @property
     def t_end(self) -> float:

@@ -34,6 +34,7 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
+from hil.config.scenario import BOUNDS
 
 #: Longest move (s) the bound looks for.
 MAX_TIME_S = 30.0
@@ -106,6 +107,46 @@ class _Reach:
             a = a_new
             u = self._solve_with(N, a)
         return None  # no fixed point: treated as unreachable (never seen)
+
+    def least_peak(self, N: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The input reaching the target at rest in ``N`` periods with the least peak voltage
+        (what leaves the feedback most of the supply), and its model trajectory; the friction by
+        fixed point as in :meth:`solve`."""
+        p = self.p
+        a = np.full(N, -self.heading * p.Fc / p.M)
+        for _ in range(20):
+            w = self._lp_least_peak(N, a)
+            if w is None:
+                return None
+            u = w * self.limits.supply_voltage
+            X = self.trajectory(u, a)
+            a_new = -self.heading * np.array([stribeck_force(p, v) for v in X[:-1, 1]]) / p.M
+            if np.max(np.abs(a_new - a)) < 1e-9:
+                return u, X
+            a = a_new
+        return None
+
+    def _lp_least_peak(self, N: int, a: np.ndarray) -> np.ndarray | None:
+        """min t subject to |w_k| <= t <= 1 and the target at rest (``u = w`` supply)."""
+        G, _, free = self._rows(N, a)
+        V = self.limits.supply_voltage
+        A_eq = np.hstack([(G[:, :2] * V).T, np.zeros((2, 1))])
+        b_eq = np.array([self.target, 0.0]) - free[:2]
+        scale = np.abs(A_eq).max(axis=1)
+        eye = np.eye(N)
+        A_ub = np.vstack([np.hstack([eye, -np.ones((N, 1))]), np.hstack([-eye, -np.ones((N, 1))])])
+        cost = np.zeros(N + 1)
+        cost[-1] = 1.0
+        res = linprog(
+            cost,
+            A_ub=A_ub,
+            b_ub=np.zeros(2 * N),
+            A_eq=A_eq / scale[:, None],
+            b_eq=b_eq / scale,
+            bounds=[(-1.0, 1.0)] * N + [(0.0, 1.0)],
+            method="highs-ipm",
+        )
+        return np.asarray(res.x[:N]) if res.status == 0 else None
 
     def _solve_with(self, N: int, a: np.ndarray) -> np.ndarray | None:
         """The voltages reaching the target at rest in ``N`` periods for the friction ``a``."""
@@ -264,3 +305,17 @@ def minimum_time(
             "exact ZOH model with the friction by fixed point: exact to one period"
         ),
     )
+
+
+def least_peak_move(
+    p: PlantParams, limits: Limits, x0: tuple[float, float, float], target: float, dt: float, N: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The move to ``target`` at rest in ``N`` periods with the least peak voltage (V, one a
+    period) and its trajectory on the model (``(N + 1, 3)``): the plan of a minimum-time move,
+    ``N`` a little above the minimum (``None``: not reachable in ``N``)."""
+    return _Reach(p, limits, x0, target, dt).least_peak(N)
+
+
+BOUNDS.register("physical", "the minimum time on the grid: LPs (HiGHS) with the friction by fixed point")(
+    minimum_time
+)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from drivers.plant import Limits
 from drivers.units import FORBID_EXTRA, quantity
@@ -15,12 +16,13 @@ from hil.config.toml import ConfigError, validate
 
 @dataclass(frozen=True, slots=True)
 class MoveTable:
-    """One ``[[moves]]`` entry: go to ``target`` (m), starting at ``t`` (s), in ``tf`` (s)."""
+    """One ``[[moves]]`` entry: go to ``target`` (m), starting at ``t`` (s), in ``tf`` (s) or,
+    with ``tf = "min"``, as fast as the actuator can."""
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     target: Annotated[float, quantity("m")]
-    tf: Annotated[float, quantity("s", gt=0)]
+    tf: Annotated[float, quantity("s", gt=0)] | Literal["min"]
     t: Annotated[float, quantity("s", ge=0)] = 0.0
 
 
@@ -39,5 +41,8 @@ class Moves:
         for n, entry in enumerate(data):
             m = validate(MoveTable, entry, file, f"moves[{n}]")
             check_target(file, f"moves[{n}].target", m.target, limits)
-            plan.moves.append(Move(m.t, m.target, m.tf))
+            if m.tf == "min":  # resolved once the bench and the start are known (resolve_minimum_times)
+                plan.moves.append(Move(m.t, m.target, math.nan, minimum_time=True))
+            else:
+                plan.moves.append(Move(m.t, m.target, m.tf))
         return plan

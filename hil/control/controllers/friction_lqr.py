@@ -20,12 +20,15 @@ that :mod:`hil.control.optimum` finds for J* (where the supply does not bind).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.linalg
 
-from drivers.plant import PlantParams, linear_matrices, zoh_matrices
+from drivers.plant import Limits, PlantParams, linear_matrices, zoh_matrices
 from hil.config import ControllerConfig, Move
 from hil.control.base import CONTROLLERS
+from hil.control.bound import least_peak_move
 from hil.control.optimum import riccati_gains
 from hil.control.riccati import check_controllable, check_weights
 
@@ -67,12 +70,15 @@ class FrictionLQR:
         self.Qd, self.Rd = w.Q * dt, float(w.R[0, 0]) * dt
         self.S = w.S
         self._friction = np.array([params.Fc, params.Fm, params.alpha, params.M])
+        self.params = params
+        self.limits = dataclasses.replace(Limits(), supply_voltage=u_max)  # (the clutch: Table-1 default)
         self._rows = 0
         self._table(round(horizon / dt))
         Q_hold = (w.Q + np.diag([w.hold_position_weight, 0.0, 0.0])) * dt
         P = scipy.linalg.solve_discrete_are(self.Ad, self.Bd[:, None], Q_hold, np.array([[self.Rd]]))
         self.hold_gain = (self.Bd @ P @ self.Ad) / (self.Rd + self.Bd @ P @ self.Bd)
         self._move: Move | None = None
+        self._nominal: tuple[np.ndarray, np.ndarray] | None = None
         self._f = np.zeros(0)
         self._offset = 0
         self._x_ref = np.zeros(3)
@@ -91,6 +97,14 @@ class FrictionLQR:
         self._move = move
         self._x_ref = np.array([move.target, 0.0, 0.0])
         self._offset = self._rows - n
+        self._nominal = None
+        if move.minimum_time:
+            # The fastest move: the least-peak input that arrives at rest in n periods, tracked.
+            x0 = (float(x_hat[0]), float(x_hat[1]), float(x_hat[2]))
+            plan = least_peak_move(self.params, self.limits, x0, move.target, self.dt, n)
+            if plan is not None:
+                self._nominal = plan
+                return
         rows = slice(self._offset, self._rows)
         self._f = np.zeros(n)
         e0 = np.asarray(x_hat, dtype=float) - self._x_ref
@@ -105,6 +119,11 @@ class FrictionLQR:
             return 0.0
         e = np.asarray(x_hat) - self._x_ref
         k = round((t - move.t_start) / self.dt)
+        if self._nominal is not None:
+            u_star, x_star = self._nominal
+            if 0 <= k < len(u_star):
+                return float(u_star[k] - self.K[self._offset + k] @ (np.asarray(x_hat) - x_star[k]))
+            return float(-(self.hold_gain @ e))
         if 0 <= k < len(self._f):
             return float(-(self.K[self._offset + k] @ e) - self._f[k])
         return float(-(self.hold_gain @ e))
