@@ -38,8 +38,8 @@ _M, _KF, _FC, _FM, _ALPHA, _R, _SMIN, _SMAX, _CLUTCH, _DECAY, _GAIN, _TAU, _E1, 
 _IMPACT = LEDGER_KEYS.index("impact")
 _LOAD = LEDGER_KEYS.index("load")
 _DELIVERED, _COPPER = ENERGY_TERMS.index("delivered"), ENERGY_TERMS.index("copper")
-#: The plant's friction law, compiled from its one definition.
-_stribeck = numba.njit(cache=True)(stribeck_magnitude)
+#: The plant's friction law, compiled from its one definition (for every compiled user).
+stribeck = numba.njit(cache=True)(stribeck_magnitude)
 
 
 @numba.njit(cache=True)
@@ -90,7 +90,7 @@ def trial_steps(
                 i[r] = i_next
                 continue
         elif abs(ir) <= clutch:
-            friction = _stribeck(plant[_FC, r], plant[_FM, r], plant[_ALPHA, r], vr)
+            friction = stribeck(plant[_FC, r], plant[_FM, r], plant[_ALPHA, r], vr)
             accel = -(friction * math.copysign(1.0, vr) + lr) / plant[_M, r]
             nx = zoh[0, r] * xr + zoh[1, r] * vr + zoh[2, r] * ir + zoh[9, r] * ur + zoh[12, r] * accel
             nv = zoh[3, r] * xr + zoh[4, r] * vr + zoh[5, r] * ir + zoh[10, r] * ur + zoh[13, r] * accel
@@ -137,7 +137,7 @@ def kf_predict(
             continue
         xr, vr, ir, ur = x[r], v[r], i[r], u[r]
         a = (
-            -_stribeck(friction[0, r], friction[1, r], friction[2, r], vr)
+            -stribeck(friction[0, r], friction[1, r], friction[2, r], vr)
             * math.tanh(vr * 1e3)
             / friction[3, r]
         )

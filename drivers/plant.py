@@ -179,7 +179,7 @@ def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.n
     aug[:3, 3:4] = B
     aug[1, 4] = 1.0
     E = scipy.linalg.expm(aug * h)
-    return E[:3, :3], E[:3, 3], E[:3, 4]
+    return np.ascontiguousarray(E[:3, :3]), E[:3, 3].copy(), E[:3, 4].copy()  # (contiguous: for numba)
 
 
 #: The energy integrals of a step, as quadratic forms of ``z = [x, v, i, u, a]`` (u and the

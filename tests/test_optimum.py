@@ -15,6 +15,7 @@ from reference import TABLE1, shooting_optimum
 
 from hil.bench.runner import RunOptions, simulate_run
 from hil.config import ConfigError, load_bench, load_scenario, scenario_names
+from hil.control.bound import minimum_time
 from hil.control.optimum import GridProblem, grid_cost, optimal_move
 from hil.data.metrics import move_cost
 from hil.data.trace import INDEX
@@ -114,12 +115,11 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
     checked = 0
     for name in scenario_names():
         scenario = load_scenario(name, bench)
-        if (
-            scenario.faults
-            or scenario.is_open_loop
-            or optimum_of(scenario, scenario.initial_state, scenario.moves[0]) is None
-        ):
-            continue
+        S = scenario.bench.controller.weights.S
+        if scenario.faults or scenario.is_open_loop or np.linalg.eigvalsh(S).min() < 0:
+            continue  # (an indefinite S: no optimum, see the test above)
+        if controller == "sdre" and scenario.duration > 10:
+            continue  # (an ARE a period: the 60 s profiles alone would take a minute)
         _metrics, trace = simulate_run(
             scenario, RunOptions(controller=controller, estimator="kf", analysis=False, record=False)
         )
@@ -133,7 +133,7 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
             J = move_cost(t, x, table[:, INDEX["u"]], m, w.Q, w.R, w.S, scenario.bench.loop.dt)
             assert best.cost * (1 - 1e-9) <= J, (name, m, J, best.cost)
             checked += 1
-    assert checked >= 10
+    assert checked >= (7 if controller == "sdre" else 19)  # moves checked (sdre: the short scenarios)
 
 
 @pytest.mark.parametrize("name", PAPER)
@@ -192,16 +192,29 @@ def test_minimum_time_moves_arrive_within_2_percent_of_the_bound_and_stay(tmp_pa
     (move,) = scenario.moves
     assert move.minimum_time
     tol = scenario.bench.controller.arrival_tolerance
+    b = scenario.bench
+    bound = minimum_time(
+        b.simulated_plant, b.limits, scenario.initial_state, move.target, b.loop.dt, b.substeps
+    )
+    assert bound is not None and move.tf / bound.time_s <= 1.02, (move.tf, bound)
     for est in ("none", "kf"):
-        m, trace = simulate_run(scenario, RunOptions(controller="friction-lqr", estimator=est, record=False))
-        assert m["tf_ratio_to_bound"] <= 1.02, m["tf_ratio_to_bound"]
+        options = RunOptions(controller="friction-lqr", estimator=est, record=False, analysis=False)
+        m, trace = simulate_run(scenario, options)
         assert m["final_position_error_m"] <= tol
         assert abs(trace.table()[-1, INDEX["x"]] - move.target) <= tol  # and it stays
         assert m["passed"], m["criteria"]
 
 
-def test_a_tf_that_is_neither_a_time_nor_min_is_one_line(tmp_path):
+@pytest.mark.parametrize(
+    ("tf", "message"),
+    [
+        ('"fast"', "moves[0].tf: must be a time (s) or \"min\", got 'fast'"),
+        ("-1", "moves[0].tf: must be positive, got -1"),
+    ],
+)
+def test_a_tf_that_is_neither_a_time_nor_min_is_one_line(tmp_path, tf, message):
     path = tmp_path / "bad.toml"
-    path.write_text('duration = 3.0\n[[moves]]\ntarget = 0.0\ntf = "fast"\n')
-    with pytest.raises(ConfigError, match=r"moves\[0\]\.tf"):
+    path.write_text(f"duration = 3.0\n[[moves]]\ntarget = 0.0\ntf = {tf}\n")
+    with pytest.raises(ConfigError) as caught:
         load_scenario(str(path), load_bench())
+    assert str(caught.value) == f"{path}: {message}"

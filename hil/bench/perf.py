@@ -17,7 +17,7 @@ from threadpoolctl import threadpool_limits
 from estimators.kalman import LinearKF
 from hil.bench.runner import RunOptions, make_estimator, run_scenario
 from hil.config import Bench, Move, load_bench, load_scenario
-from hil.control import ClassicSDRE, FastSDRE, actuator_sdc
+from hil.control import ClassicSDRE, FastSDRE, actuator_sdc, make_controller
 from hil.data.trace import INDEX
 
 
@@ -76,9 +76,15 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
         filterpy_kf.update(z[n])
         fast.command((n % 3000) * dt, filterpy_kf.x[:, 0])
 
+    friction = make_controller(
+        "friction-lqr", bench.plant, bench.controller, dt, 3.0, bench.limits.supply_voltage
+    )
+    friction.plan(move, states[0])
     return _interleaved(
         {
             "fast-sdre step": lambda n: fast.command((n % 3000) * dt, states[n]),
+            "friction-lqr step": lambda n: friction.command((n % 3000) * dt, states[n]),
+            "friction-lqr plan (3 s move)": lambda n: friction.plan(move, states[n]),
             "classic sdre step": lambda n: classic.command(0.0, states[n]),
             "fast-sdre + kf period": kf_period,
             "  (with filterpy's predict+update)": filterpy_period,

@@ -99,6 +99,8 @@ def key_path(prefix: str, loc: tuple[int | str, ...]) -> str:
     """``("moves", 0, "tf")`` under ``prefix`` -> ``prefix.moves[0].tf``."""
     name = prefix
     for part in loc:
+        if isinstance(part, str) and ("-" in part or "[" in part):
+            continue  # pydantic's tag of a union's branch ("constrained-float"), not a key
         if isinstance(part, int):
             name += f"[{part}]"
         else:

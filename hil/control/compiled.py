@@ -11,9 +11,22 @@ import math
 import numba
 import numpy as np
 
-from drivers.plant import stribeck_magnitude
+from drivers.kernels import stribeck
 
-_stribeck = numba.njit(cache=True)(stribeck_magnitude)
+
+@numba.njit(cache=True)
+def affine_backward(
+    d: np.ndarray, Bd: np.ndarray, H: np.ndarray, P_next: np.ndarray, closed: np.ndarray, f: np.ndarray
+) -> None:  # pragma: no cover - compiled (numba)
+    """The feedforward ``f_k`` of the finite-horizon LQR with a known disturbance ``d_k``
+    (``e_{k+1} = Ad e_k + Bd u_k + d_k``): ``g = P_{k+1} d_k + s_{k+1}``, ``f_k = Bd^T g / H_k``,
+    ``s_k = (Ad - Bd K_k)^T g``, backward from ``s_N = 0`` (the tables of
+    ``hil.control.optimum.riccati_gains``)."""
+    s = np.zeros(3)
+    for k in range(f.shape[0] - 1, -1, -1):
+        g = P_next[k] @ d[k] + s
+        f[k] = (Bd @ g) / H[k]
+        s = closed[k].T @ g
 
 
 @numba.njit(cache=True)
@@ -34,10 +47,10 @@ def friction_feedforward(
     """The feedforward ``f`` (V) of the finite-horizon LQR with the friction of eq. (3) as a known
     disturbance ``d_k = Ed a(v_k)``, ``a = -Fcm(v) sign(v) / M`` (``friction``: Fc, Fm, alpha, M),
     along the move's own predicted closed loop: predict forward with the current ``f``, then
-    ``f_k = Bd^T (P_{k+1} d_k + s_{k+1}) / H_k``, ``s_k = (Ad - Bd K_k)^T (P_{k+1} d_k + s_{k+1})``
-    backward from ``s_N = 0`` (see ``hil.control.optimum.affine_terms``), ``iterations`` times."""
+    :func:`affine_backward` for the predicted ``d``, ``iterations`` times."""
     N = f.shape[0]
     a = np.zeros(N)
+    d = np.zeros((N, 3))
     e = e0.copy()
     for _ in range(iterations):
         e[:] = e0
@@ -46,21 +59,36 @@ def friction_feedforward(
             u = min(max(u, -u_max), u_max)
             v = e[1]
             a[k] = (
-                -_stribeck(friction[0], friction[1], friction[2], v) * math.copysign(1.0, v) / friction[3]
+                -stribeck(friction[0], friction[1], friction[2], v) * math.copysign(1.0, v) / friction[3]
                 if v != 0.0
                 else 0.0
             )
             nxt = Ad @ e + Bd * u + Ed * a[k]
             e[:] = nxt
-        s0 = s1 = s2 = 0.0
-        for k in range(N - 1, -1, -1):
-            P = P_next[k]
-            d0, d1, d2 = Ed[0] * a[k], Ed[1] * a[k], Ed[2] * a[k]
-            g0 = P[0, 0] * d0 + P[0, 1] * d1 + P[0, 2] * d2 + s0
-            g1 = P[1, 0] * d0 + P[1, 1] * d1 + P[1, 2] * d2 + s1
-            g2 = P[2, 0] * d0 + P[2, 1] * d1 + P[2, 2] * d2 + s2
-            f[k] = (Bd[0] * g0 + Bd[1] * g1 + Bd[2] * g2) / H[k]
-            C = closed[k]
-            s0 = C[0, 0] * g0 + C[1, 0] * g1 + C[2, 0] * g2
-            s1 = C[0, 1] * g0 + C[1, 1] * g1 + C[2, 1] * g2
-            s2 = C[0, 2] * g0 + C[1, 2] * g1 + C[2, 2] * g2
+        for k in range(N):
+            d[k, 0], d[k, 1], d[k, 2] = Ed[0] * a[k], Ed[1] * a[k], Ed[2] * a[k]
+        affine_backward(d, Bd, H, P_next, closed, f)
+
+
+@numba.njit(cache=True)
+def affine_lqr(
+    e0: np.ndarray,
+    Ad: np.ndarray,
+    Bd: np.ndarray,
+    K: np.ndarray,
+    H: np.ndarray,
+    P_next: np.ndarray,
+    closed: np.ndarray,
+    d: np.ndarray,
+    u: np.ndarray,
+    e: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba); tested through J* against its references
+    """The LQR with a known disturbance ``d`` (``(N, 3)``): :func:`affine_backward`, then
+    ``u_k = -K_k e_k - f_k`` and ``e`` forward."""
+    N = u.shape[0]
+    f = np.empty(N)
+    affine_backward(d, Bd, H, P_next, closed, f)
+    e[0] = e0
+    for k in range(N):
+        u[k] = -(K[k] @ e[k]) - f[k]
+        e[k + 1] = Ad @ e[k] + Bd * u[k] + d[k]

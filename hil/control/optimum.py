@@ -193,23 +193,6 @@ def riccati_gains(
     return K, H, P_next, closed
 
 
-def affine_terms(
-    d: np.ndarray, K: np.ndarray, H: np.ndarray, P_next: np.ndarray, closed: np.ndarray, Bd: np.ndarray
-) -> np.ndarray:
-    """The feedforward ``f_k`` of the LQR with a known disturbance ``d_k`` (``e_{k+1} = Ad e_k +
-    Bd u_k + d_k``): ``g = P_{k+1} d_k + s_{k+1}``, ``f_k = Bd^T g / H_k``, ``s_k = (Ad - Bd
-    K_k)^T g`` from ``s_N = 0``."""
-    N = len(H)
-    g_all = np.einsum("kij,kj->ki", P_next, d)  # P_{k+1} d_k, every k at once
-    f = np.empty(N)
-    s = np.zeros(3)
-    for k in range(N - 1, -1, -1):
-        g = g_all[k] + s
-        f[k] = (Bd @ g) / H[k]
-        s = closed[k].T @ g
-    return f
-
-
 class GridProblem:
     """The QP of one move on the grid for a given disturbance sequence ``d`` (``(N, 3)``):
     ``solve(d)`` returns the optimal inputs (V) and which solver found them."""
@@ -245,15 +228,12 @@ class GridProblem:
         computed once; the affine term ``f`` by its own backward pass)."""
         if self._gains is None:
             self._gains = riccati_gains(self.Ad, self.Bd, self.Qd, self.Rd, self.S, self.N)
+        from hil.control import compiled  # (numba: only the analysis pays its import)
+
         K, H, P, closed = self._gains
-        f = affine_terms(d, K, H, P, closed, self.Bd)
-        e = np.empty((self.N + 1, 3))
-        e[0] = self.e0
         u = np.empty(self.N)
-        Ad, Bd = self.Ad, self.Bd
-        for k in range(self.N):
-            u[k] = -K[k] @ e[k] - f[k]
-            e[k + 1] = Ad @ e[k] + Bd * u[k] + d[k]
+        e = np.empty((self.N + 1, 3))
+        compiled.affine_lqr(self.e0, self.Ad, self.Bd, K, H, P, closed, np.ascontiguousarray(d), u, e)
         return u, e
 
     def _qp(self, d: np.ndarray) -> np.ndarray:

@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar
+
+from pydantic import Field
 
 from drivers.plant import Limits
-from drivers.units import FORBID_EXTRA, quantity
+from drivers.units import FORBID_EXTRA, FieldError, quantity
 from hil.config.scenario import SCENARIO_KINDS, Plan, check_target
 from hil.config.schema import Move
 from hil.config.toml import ConfigError, validate
@@ -22,8 +24,12 @@ class MoveTable:
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     target: Annotated[float, quantity("m")]
-    tf: Annotated[float, quantity("s", gt=0)] | Literal["min"]
+    tf: Annotated[float, quantity("s", gt=0)] | Annotated[str, Field(strict=True)]
     t: Annotated[float, quantity("s", ge=0)] = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tf, str) and self.tf != "min":
+            raise FieldError("tf", f'must be a time (s) or "min", got {self.tf!r}')
 
 
 @SCENARIO_KINDS.register("moves", "set-points with their t_f")
@@ -41,7 +47,7 @@ class Moves:
         for n, entry in enumerate(data):
             m = validate(MoveTable, entry, file, f"moves[{n}]")
             check_target(file, f"moves[{n}].target", m.target, limits)
-            if m.tf == "min":  # resolved once the bench and the start are known (resolve_minimum_times)
+            if isinstance(m.tf, str):  # "min": resolved once the bench and the start are known
                 plan.moves.append(Move(m.t, m.target, math.nan, minimum_time=True))
             else:
                 plan.moves.append(Move(m.t, m.target, m.tf))
