@@ -6,11 +6,13 @@ controller that reaches it."""
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
 
 import numpy as np
 import pytest
 import scipy.linalg
-from helpers import ROOT
+from helpers import HIL, HIL_ENV, ROOT
 from reference import TABLE1, shooting_optimum
 
 from hil.bench.runner import RunOptions, simulate_run
@@ -18,6 +20,7 @@ from hil.config import ConfigError, load_bench, load_scenario, scenario_names
 from hil.control.bound import minimum_time
 from hil.control.optimum import GridProblem, grid_cost, optimal_move
 from hil.data.metrics import move_cost
+from hil.data.recording import read_rrd
 from hil.data.trace import INDEX
 
 PAPER = ("paper-tf2", "paper-tf2.5", "paper-tf3")
@@ -218,3 +221,28 @@ def test_a_tf_that_is_neither_a_time_nor_min_is_one_line(tmp_path, tf, message):
     with pytest.raises(ConfigError) as caught:
         load_scenario(str(path), load_bench())
     assert str(caught.value) == f"{path}: {message}"
+
+
+def test_run_optimum_writes_the_optimal_trajectory_and_records_it(tmp_path):
+    """``hil run --optimum``: optimal.csv holds the move's optimal states and inputs, its cost is
+    the metrics' J*, and the recording has /optimal/x and /optimal/u beside the run's own."""
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [*HIL, "run", "paper-tf2", "--optimum", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=HIL_ENV,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    rows = np.genfromtxt(out / "optimal.csv", delimiter=",", names=True)
+    w = load_bench().controller.weights
+    x = np.column_stack([rows["x"], rows["v"], rows["i"]])
+    J = grid_cost(x, rows["u"][:-1], 0.0, w.Q, float(w.R[0, 0]), w.S, rows["t"][1] - rows["t"][0])
+    assert abs(J - m["moves"][0]["optimal_cost_j"]) <= 1e-12 * J
+    recorded = read_rrd(out / "run.rrd")
+    t, values = recorded["/optimal/x"]
+    assert np.allclose(values, rows["x"]) and np.allclose(t, rows["t"])
+    assert len(recorded["/optimal/u"][1]) == len(rows) - 1
+    assert "J/J* = " in r.stdout

@@ -209,7 +209,8 @@ class GridProblem:
         N: int,
         limits: Limits,
     ) -> None:
-        self.Ad, self.Bd, self.Qd, self.Rd, self.S = Ad, Bd, Qd, Rd, S
+        self.Ad, self.Bd = np.ascontiguousarray(Ad, dtype=float), np.ascontiguousarray(Bd, dtype=float)
+        self.Qd, self.Rd, self.S = Qd, Rd, S
         self.e0 = x0 - np.array([target, 0.0, 0.0])  # (A1's first column is zero: Ad x_ref = x_ref)
         self.N = N
         self.limits = limits
