@@ -22,11 +22,28 @@ def affine_backward(
     (``e_{k+1} = Ad e_k + Bd u_k + d_k``): ``g = P_{k+1} d_k + s_{k+1}``, ``f_k = Bd^T g / H_k``,
     ``s_k = (Ad - Bd K_k)^T g``, backward from ``s_N = 0`` (the tables of
     ``hil.control.optimum.riccati_gains``)."""
-    s = np.zeros(3)
+    s0 = s1 = s2 = 0.0
     for k in range(f.shape[0] - 1, -1, -1):
-        g = P_next[k] @ d[k] + s
-        f[k] = (Bd @ g) / H[k]
-        s = closed[k].T @ g
+        # (3x3 products written out: numba's @ on small arrays goes through BLAS, 10x slower)
+        P, C = P_next[k], closed[k]
+        d0, d1, d2 = d[k, 0], d[k, 1], d[k, 2]
+        g0 = P[0, 0] * d0 + P[0, 1] * d1 + P[0, 2] * d2 + s0
+        g1 = P[1, 0] * d0 + P[1, 1] * d1 + P[1, 2] * d2 + s1
+        g2 = P[2, 0] * d0 + P[2, 1] * d1 + P[2, 2] * d2 + s2
+        f[k] = (Bd[0] * g0 + Bd[1] * g1 + Bd[2] * g2) / H[k]
+        s0 = C[0, 0] * g0 + C[1, 0] * g1 + C[2, 0] * g2
+        s1 = C[0, 1] * g0 + C[1, 1] * g1 + C[2, 1] * g2
+        s2 = C[0, 2] * g0 + C[1, 2] * g1 + C[2, 2] * g2
+
+
+@numba.njit(cache=True)
+def _step(
+    Ad: np.ndarray, Bd: np.ndarray, e: np.ndarray, u: float, d: np.ndarray, out: np.ndarray
+) -> None:  # pragma: no cover
+    """``out = Ad e + Bd u + d`` (3-vectors), written out."""
+    e0, e1, e2 = e[0], e[1], e[2]
+    for j in range(3):
+        out[j] = Ad[j, 0] * e0 + Ad[j, 1] * e1 + Ad[j, 2] * e2 + Bd[j] * u + d[j]
 
 
 @numba.njit(cache=True)
@@ -63,10 +80,8 @@ def friction_feedforward(
                 if v != 0.0
                 else 0.0
             )
-            nxt = Ad @ e + Bd * u + Ed * a[k]
-            e[:] = nxt
-        for k in range(N):
             d[k, 0], d[k, 1], d[k, 2] = Ed[0] * a[k], Ed[1] * a[k], Ed[2] * a[k]
+            _step(Ad, Bd, e, u, d[k], e)
         affine_backward(d, Bd, H, P_next, closed, f)
 
 
@@ -90,5 +105,5 @@ def affine_lqr(
     affine_backward(d, Bd, H, P_next, closed, f)
     e[0] = e0
     for k in range(N):
-        u[k] = -(K[k] @ e[k]) - f[k]
-        e[k + 1] = Ad @ e[k] + Bd * u[k] + d[k]
+        u[k] = -(K[k, 0] * e[k, 0] + K[k, 1] * e[k, 1] + K[k, 2] * e[k, 2]) - f[k]
+        _step(Ad, Bd, e[k], u[k], d[k], e[k + 1])
