@@ -11,7 +11,7 @@ period) and removes both gaps:
   recursion for the longest horizon; a move of ``n`` periods uses its last ``n`` rows;
 - **the friction**: at each (re-)plan a feedforward ``f_k`` that is the LQR's exact answer to the
   friction of eq. (3) as a known disturbance along the move's predicted closed loop (three
-  passes forward and backward, compiled: about a tenth of a period for a 3 s move).
+  passes forward and backward, compiled: 0.26 ms for a 3 s move, within one period).
 
 ``u_k = -K_{N-k} (x_k - x_ref) - f_k`` during the move; after t_f the discrete LQR of ``Q +
 diag(hold_position_weight, 0, 0)`` holds the target. On the true state this is the fixed point
