@@ -178,11 +178,9 @@ _DESIGNS: dict[bytes, tuple[Controller, FastSDRE | None]] = {}
 
 def _design(scenario: Scenario, name: str) -> tuple[Controller, FastSDRE | None]:
     """The run's controller and feasibility design, shared by the runs with the same inputs
-    (plant, settings, period, horizon, supply): one backward Riccati solve per design."""
+    (plant, settings, period, horizon, limits): one backward Riccati solve per design."""
     b = scenario.bench
-    key = pickle.dumps(
-        (name, b.plant, b.controller, b.loop.dt, horizon_for(scenario), b.limits.supply_voltage)
-    )
+    key = pickle.dumps((name, b.plant, b.controller, b.loop.dt, horizon_for(scenario), b.limits))
     found = _DESIGNS.get(key)
     if found is None:
         if len(_DESIGNS) >= 256:

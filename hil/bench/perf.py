@@ -76,9 +76,7 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
         filterpy_kf.update(z[n])
         fast.command((n % 3000) * dt, filterpy_kf.x[:, 0])
 
-    friction = make_controller(
-        "friction-lqr", bench.plant, bench.controller, dt, 3.0, bench.limits.supply_voltage
-    )
+    friction = make_controller("friction-lqr", bench.plant, bench.controller, dt, 3.0, bench.limits)
     friction.plan(move, states[0])
     return _interleaved(
         {

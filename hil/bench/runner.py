@@ -147,7 +147,7 @@ def build_controller(scenario: Scenario, name: str) -> Controller:
             bench.controller,
             bench.loop.dt,
             horizon_for(scenario),
-            bench.limits.supply_voltage,
+            bench.limits,
         )
     except UnknownNameError as exc:
         raise ConfigError(str(exc)) from None

@@ -18,7 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers.plant import PlantParams, friction_sdc, linear_matrices
+from drivers.plant import Limits, PlantParams, friction_sdc, linear_matrices
 from drivers.registry import Registry
 from hil.config import Bench, ControllerConfig, Move
 from hil.control.riccati import DesignError, check_controllable, check_weights, input_gain_matrix
@@ -81,12 +81,12 @@ class ControllerFactory(Protocol):
         Control period (s).
     horizon : float
         Longest t_f (s) the run will ask for (finite-horizon designs tabulate up to it).
-    u_max : float
-        The supply voltage (V).
+    limits : Limits
+        The actuator's envelope: supply (V), clutch (A), stroke (m).
     """
 
     def __call__(
-        self, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+        self, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
     ) -> Controller: ...
 
 
@@ -122,7 +122,7 @@ BATCH_CONTROLLERS: Registry[BatchControllerFactory] = Registry(
 
 
 def make_controller(
-    name: str, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+    name: str, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> Controller:
     """Build the controller registered as ``name`` (see :class:`ControllerFactory`).
 
@@ -131,7 +131,7 @@ def make_controller(
     drivers.registry.UnknownNameError
         No controller of that name.
     """
-    return CONTROLLERS.get(name)(params, config, dt, horizon, u_max)
+    return CONTROLLERS.get(name)(params, config, dt, horizon, limits)
 
 
 def check_design(bench: Bench) -> list[str]:

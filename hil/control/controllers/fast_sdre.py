@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.plant import PlantParams
+from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move, Weights
 from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller, SDCModel, actuator_sdc, linear_sdc
 from hil.control.riccati import care, check_controllable, dre_backward, input_gain_matrix
@@ -168,7 +168,7 @@ class FastSDREBatch:
 
 @CONTROLLERS.register("fast-sdre", "the paper's fast finite-time SDRE: K1(t) from one DRE solve, K2 = G+ A2")
 def fast_sdre(
-    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> FastSDRE:
     """The fast SDRE on the actuator's SDC form (friction in ``A2``)."""
     return FastSDRE(actuator_sdc(params, config.sdc_v_min), config.weights, dt, horizon)
@@ -176,7 +176,7 @@ def fast_sdre(
 
 @CONTROLLERS.register("lqr", "finite-horizon LQR on A1 (the fast SDRE with A2 = 0)")
 def lqr(
-    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> FiniteHorizonLQR:
     """Finite-horizon LQR on the linear part."""
     return FiniteHorizonLQR(linear_sdc(params), config.weights, dt, horizon)

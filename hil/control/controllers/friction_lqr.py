@@ -20,8 +20,6 @@ that :mod:`hil.control.optimum` finds for J* (where the supply does not bind).
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import scipy.linalg
 
@@ -49,14 +47,15 @@ class FrictionLQR:
         Control period (s).
     horizon : float
         Longest t_f (s) tabulated.
-    u_max : float
-        The supply (V), for the predicted closed loop.
+    limits : Limits
+        The supply (V), for the predicted closed loop, and the clutch and stroke, for a
+        minimum-time plan.
     """
 
     name = "friction-lqr"
 
     def __init__(
-        self, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+        self, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
     ) -> None:
         from hil.control import compiled  # (numba: paid by the runs that use this controller)
 
@@ -65,13 +64,13 @@ class FrictionLQR:
         w = config.weights
         check_weights(w.Q, w.R, w.S)
         self._compiled = compiled
-        self.dt, self.u_max = dt, u_max
+        self.dt, self.u_max = dt, limits.supply_voltage
         self.Ad, self.Bd, self.Ed = zoh_matrices(params, dt)
         self.Qd, self.Rd = w.Q * dt, float(w.R[0, 0]) * dt
         self.S = w.S
         self._friction = np.array([params.Fc, params.Fm, params.alpha, params.M])
         self.params = params
-        self.limits = dataclasses.replace(Limits(), supply_voltage=u_max)  # (the clutch: Table-1 default)
+        self.limits = limits
         self._rows = 0
         self._table(round(horizon / dt))
         Q_hold = (w.Q + np.diag([w.hold_position_weight, 0.0, 0.0])) * dt
@@ -133,7 +132,7 @@ class FrictionLQR:
     "friction-lqr", "discrete finite-horizon LQR on the ZOH grid with the friction as feedforward (J/J* ~ 1)"
 )
 def friction_lqr(
-    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> FrictionLQR:
     """The friction-aware LQR on the model ``[plant]``."""
-    return FrictionLQR(params, config, dt, horizon, u_max)
+    return FrictionLQR(params, config, dt, horizon, limits)

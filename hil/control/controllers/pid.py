@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.plant import PlantParams
+from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move
 from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller
 
@@ -104,9 +104,9 @@ class PIDBatch:
 
 
 @CONTROLLERS.register("pid", "position PID on a minimum-jerk reference with speed feedforward")
-def pid(params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float) -> PID:
+def pid(params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits) -> PID:
     """The PID with the ``pid`` gains of ``[controller]``."""
-    return PID(config.pid, params, dt, u_max)
+    return PID(config.pid, params, dt, limits.supply_voltage)
 
 
 BATCH_CONTROLLERS.register("pid", "the PID for N runs as arrays")(PIDBatch)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.plant import PlantParams
+from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move, Weights
 from hil.control.base import CONTROLLERS, SDCModel, actuator_sdc
 from hil.control.riccati import care, check_controllable
@@ -39,7 +39,7 @@ class ClassicSDRE:
 
 @CONTROLLERS.register("sdre", "classic SDRE: the ARE of A1 + A2(x) solved every period (infinite horizon)")
 def sdre(
-    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, u_max: float
+    params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> ClassicSDRE:
     """The classic SDRE with ``sdre_position_weight`` in ``Q``."""
     return ClassicSDRE(actuator_sdc(params, config.sdc_v_min), config.weights, config.sdre_position_weight)
