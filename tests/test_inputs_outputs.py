@@ -9,6 +9,7 @@ import os
 import resource
 import signal
 import subprocess
+import sys
 import time
 import tomllib
 import xml.etree.ElementTree as ET
@@ -401,3 +402,26 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     watchdog_ms = 1e3 * tomllib.loads(bench.read_text())["can"]["watchdog_timeout"]
     expected = 95 if m["loop"]["longest_stall_ms"] < watchdog_ms else 50
     assert scores["position"]["fit_percent"] > expected, (m["loop"], scores)
+
+
+def test_ctrl_c_inside_an_extension_s_initialisation_is_one_line(monkeypatch, capsys):
+    """A Ctrl-C that lands while a compiled extension initialises comes out as that import's
+    ImportError, caused by the KeyboardInterrupt (seen with scipy's HiGHS under load): still the
+    one line and 130."""
+    import types
+
+    from hil.__main__ import run
+
+    def interrupted_import(name: str) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise ImportError("initialization failed") from exc
+
+    fake = types.ModuleType("hil.cli")
+    fake.__getattr__ = interrupted_import  # type: ignore[method-assign]
+    monkeypatch.setitem(sys.modules, "hil.cli", fake)
+    with pytest.raises(SystemExit) as stopped:
+        run()
+    assert stopped.value.code == 130
+    assert capsys.readouterr().err == "interrupted\n"

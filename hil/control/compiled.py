@@ -21,7 +21,7 @@ def affine_backward(
     """The feedforward ``f_k`` of the finite-horizon LQR with a known disturbance ``d_k``
     (``e_{k+1} = Ad e_k + Bd u_k + d_k``): ``g = P_{k+1} d_k + s_{k+1}``, ``f_k = Bd^T g / H_k``,
     ``s_k = (Ad - Bd K_k)^T g``, backward from ``s_N = 0`` (the tables of
-    ``hil.control.optimum.riccati_gains``)."""
+    ``hil.control.riccati.riccati_gains``)."""
     s0 = s1 = s2 = 0.0
     for k in range(f.shape[0] - 1, -1, -1):
         # (3x3 products written out: numba's @ on small arrays goes through BLAS, 10x slower)

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
+from hil.control.riccati import riccati_gains
 
 #: Fixed-point iterations at most, and the change of ``d`` (relative to its size) or of ``J``
 #: that ends them (the real plant locates an event to within a sub-step: at that level ``d``
@@ -171,26 +172,6 @@ def optimal_move(
         f"real plant as a disturbance, to a fixed point in {iterations} iterations"
     )
     return Optimum(cost, u, x, iterations, method)
-
-
-def riccati_gains(
-    Ad: np.ndarray, Bd: np.ndarray, Qd: np.ndarray, Rd: float, S: np.ndarray, N: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The discrete finite-horizon LQR of the grid cost: for ``k = 0 .. N - 1`` the gain ``K_k``
-    (``u_k = -K_k e_k``), ``H_k = Rd + Bd^T P_{k+1} Bd``, ``P_{k+1}`` and ``Ad - Bd K_k``, from
-    the backward recursion from ``P_N = S``."""
-    K, H = np.empty((N, 3)), np.empty(N)
-    P_next, closed = np.empty((N, 3, 3)), np.empty((N, 3, 3))
-    P = S.astype(float).copy()
-    for k in range(N - 1, -1, -1):
-        PB = P @ Bd
-        H[k] = Rd + Bd @ PB
-        K[k] = (PB @ Ad) / H[k]
-        P_next[k] = P
-        closed[k] = Ad - np.outer(Bd, K[k])
-        P = Qd + Ad.T @ P @ closed[k]
-        P = 0.5 * (P + P.T)
-    return K, H, P_next, closed
 
 
 class GridProblem:

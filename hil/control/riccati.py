@@ -216,3 +216,23 @@ def zoh_lq(
         P = W11 + Ad.T @ P @ Ad - Hux.T @ gains[k]
         P = 0.5 * (P + P.T)
     return P, gains, Ad, Bd
+
+
+def riccati_gains(
+    Ad: np.ndarray, Bd: np.ndarray, Qd: np.ndarray, Rd: float, S: np.ndarray, N: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The discrete finite-horizon LQR of the grid cost: for ``k = 0 .. N - 1`` the gain ``K_k``
+    (``u_k = -K_k e_k``), ``H_k = Rd + Bd^T P_{k+1} Bd``, ``P_{k+1}`` and ``Ad - Bd K_k``, from
+    the backward recursion from ``P_N = S``."""
+    K, H = np.empty((N, 3)), np.empty(N)
+    P_next, closed = np.empty((N, 3, 3)), np.empty((N, 3, 3))
+    P = S.astype(float).copy()
+    for k in range(N - 1, -1, -1):
+        PB = P @ Bd
+        H[k] = Rd + Bd @ PB
+        K[k] = (PB @ Ad) / H[k]
+        P_next[k] = P
+        closed[k] = Ad - np.outer(Bd, K[k])
+        P = Qd + Ad.T @ P @ closed[k]
+        P = 0.5 * (P + P.T)
+    return K, H, P_next, closed

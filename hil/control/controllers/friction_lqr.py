@@ -26,9 +26,7 @@ import scipy.linalg
 from drivers.plant import Limits, PlantParams, linear_matrices, zoh_matrices
 from hil.config import ControllerConfig, Move
 from hil.control.base import CONTROLLERS
-from hil.control.bound import least_peak_move
-from hil.control.optimum import riccati_gains
-from hil.control.riccati import check_controllable, check_weights
+from hil.control.riccati import check_controllable, check_weights, riccati_gains
 
 #: Forward-backward passes of the feedforward (the friction's fixed point: settled in three).
 PASSES = 3
@@ -99,6 +97,8 @@ class FrictionLQR:
         self._nominal = None
         if move.minimum_time:
             # The fastest move: the least-peak input that arrives at rest in n periods, tracked.
+            from hil.control.bound import least_peak_move  # (scipy.optimize: not at start-up)
+
             x0 = (float(x_hat[0]), float(x_hat[1]), float(x_hat[2]))
             plan = least_peak_move(self.params, self.limits, x0, move.target, self.dt, n)
             if plan is not None:
