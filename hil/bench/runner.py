@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import shutil
@@ -591,8 +592,8 @@ def feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE |
         return None
     bench = scenario.bench
     if isinstance(controller, FastSDRE):
-        design = FastSDRE(controller.sdc, controller.weights, controller.dt, controller.horizon)
-        design._tables = controller._tables  # one backward solve serves both
-        return design
+        # A shallow copy: the design's matrices and gain tables are shared (one backward solve
+        # serves both); plan() reassigns the per-move state, so the two plan independently.
+        return copy.copy(controller)
     sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
     return FastSDRE(sdc, bench.controller.weights, bench.loop.dt, horizon_for(scenario))
