@@ -47,6 +47,11 @@ class Fault(enum.IntFlag):
     STATUS_TIMEOUT = 32  # bench side: no fresh status from the drive
     BUS_ERROR = 64  # bench side: the bus reported an error
 
+    def describe(self) -> str:
+        """The set bits in words (``"overcurrent, end stop"``; ``"none"``)."""
+        words = [f.name.lower().replace("_", " ") for f in Fault if f and f in self and f.name]
+        return ", ".join(words) or "none"
+
 
 class Measurement(NamedTuple):
     """What a drive reports.

@@ -121,13 +121,13 @@ class CanConfig:
 
     bus: Annotated[str, Field(strict=True)] = "virtual:bench"
     options: Annotated[tuple[tuple[str, Any], ...], BeforeValidator(_options)] = ()
-    node_id: Annotated[int, count()] = 1
-    command_base_id: Annotated[int, count()] = 0x200
-    status_base_id: Annotated[int, count()] = 0x180
-    status_period: Annotated[float, quantity("s", gt=0)] = 1e-3
-    watchdog_timeout: Annotated[float, quantity("s", gt=0)] = 0.02
-    status_timeout: Annotated[float, quantity("s", gt=0)] = 0.02
-    bitrate: Annotated[int, count(ge=1)] = 500_000
+    node_id: Annotated[int, count(ge=1, le=127)] = 1
+    command_base_id: Annotated[int, count(le=0x7FF)] = 0x200
+    status_base_id: Annotated[int, count(le=0x7FF)] = 0x180
+    status_period: Annotated[float, quantity("s", gt=0, le=1.0)] = 1e-3
+    watchdog_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
+    status_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
+    bitrate: Annotated[int, count(ge=10_000, le=8_000_000)] = 500_000
 
     def __post_init__(self) -> None:
         try:

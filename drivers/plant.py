@@ -74,15 +74,15 @@ class PlantParams:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    M: Annotated[float, quantity("kg", gt=0)] = 0.25
-    kf: Annotated[float, quantity("N/A", ge=0)] = 0.02
-    ke: Annotated[float, quantity("V s/m", gt=0)] = 0.75
-    R: Annotated[float, quantity("ohm", gt=0)] = 9.75
-    L: Annotated[float, quantity("H", gt=0)] = 2.4e-3
-    beta: Annotated[float, quantity("N s/m", gt=0)] = 1.4
-    Fc: Annotated[float, quantity("N", ge=0)] = 0.005
-    Fm: Annotated[float, quantity("N", gt=0)] = 0.01
-    alpha: Annotated[float, quantity("s/m", gt=0)] = 2.0
+    M: Annotated[float, quantity("kg", gt=0, le=1e3)] = 0.25
+    kf: Annotated[float, quantity("N/A", ge=0, le=1e3)] = 0.02
+    ke: Annotated[float, quantity("V s/m", gt=0, le=1e3)] = 0.75
+    R: Annotated[float, quantity("ohm", gt=0, le=1e4)] = 9.75
+    L: Annotated[float, quantity("H", gt=0, le=10.0)] = 2.4e-3
+    beta: Annotated[float, quantity("N s/m", gt=0, le=1e5)] = 1.4
+    Fc: Annotated[float, quantity("N", ge=0, le=1e5)] = 0.005
+    Fm: Annotated[float, quantity("N", gt=0, le=1e5)] = 0.01
+    alpha: Annotated[float, quantity("s/m", gt=0, le=1e5)] = 2.0
 
     def __post_init__(self) -> None:
         if self.Fm < self.Fc:
@@ -110,10 +110,10 @@ class Limits:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    stroke_min: Annotated[float, quantity("m")] = -0.01
-    stroke_max: Annotated[float, quantity("m")] = 0.15
-    supply_voltage: Annotated[float, quantity("V", gt=0)] = 24.0
-    clutch_current: Annotated[float, quantity("A", gt=0)] = 15.0
+    stroke_min: Annotated[float, quantity("m", ge=-10.0, le=10.0)] = -0.01
+    stroke_max: Annotated[float, quantity("m", ge=-10.0, le=10.0)] = 0.15
+    supply_voltage: Annotated[float, quantity("V", gt=0, le=1000.0)] = 24.0
+    clutch_current: Annotated[float, quantity("A", gt=0, le=1000.0)] = 15.0
 
     def __post_init__(self) -> None:
         if self.stroke_max <= self.stroke_min:

@@ -39,9 +39,9 @@ def quantity(
     return Field(gt=gt, ge=ge, le=le, strict=True, allow_inf_nan=False, json_schema_extra={"unit": unit})
 
 
-def count(*, ge: int = 0) -> Any:
-    """A strictly typed integer of at least ``ge``."""
-    return Field(ge=ge, strict=True)
+def count(*, ge: int = 0, le: int | None = None) -> Any:
+    """A strictly typed integer of at least ``ge`` (and at most ``le``)."""
+    return Field(ge=ge, le=le, strict=True)
 
 
 class FieldError(ValueError):

@@ -197,7 +197,8 @@ def test_a_signal_landing_inside_a_writer_stops_the_run_and_loses_no_row(tmp_pat
     scenario = load_scenario("paper-tf3", load_bench(ROOT / "bench.toml"))
     sink = _SinkSignalledOnItsThirdChunk()
     outcome = run_scenario(scenario, RunOptions(out=tmp_path), extra_sinks=[sink])
-    assert outcome.result.reason == "interrupted (StopRunError)"
+    assert outcome.result.reason == "interrupted by SIGTERM"
+    assert "not computed" in outcome.metrics["analysis"]  # a stopped run is not analysed
     assert outcome.metrics["loop"]["steps"] == 3000  # three chunks of 1000 rows, then the stop
     assert sink.started == sink.finished == 4  # the third write finished; the last chunk too
     tr = read_trace_csv(tmp_path / "trace.csv")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 from typing import Protocol
 
@@ -21,7 +22,11 @@ class Clock(Protocol):
         """Block until tick ``k`` (time ``k dt``); return the lateness (s) with which it came."""
 
     def sleep(self, seconds: float) -> None:
-        """Lose ``seconds`` (a stall: a blocking call, the OS taking the CPU away)."""
+        """Lose ``seconds`` (a stall: a blocking call, the OS taking the CPU away), unless
+        :meth:`interrupt` cuts it short."""
+
+    def interrupt(self) -> None:
+        """End a :meth:`sleep` in progress now (a signal asks the run to stop)."""
 
     def slack(self) -> float:
         """Seconds left before the next tick (``inf`` in virtual time: no deadline)."""
@@ -53,6 +58,9 @@ class VirtualClock:
     def sleep(self, seconds: float) -> None:
         self._late += seconds
 
+    def interrupt(self) -> None:
+        pass  # a virtual sleep takes no time
+
     def slack(self) -> float:
         return math.inf
 
@@ -71,9 +79,11 @@ class RealTimeClock:
         self.spin_s = spin_s
         self._t0: int | None = None  # before start, time stands at 0
         self._next = 0
+        self._interrupted = threading.Event()
 
     def start(self) -> None:
         self._t0 = time.monotonic_ns()
+        self._interrupted.clear()
 
     def now(self) -> float:
         return 0.0 if self._t0 is None else (time.monotonic_ns() - self._t0) * 1e-9
@@ -90,7 +100,12 @@ class RealTimeClock:
         return (now - deadline) * 1e-9
 
     def sleep(self, seconds: float) -> None:
-        time.sleep(seconds)
+        # An event, not time.sleep: a signal handler that calls interrupt() wakes it at once,
+        # where time.sleep would resume its sleep after the handler returned.
+        self._interrupted.wait(seconds)
+
+    def interrupt(self) -> None:
+        self._interrupted.set()
 
     def slack(self) -> float:
         return (self._next - time.monotonic_ns()) * 1e-9

@@ -81,7 +81,7 @@ def run_loop(
         estimator = make_estimator(drive.read())
         drive.enable()
         clock.start()
-        signals.poll()
+        signals.poll(clock.interrupt)
         while k < n_steps:
             lateness = clock.wait_tick(k)
             if signals.requested:
@@ -171,8 +171,10 @@ def run_loop(
                     trace.drain()  # virtual time: no deadline, write the chunk now
             if slack is not None:
                 trace.drain(slack)  # real time: recording only in the period's slack
-    except (KeyboardInterrupt, StopRunError) as exc:
-        result.reason = f"interrupted ({type(exc).__name__})"
+    except StopRunError as exc:
+        result.reason = f"interrupted by {exc}"
+    except KeyboardInterrupt:
+        result.reason = "interrupted by Ctrl-C"
     except DriveError as exc:
         result.reason = f"drive fault: {exc}"
         result.faults.append(str(exc))

@@ -32,7 +32,7 @@ from hil.config import Bench, ConfigError, Scenario
 from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
 from hil.control.optimum import optimal_move
 from hil.data.criteria import evaluate_criteria
-from hil.data.files import check_free_space, write_json, write_text
+from hil.data.files import check_free_space, claim_file, write_json, write_text
 from hil.data.metrics import compute_metrics
 from hil.data.outcome import LoopResult, SafetyEvent
 from hil.data.provenance import start_folder, write_resolved
@@ -269,7 +269,9 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
         controller = build_controller(scenario, options.controller)
         design = feasibility_design(scenario, controller)
         try:
-            injector = FaultInjector(scenario.faults, plant, seed=bench.sensor.seed + 1)
+            injector = FaultInjector(
+                scenario.faults, plant, seed=bench.sensor.seed + 1, end=scenario.duration
+            )
         except ValueError as exc:
             raise ConfigError(f"{scenario.name}: {exc}") from None
         drive: Drive = FaultyDrive(backend, injector, clock) if scenario.faults else backend
@@ -306,6 +308,8 @@ def run_scenario(
     bench = scenario.bench
     if options.connect is not None:
         check_viewer_url(options.connect)
+    if options.rrd is not None:
+        claim_file(options.rrd, options.force, "--rrd")
     kind = drive_kind(options.drive)
     out = options.out or new_run_dir(Path("runs"), scenario.name)
     rows = round(scenario.duration * bench.loop.rate_hz) + 1
@@ -357,14 +361,17 @@ def run_scenario(
             parts = _parts(scenario, rig)
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
-                if signals.requested and not result.reason.startswith("interrupted"):
-                    raise StopRunError(signals.requested)  # (it came in the loop's last period)
+                if signals.requested:
+                    # The loop was interrupted, or the signal came in its last period: the user
+                    # asked to stop, so the analysis (up to seconds a move) is not started.
+                    raise StopRunError(signals.requested)
                 metrics = run_metrics(scenario, options, parts, trace, result, options.analysis)
             except StopRunError as exc:
                 signals.defer()
                 metrics = run_metrics(scenario, options, parts, trace, result, analysis=False)
-                metrics["analysis"] = f"interrupted ({exc}): per-move bounds and feasibility not computed"
-                metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted ({exc})"
+                metrics["analysis"] = f"stopped by {exc}: per-move bounds and feasibility not computed"
+                if not result.reason.startswith("interrupted"):
+                    metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted by {exc}"
             signals.defer()
             metrics["passed"] = metrics["passed"] and not trace.errors and "interrupted" not in result.reason
             metrics["loop"]["scheduling"] = scheduling
@@ -375,9 +382,9 @@ def run_scenario(
                 "bench_chosen_by": options.bench_origin,
             }
             write_json(out / "metrics.json", metrics)
-    except (StopRunError, ConfigError):
-        # Stopped, or refused, before the loop ran: nothing ran, leave nothing behind. (After
-        # it, signals are handled and a file that cannot be written keeps the rest.)
+    except BaseException:
+        # Stopped, refused or failed before the loop ran: nothing ran, leave nothing behind.
+        # (After it, signals are handled and a file that cannot be written keeps the rest.)
         if claimed and not loop_ran:
             shutil.rmtree(out, ignore_errors=True)
         raise

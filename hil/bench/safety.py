@@ -54,7 +54,7 @@ def fault_bits(overcurrent: bool, end_stop: bool) -> int:
 
 def drive_fault_cause(bits: int) -> str:
     """The drive's tripping fault bits, named."""
-    return f"the drive reports {Fault(bits) & TRIPPING!r}"
+    return f"the drive reports {(Fault(bits) & TRIPPING).describe()}"
 
 
 def overcurrent_cause(current: float, limits: Limits) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 
@@ -35,9 +35,13 @@ class SignalGuard:
         self.polled = False
         #: The name of the first signal that arrived while polled, else ``None``.
         self.requested: str | None = None
+        #: Called when a signal is recorded: it cuts short what would delay the loop's stop
+        #: (the clock's injected stall).
+        self.on_request: Callable[[], None] | None = None
 
-    def poll(self) -> None:
+    def poll(self, on_request: Callable[[], None] | None = None) -> None:
         self.polled = True
+        self.on_request = on_request
 
     def defer(self) -> None:
         self.deferred = True
@@ -52,6 +56,8 @@ class SignalGuard:
         if not self.polled:
             raise StopRunError(name)
         self.requested = self.requested or name
+        if self.on_request is not None:
+            self.on_request()
 
 
 @contextmanager

@@ -10,8 +10,12 @@ rows.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -24,9 +28,9 @@ import pyarrow.parquet as pq
 
 from drivers.registry import Registry
 from estimators.base import ESTIMATORS
-from hil.bench.batch import simulate_batch
+from hil.bench.batch import refusal, simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
-from hil.bench.signals import StopRunError, stop_on_signals
+from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
 from hil.config import ConfigError
 from hil.config.sweep import Point, Sweep
 from hil.control import CONTROLLERS
@@ -41,6 +45,63 @@ RESULTS = "results.parquet"
 CHUNKS_PER_WORKER = 4
 #: The most runs in a chunk (a batch's memory, and the work a killed worker loses).
 MAX_CHUNK = 500
+#: How long a stopped sweep waits for its workers to hand back the runs they finished (s).
+STOP_GRACE_S = 30.0
+#: How long a Dask scheduler has to answer the client's handshake (s).
+CONNECT_TIMEOUT_S = 10.0
+
+
+class _WorkerStop:
+    """A worker's stop request: set by a signal (a pool process, which the sweep's process
+    signals on Ctrl-C) or by the sweep's Dask event (``event``)."""
+
+    requested = threading.Event()
+    in_job = False
+    event: str | None = None
+
+    @classmethod
+    def handler(cls, signum: int, frame: object) -> None:
+        cls.interrupt(signal.Signals(signum).name)
+
+    @classmethod
+    def interrupt(cls, name: str = "SIGINT") -> None:
+        cls.requested.set()
+        if cls.in_job:  # cut the run short: it is not kept (see _rows_until_stopped)
+            raise StopRunError(name)
+
+    @classmethod
+    def is_set(cls) -> bool:
+        if cls.requested.is_set():
+            return True
+        if cls.event is not None:
+            from distributed import Event
+
+            if Event(cls.event).is_set():
+                cls.requested.set()
+                return True
+        return False
+
+
+def _pool_worker_start() -> None:
+    """A pool process: SIGINT and SIGTERM ask it to stop, and hand back what it finished."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _WorkerStop.handler)
+
+
+def _rows_until_stopped(points: list[Point], one: Callable[[Point], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each point's row until a stop is requested; a run the stop cut short is not kept."""
+    rows: list[dict[str, Any]] = []
+    for point in points:
+        if _WorkerStop.is_set():
+            break
+        try:
+            row = one(point)
+        except StopRunError:
+            break
+        if _WorkerStop.requested.is_set():
+            break  # the loop may have ended early on it: not a finished run
+        rows.append(row)
+    return rows
 
 
 def check_names(sweep: Sweep) -> None:
@@ -117,21 +178,47 @@ def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[st
 
 
 def run_chunk(
-    points: list[Point], analysis: bool, keep: Path | None = None, batch: bool = True
+    points: list[Point],
+    analysis: bool,
+    keep: Path | None = None,
+    batch: bool = True,
+    stop_event: str | None = None,
 ) -> list[dict[str, Any]]:
     """A chunk of points, in a worker (a pool process or a Dask worker): on the batch path
-    (:mod:`hil.bench.batch`) where it can, else one by one on the protocol loop."""
-    if not batch:
-        return [run_point(p, analysis, keep) for p in points]
-    t0 = time.perf_counter()
+    (:mod:`hil.bench.batch`) where it can, else one by one on the protocol loop.
+
+    A stop request (a signal; on Dask, the event named ``stop_event``) ends it early with the
+    rows of the runs that finished: fewer rows than points.
+    """
+    _WorkerStop.event = stop_event
+    _WorkerStop.in_job = True
     try:
-        outcomes, _stats = simulate_batch(
-            [p.scenario for p in points], [_options(p, analysis) for p in points]
-        )
-    except ConfigError:
-        return [run_point(p, analysis, keep) for p in points]  # (each point's own error row)
-    share = (time.perf_counter() - t0) / max(len(points), 1)  # a batched run's time is a share
-    return [_row(p, m, trace, share, keep) for p, (m, trace) in zip(points, outcomes, strict=True)]
+        one = functools.partial(run_point, analysis=analysis, keep=keep)
+        if not batch or _WorkerStop.is_set():
+            return _rows_until_stopped(points, one)
+        # The runs the batch path refuses go one by one, so that a stop keeps those finished.
+        alone = [p for p in points if refusal(p.scenario, _options(p, analysis)) is not None]
+        together = [p for p in points if p not in alone]
+        rows = _rows_until_stopped(alone, one)
+        if not together or _WorkerStop.is_set():
+            return rows
+        t0 = time.perf_counter()
+        try:
+            outcomes, _stats = simulate_batch(
+                [p.scenario for p in together], [_options(p, analysis) for p in together]
+            )
+        except ConfigError:
+            return rows + _rows_until_stopped(together, one)  # (each point's own error row)
+        except StopRunError:
+            return rows  # the batch's runs finish together: none had
+        if _WorkerStop.requested.is_set():
+            return rows  # a run of the batch may have been cut short
+        share = (time.perf_counter() - t0) / max(len(together), 1)  # a batched run's time is a share
+        return rows + [
+            _row(p, m, trace, share, keep) for p, (m, trace) in zip(together, outcomes, strict=True)
+        ]
+    finally:
+        _WorkerStop.in_job = False
 
 
 def done_indices(folder: Path) -> set[int]:
@@ -216,49 +303,103 @@ def execute(
     t0 = time.perf_counter()
     finished = 0
     worker_s = 0.0
-    interrupted = False
-    with stop_on_signals():
+    with stop_on_signals() as guard:
+        guard.poll()  # a signal is recorded; the executor stops its workers and hands back their runs
         try:
             job = functools.partial(run_chunk, analysis=sweep.analysis, keep=keep, batch=batch)
-            for rows in _results(chunks, job, workers, scheduler):
-                write_chunk(folder, rows)
+            for rows in _results(chunks, job, workers, scheduler, guard):
+                if rows:
+                    write_chunk(folder, rows)
                 finished += len(rows)
                 worker_s += sum(float(r.get("run_s") or 0.0) for r in rows)
                 if on_progress is not None:
                     on_progress(len(rows))
         except StopRunError:
-            interrupted = True
-    join_chunks(folder)
+            guard.requested = guard.requested or "SIGINT"
+        guard.defer()
+        join_chunks(folder)
+    interrupted = guard.requested is not None
     return SweepRun(finished, len(done), interrupted, time.perf_counter() - t0, worker_s, slots)
 
 
 def _results(
     chunks: list[list[Point]],
-    job: Callable[[list[Point]], list[dict[str, Any]]],
+    job: Callable[..., list[dict[str, Any]]],
     workers: int,
     scheduler: str | None,
+    guard: SignalGuard,
 ) -> Iterator[list[dict[str, Any]]]:
-    """Each chunk's rows as it finishes (in completion order)."""
+    """Each chunk's rows as it finishes (in completion order). After a signal (``guard``), the
+    rows each chunk finished before its worker stopped, then nothing more."""
     if not chunks:
         return
     if scheduler is not None:
-        yield from _dask(chunks, job, scheduler)
+        yield from _dask(chunks, job, scheduler, guard)
     elif workers <= 1:
+        # This process runs the points: a signal cuts its run short, as a pool worker's.
+        _WorkerStop.requested.clear()
+        guard.on_request = _WorkerStop.interrupt
         for chunk in chunks:
+            if guard.requested:
+                return
             yield job(chunk)
     else:
-        import multiprocessing
+        yield from _pool(chunks, job, workers, guard)
 
-        # spawn: a fresh interpreter per worker (a forked copy of a process with threads, such
-        # as a rerun or python-can one, is not safe).
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+
+def _pool(
+    chunks: list[list[Point]], job: Callable[..., list[dict[str, Any]]], workers: int, guard: SignalGuard
+) -> Iterator[list[dict[str, Any]]]:
+    """The chunks on a local pool. A signal is passed on to every worker, which then hands back
+    the runs it finished and takes no more."""
+    import multiprocessing
+    from concurrent.futures.process import BrokenProcessPool
+
+    # spawn: a fresh interpreter per worker (a forked copy of a process with threads, such
+    # as a rerun or python-can one, is not safe).
+    pool = ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=_pool_worker_start
+    )
+    processes = pool._processes  # the workers' PIDs, to pass a signal on to
+
+    def stop() -> None:  # in the signal handler: no locks, only signals
+        for process in list(processes.values()):
+            if process.pid is not None:
+                with contextlib.suppress(OSError):  # (it has just exited)
+                    os.kill(process.pid, signal.SIGINT)
+
+    guard.on_request = stop
+    try:
+        # The workers start while SIGINT is ignored, and keep it ignored until their own
+        # handler is in: a Ctrl-C during their start-up would kill them (a broken pool).
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
             futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        if guard.requested:
+            stop()
+        deadline: float | None = None
+        pending = set(futures)
+        while pending:
+            if guard.requested and deadline is None:
+                deadline = time.monotonic() + STOP_GRACE_S
+            timeout = 0.2 if deadline is None else max(deadline - time.monotonic(), 0.0)
             try:
-                for future in as_completed(futures):
+                for future in as_completed(pending, timeout=timeout):
+                    pending.discard(future)
                     yield future.result()
-            finally:
-                for future in futures:
-                    future.cancel()
+                    if guard.requested and deadline is None:
+                        break  # to set the deadline
+            except TimeoutError:
+                if deadline is not None and time.monotonic() >= deadline:
+                    return
+            except BrokenProcessPool:
+                if guard.requested:
+                    return
+                raise
+    finally:
+        pool.shutdown(wait=guard.requested is None, cancel_futures=True)
 
 
 def cluster_workers(scheduler: str) -> int:
@@ -286,24 +427,62 @@ def _client(scheduler: str) -> Any:
         address = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
         # A quick look first: Client() waits its whole timeout for an address with nothing on it.
         socket.create_connection((address.hostname or "127.0.0.1", address.port or 8786), timeout=3).close()
-        return Client(scheduler, timeout=10)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler: {exc}") from None
+    # Something answers, but it may not speak Dask (an HTTP server keeps the handshake waiting
+    # past Client's own timeout): the client is made in a thread, with a deadline of our own.
+    made: list[Any] = []
+    failed: list[BaseException] = []
+
+    def connect() -> None:
+        try:
+            made.append(Client(scheduler, timeout=CONNECT_TIMEOUT_S))
+        except BaseException as exc:  # handed to the caller
+            failed.append(exc)
+
+    thread = threading.Thread(target=connect, name="dask-connect", daemon=True)
+    thread.start()
+    thread.join(CONNECT_TIMEOUT_S + 2.0)
+    if made:
+        return made[0]
+    why = f"{failed[0]}" if failed else f"no Dask handshake within {CONNECT_TIMEOUT_S:g} s"
+    raise ConfigError(f"--scheduler {scheduler}: not a Dask scheduler ({why})")
 
 
 def _dask(
-    chunks: list[list[Point]], job: Callable[[list[Point]], list[dict[str, Any]]], scheduler: str
+    chunks: list[list[Point]],
+    job: Callable[..., list[dict[str, Any]]],
+    scheduler: str,
+    guard: SignalGuard,
 ) -> Iterator[list[dict[str, Any]]]:
     """The chunks on a Dask cluster: a chunk whose worker dies is run again elsewhere (Dask's
-    own rescheduling), so no run is lost."""
-    from distributed import as_completed as dask_completed
+    own rescheduling), so no run is lost. A signal sets the sweep's Dask event: each worker
+    hands back the runs it finished, and chunks not started return none."""
+    import uuid
+
+    from distributed import Event, wait
 
     client = _client(scheduler)
+    name = f"hil-sweep-stop-{uuid.uuid4().hex}"
+    stop = Event(name, client=client)
     try:
-        futures = [client.submit(job, c, pure=False, retries=2) for c in chunks]
+        futures = [client.submit(job, c, stop_event=name, pure=False, retries=2) for c in chunks]
+        pending = set(futures)
+        deadline: float | None = None
         try:
-            for future in dask_completed(futures):
-                yield future.result()
+            while pending:
+                if guard.requested and deadline is None:
+                    stop.set()  # here, not in the handler: the client's calls take locks
+                    deadline = time.monotonic() + STOP_GRACE_S
+                if deadline is not None and time.monotonic() >= deadline:
+                    return
+                try:
+                    done, _ = wait(list(pending), timeout=0.2, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    continue
+                for future in done:
+                    pending.discard(future)
+                    yield future.result()
         finally:
             client.cancel(futures)
     finally:

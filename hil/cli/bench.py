@@ -147,7 +147,7 @@ def _interruptible(start: Callable[[], T]) -> T:
     try:
         return start()
     except StopRunError as exc:
-        click.echo(f"interrupted ({exc}) before the run started", err=True)
+        click.echo(f"interrupted by {exc} before the run started", err=True)
         sys.exit(1)
 
 

@@ -126,9 +126,9 @@ def identify(
     force: bool,
 ) -> None:
     """Fit model parameters to a measured EXPERIMENT; write identified.json and a bench fragment."""
-    from hil.data.files import write_json
+    from hil.data.files import write_json, write_text
     from hil.ident.experiment import MODEL_PARAMETERS, load_experiment
-    from hil.ident.identify import bench_fragment, report_of
+    from hil.ident.identify import bench_fragment, report_of, undetermined
     from hil.ident.identify import identify as run_identify
 
     exp = load_experiment(experiment)
@@ -151,14 +151,23 @@ def identify(
         click.echo(f"  no bench fragment written; see {folder / 'identified.json'}", err=True)
         sys.exit(1)
     write_json(folder / "identified.json", report)
-    (folder / "bench-fragment.toml").write_text(bench_fragment(result))
+    vague = undetermined(result)
+    if len(vague) == len(result.parameters):
+        click.echo(
+            f"{exp.name}: the data determine none of {', '.join(vague)} (each deviation as large as its "
+            f"value); no bench fragment written; see {folder / 'identified.json'}",
+            err=True,
+        )
+        sys.exit(1)
+    write_text(folder / "bench-fragment.toml", bench_fragment(result))
     click.echo(f"{exp.name}: {result.method}, {result.message}")
     for note in exp.notes:
         click.echo(f"  note: {note}")
     for name, value in result.parameters.items():
         std = result.std[name]
         relative = 100 * std / abs(value) if value else float("nan")
-        click.echo(f"  {name:<8} {value:12.6g}  +- {std:.3g} ({relative:.2f} %)")
+        left_out = "  not determined: left out of the fragment" if name in vague else ""
+        click.echo(f"  {name:<8} {value:12.6g}  +- {std:.3g} ({relative:.2f} %){left_out}")
     for label, per_signal in report["fit_percent"].items():
         click.echo(f"  fit % {label:<8} " + ", ".join(f"{k} {v:.3f}" for k, v in per_signal.items()))
     click.echo(f"  output folder {folder}")

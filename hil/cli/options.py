@@ -117,6 +117,14 @@ def bench_option(func: F) -> F:
     )(func)
 
 
+def force_option(func: F) -> F:
+    """``--force``: replace an existing output file, if hil wrote it
+    (:func:`hil.data.files.claim_file`)."""
+    return click.option(
+        "--force", is_flag=True, help="Replace an existing output file, if it is one hil wrote."
+    )(func)
+
+
 def out_option(what: str = "Output folder") -> Callable[[F], F]:
     """``--out DIR`` and ``--force`` (an existing folder is never replaced without it)."""
 

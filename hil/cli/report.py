@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from hil.cli.options import bad_input_exits_2, main
+from hil.cli.options import bad_input_exits_2, force_option, main
 
 
 @main.command()
@@ -17,13 +17,16 @@ from hil.cli.options import bad_input_exits_2, main
     default=None,
     help="The figure, .png, .pdf or .svg (default: plot.png in the run folder).",
 )
+@force_option
 @bad_input_exits_2
-def plot(run: Path, out: Path | None) -> None:
+def plot(run: Path, out: Path | None, force: bool) -> None:
     """Plot RUN: position, speed, current and voltage against time, faults marked."""
+    from hil.data.files import claim_file
     from hil.data.report import plot_run, read_run
 
-    figure = out or run / "plot.png"
-    plot_run(read_run(run), figure)
+    loaded = read_run(run)
+    figure = claim_file(out or run / "plot.png", force, "--out")
+    plot_run(loaded, figure)
     click.echo(f"  figure {figure}")
 
 
@@ -35,14 +38,18 @@ def plot(run: Path, out: Path | None) -> None:
 @click.option(
     "--plot", "figure", type=click.Path(path_type=Path), default=None, help="Also overlay the traces here."
 )
+@force_option
 @bad_input_exits_2
-def compare(runs: tuple[Path, ...], fmt: str, figure: Path | None) -> None:
+def compare(runs: tuple[Path, ...], fmt: str, figure: Path | None, force: bool) -> None:
     """Compare RUNS: their metrics side by side (differences to the first) and, with --plot, traces."""
     from hil.config import ConfigError
+    from hil.data.files import claim_file
     from hil.data.report import comparison, format_comparison, plot_comparison, read_run
 
     if len(runs) < 2:
         raise ConfigError("compare: give two run folders or more")
+    if figure is not None:
+        claim_file(figure, force, "--plot")
     loaded = [read_run(r) for r in runs]
     click.echo(format_comparison(loaded, comparison(loaded), fmt), nl=False)
     if figure is not None:

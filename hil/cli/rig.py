@@ -9,7 +9,15 @@ import can
 import click
 
 from hil.bench.signals import StopRunError
-from hil.cli.options import POSITIVE, bad_input_exits_2, bench_option, bus_option, check_bus, main
+from hil.cli.options import (
+    POSITIVE,
+    bad_input_exits_2,
+    bench_option,
+    bus_option,
+    check_bus,
+    force_option,
+    main,
+)
 from hil.config import load_bench, load_scenario
 
 
@@ -70,13 +78,15 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
 @bench_option
 @click.option("--node", type=click.IntRange(0, 0x7FF), default=None, help="Node ID (default: [can] node_id).")
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Write here (default: stdout).")
+@force_option
 @bad_input_exits_2
-def dbc(bench_file: Path | None, node: int | None, out: Path | None) -> None:
+def dbc(bench_file: Path | None, node: int | None, out: Path | None, force: bool) -> None:
     """The drive's DBC with the frame IDs of one node, as they appear on the bus."""
     import dataclasses
 
     from drivers.can_protocol import node_database
     from hil.config.toml import ConfigError
+    from hil.data.files import claim_file, write_text
 
     config = load_bench(bench_file).can
     if node is not None:
@@ -88,10 +98,7 @@ def dbc(bench_file: Path | None, node: int | None, out: Path | None) -> None:
     if out is None:
         click.echo(text, nl=False)
         return
-    try:
-        out.write_text(text)
-    except OSError as exc:
-        raise ConfigError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    write_text(claim_file(out, force, "--out"), text)
     click.echo(
         f"node {config.node_id}: commands {config.command_id:#x}, status {config.status_id:#x} -> {out}"
     )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -54,20 +55,34 @@ def sweep(
         raise ConfigError("--workers and --scheduler: give one (the cluster has its own workers)")
     if scheduler is not None:
         cluster_workers(scheduler)  # a cluster that is not there: one line, before any folder
+    cores = os.cpu_count() or 1
+    if workers > min(len(plan.points), cores):
+        capped = min(len(plan.points), cores)
+        click.echo(
+            f"note: --workers {workers} capped at {capped} "
+            f"({len(plan.points)} points, {cores} cores: more processes would only wait)",
+            err=True,
+        )
+        workers = capped
     definition = {
         "sweep": plan.source,
         "seed": plan.seed,
         "samples": plan.samples,
         "points": len(plan.points),
         "axes": list(plan.axes),
+        "digest": plan.digest,
     }
     if resume:
-        if out is None or not (out / "sweep.json").is_file():
-            raise ConfigError(f"--resume: {out} is not a sweep folder (no sweep.json); give its --out")
+        if out is None:
+            raise ConfigError("--resume: give the sweep folder to finish with --out")
+        if not (out / "sweep.json").is_file():
+            raise ConfigError(f"--resume: {out} is not a sweep folder (no sweep.json)")
         before = json.loads((out / "sweep.json").read_text())
         if {k: before.get(k) for k in definition} != definition:
+            changed = [k for k in definition if before.get(k) != definition[k]]
             raise ConfigError(
-                f"--resume: {out} holds another sweep ({before.get('sweep')}, seed {before.get('seed')})"
+                f"--resume: {out} holds another sweep, or this one changed since "
+                f"({', '.join(changed)}: not the same); start it anew in another --out"
             )
         folder = out
     else:
@@ -95,7 +110,9 @@ def sweep(
     report["runs_per_s"] = outcome.done / outcome.wall_s if outcome.wall_s else None
     report["workers"] = outcome.workers
     report["worker_busy_fraction"] = outcome.busy_fraction
-    report["plots"] = [str(p) for p in sweep_report.plot_all(table, folder, map_bounds(plan))]
+    # An interrupted sweep's plots would show a part of it, and cost seconds after a Ctrl-C.
+    plots = [] if outcome.interrupted else sweep_report.plot_all(table, folder, map_bounds(plan))
+    report["plots"] = [str(p) for p in plots]
     write_json(folder / "summary.json", report)
     rate = report["pass_rate"]
     click.echo(

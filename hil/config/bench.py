@@ -54,7 +54,11 @@ def load_bench(path: Path | None = None) -> Bench:
         One line naming the file and the key.
     """
     path = path or default_bench_path()
-    return parse_bench(load_toml(path), path)
+    document = load_toml(path)
+    if not document:
+        # An empty file would silently run on the built-in defaults, whatever the user meant.
+        raise ConfigError(f"{path}: the bench file is empty; leave out --bench for the packaged default")
+    return parse_bench(document, path)
 
 
 def builtin_bench() -> Bench:
@@ -79,6 +83,28 @@ def check_tables(document: dict[str, Any], file: Path | str, allowed: tuple[str,
             close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(allowed)})"
             raise ConfigError(f"{file}: {key}: unknown table or key{hint}")
+
+
+def check_safety(safety: SafetyConfig, limits: Limits, file: Path | str) -> None:
+    """Every position the supervisor may command lies inside the stroke, and the soft margins
+    leave room to move.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the key.
+    """
+    lo, hi = limits.stroke_min, limits.stroke_max
+    if 2 * safety.soft_margin >= hi - lo:
+        raise ConfigError(
+            f"{file}: safety.soft_margin: {safety.soft_margin:g} m on each side leaves no stroke "
+            f"(limits {lo:g} to {hi:g} m)"
+        )
+    r = safety.retreat_position
+    if r is not None and not lo < r < hi:
+        raise ConfigError(
+            f"{file}: safety.retreat_position: {r:g} m is outside the stroke ({lo:g}, {hi:g}) m"
+        )
 
 
 def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None = None) -> Bench:
@@ -114,16 +140,19 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         if simulation.plant
         else None
     )
+    limits = validate(Limits, merged["limits"], file, "limits")
+    safety = validate(SafetyConfig, merged["safety"], file, "safety")
+    check_safety(safety, limits, file)
     return Bench(
         source=str(file),
         plant=plant,
-        limits=validate(Limits, merged["limits"], file, "limits"),
+        limits=limits,
         sensor=validate(SensorConfig, merged["sensor"], file, "sensor"),
         loop=validate(LoopConfig, merged["loop"], file, "loop"),
         estimator=validate(EstimatorConfig, merged["estimator"], file, "estimator"),
         controller=validate(ControllerConfig, merged["controller"], file, "controller", {"symbols": symbols}),
         can=validate(CanConfig, merged["can"], file, "can"),
-        safety=validate(SafetyConfig, merged["safety"], file, "safety"),
+        safety=safety,
         substeps=simulation.substeps,
         true_plant=true_plant,
     )

@@ -115,10 +115,7 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         _Header, {k: document[k] for k in ("description", "duration", "initial_state") if k in document}, file
     )
     lim = scenario_bench.limits
-    if not lim.stroke_min <= header.initial_state[0] <= lim.stroke_max:
-        raise ConfigError(
-            f"{file}: initial_state: position {header.initial_state[0]:g} m is outside the stroke"
-        )
+    _check_initial_state(file, header.initial_state, scenario_bench)
     plan = Plan()
     given = [k for k in kinds if k in document]
     for kind in given:
@@ -130,10 +127,26 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         raise ConfigError(f"{file}: moves: a scenario needs {tables}")
     if plan.open_loop and plan.moves:
         raise ConfigError(f"{file}: open_loop: a scenario is open loop or has moves, not both")
+    if not plan.moves and not plan.open_loop:
+        raise ConfigError(f"{file}: {given[0]}: has no move or step (a scenario needs at least one)")
+    for t, u in plan.open_loop:
+        if abs(u) > lim.supply_voltage:
+            raise ConfigError(
+                f"{file}: open_loop: the step at t = {t:g} s, {u:g} V, is beyond the supply "
+                f"({lim.supply_voltage:g} V)"
+            )
     plan.moves.sort(key=lambda m: m.t_start)
     plan.moves = resolve_minimum_times(plan.moves, header.initial_state, scenario_bench, file)
     faults = parse_faults(document.get("faults", []), file)
     _check_timing(file, header.duration, scenario_bench.loop.rate_hz, plan, faults)
+    criteria = validate(Criteria, document.get("criteria", {}), file, "criteria")
+    for n, check in enumerate(criteria.positions):
+        if check.t > header.duration:
+            raise ConfigError(
+                f"{file}: criteria.positions[{n}].t: {check.t:g} s is after the scenario's end "
+                f"(duration = {header.duration:g} s)"
+            )
+        check_target(file, f"criteria.positions[{n}].target", check.target, lim)
     return Scenario(
         name=name or file.stem,
         description=header.description,
@@ -144,9 +157,37 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         bench=scenario_bench,
         notes=notes(document, file),
         faults=faults,
-        criteria=validate(Criteria, document.get("criteria", {}), file, "criteria"),
+        criteria=criteria,
         source=str(file),
     )
+
+
+def _check_initial_state(file: Path, x0: tuple[float, float, float], bench: Bench) -> None:
+    """The initial state within what the actuator can be in: the position inside the stroke,
+    the speed within the supply's no-load speed (``supply / ke``), the current within what the
+    supply drives through the winding at rest or the clutch passes, whichever is more.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the bound.
+    """
+    lim, p = bench.limits, bench.simulated_plant
+    x, v, i = x0
+    if not lim.stroke_min <= x <= lim.stroke_max:
+        raise ConfigError(f"{file}: initial_state: position {x:g} m is outside the stroke")
+    v_max = lim.supply_voltage / p.ke
+    if abs(v) > v_max:
+        raise ConfigError(
+            f"{file}: initial_state: speed {v:g} m/s is beyond the no-load speed of the supply "
+            f"({v_max:.3g} m/s = supply / ke)"
+        )
+    i_max = max(lim.supply_voltage / p.R, lim.clutch_current)
+    if abs(i) > i_max:
+        raise ConfigError(
+            f"{file}: initial_state: current {i:g} A is beyond what the supply or the clutch allows "
+            f"({i_max:.3g} A)"
+        )
 
 
 class MinimumTimeFinder(Protocol):
@@ -192,6 +233,11 @@ def resolve_minimum_times(
     start = x0
     for n, m in enumerate(moves):
         if m.minimum_time:
+            if abs(m.target - start[0]) < bench.controller.arrival_tolerance:
+                raise ConfigError(
+                    f'{file}: moves[{n}].tf: "min" for a move of {abs(m.target - start[0]):g} m, '
+                    f"within the arrival tolerance: there is nothing to move"
+                )
             bound = minimum_time(bench.plant, bench.limits, start, m.target, dt, bench.substeps)
             if bound is None:
                 raise ConfigError(
@@ -214,7 +260,13 @@ def _check_timing(
             f"{file}: duration: {duration:g} s at {rate_hz:g} Hz is {periods:.3g} periods, more than "
             f"{MAX_PERIODS:,} (longer operation: hil soak)"
         )
+    dt = 1.0 / rate_hz
     for move in plan.moves:
+        if move.tf < dt - 1e-12:
+            raise ConfigError(
+                f"{file}: moves: the move to {move.target:g} m has tf = {move.tf:g} s, shorter than "
+                f"one control period ({dt:g} s)"
+            )
         if move.t_end > duration + 1e-9:
             raise ConfigError(
                 f"{file}: moves: the move to {move.target:g} m at t = {move.t_start:g} s ends at "

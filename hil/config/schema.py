@@ -46,10 +46,14 @@ class LoopConfig:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    rate_hz: Annotated[float, quantity("Hz", gt=0, le=100e3)] = 1000.0
-    spin_s: Annotated[float, quantity("s", ge=0)] = 200e-6
-    max_stall_s: Annotated[float, quantity("s", gt=0)] = 0.05
+    rate_hz: Annotated[float, quantity("Hz", ge=10.0, le=100e3)] = 1000.0
+    spin_s: Annotated[float, quantity("s", ge=0, le=0.01)] = 200e-6
+    max_stall_s: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.05
     priority: Annotated[int, Field(strict=True, ge=0, le=99)] = 0
+
+    def __post_init__(self) -> None:
+        if self.spin_s >= self.dt:
+            raise FieldError("spin_s", f"must be shorter than the period ({self.dt:g} s)")
 
     @property
     def dt(self) -> float:
@@ -73,7 +77,7 @@ class SimulationConfig:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    substeps: Annotated[int, count(ge=1)] = 20
+    substeps: Annotated[int, count(ge=1, le=1000)] = 20
     plant: dict[str, float] = field(default_factory=dict)
 
 
@@ -98,7 +102,7 @@ class EstimatorConfig:
 
     P0: Triple = (1e-8, 1e-4, 4.0)
     process_noise: Triple = (1e-12, 1e-5, 1e1)
-    measurement_noise: Annotated[float, quantity("m^2", gt=0)] | None = None
+    measurement_noise: Annotated[float, quantity("m^2", gt=0, le=1e-2)] | None = None
     initial_state: Triple | None = None
 
     def __post_init__(self) -> None:
@@ -106,6 +110,12 @@ class EstimatorConfig:
             raise FieldError("P0", "covariances must be positive")
         if min(self.process_noise) < 0:
             raise FieldError("process_noise", "intensities must not be negative")
+        if max(self.P0) > 1e6:
+            raise FieldError("P0", "covariances must be at most 1e6")
+        if max(self.process_noise) > 1e6:
+            raise FieldError("process_noise", "intensities must be at most 1e6")
+        if self.initial_state is not None and not abs(self.initial_state[0]) <= 10.0:
+            raise FieldError("initial_state", "the position must be within +-10 m")
 
 
 def _matrix(n: int) -> Any:
@@ -196,11 +206,15 @@ class ControllerConfig:
     Q: Annotated[np.ndarray, _matrix(3)]
     R: Annotated[np.ndarray, _matrix(1)]
     S: Annotated[np.ndarray, _matrix(3)]
-    hold_position_weight: Annotated[float, quantity("1/m^2", gt=0)] = 1e6
-    sdre_position_weight: Annotated[float, quantity("1/m^2", gt=0)] = 1e6
+    hold_position_weight: Annotated[float, quantity("1/m^2", gt=0, le=1e15)] = 1e6
+    sdre_position_weight: Annotated[float, quantity("1/m^2", gt=0, le=1e15)] = 1e6
     pid: Triple = (12000.0, 20000.0, 1500.0)
-    sdc_v_min: Annotated[float, quantity("m/s", gt=0)] = 1e-3
-    arrival_tolerance: Annotated[float, quantity("m", gt=0)] = 0.5e-3
+    sdc_v_min: Annotated[float, quantity("m/s", gt=0, le=1.0)] = 1e-3
+    arrival_tolerance: Annotated[float, quantity("m", gt=0, le=0.1)] = 0.5e-3
+
+    def __post_init__(self) -> None:
+        if min(self.pid) < 0:
+            raise FieldError("pid", "gains must not be negative")
 
     @property
     def weights(self) -> Weights:
@@ -247,16 +261,16 @@ class SafetyConfig:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    dropout_time: Annotated[float, quantity("s", gt=0)] = 0.02
-    spike_gate: Annotated[float, quantity("m", gt=0)] = 2e-3
-    implausible_periods: Annotated[int, count(ge=1)] = 20
-    stall_time: Annotated[float, quantity("s", gt=0)] = 0.1
-    stall_voltage_fraction: Annotated[float, quantity("1", gt=0)] = 0.3
-    stall_motion: Annotated[float, quantity("m", gt=0)] = 0.2e-3
-    soft_margin: Annotated[float, quantity("m", ge=0)] = 1e-3
+    dropout_time: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
+    spike_gate: Annotated[float, quantity("m", gt=0, le=1.0)] = 2e-3
+    implausible_periods: Annotated[int, count(ge=1, le=1_000_000)] = 20
+    stall_time: Annotated[float, quantity("s", gt=0, le=100.0)] = 0.1
+    stall_voltage_fraction: Annotated[float, quantity("1", gt=0, le=1.0)] = 0.3
+    stall_motion: Annotated[float, quantity("m", gt=0, le=0.1)] = 0.2e-3
+    soft_margin: Annotated[float, quantity("m", ge=0, le=0.1)] = 1e-3
     on_sensor_loss: Literal["brake", "retreat"] = "brake"
-    retreat_position: Annotated[float, quantity("m")] | None = None
-    retreat_tf: Annotated[float, quantity("s", gt=0)] = 1.5
+    retreat_position: Annotated[float, quantity("m", ge=-10.0, le=10.0)] | None = None
+    retreat_tf: Annotated[float, quantity("s", gt=0, le=60.0)] = 1.5
 
     def __post_init__(self) -> None:
         if self.on_sensor_loss == "retreat" and self.retreat_position is None:
@@ -363,8 +377,23 @@ class PositionCheck:
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     t: Annotated[float, quantity("s", ge=0)]
-    target: Annotated[float, quantity("m")]
-    tolerance: Annotated[float, quantity("m", gt=0)]
+    target: Annotated[float, quantity("m", ge=-10.0, le=10.0)]
+    tolerance: Annotated[float, quantity("m", gt=0, le=1.0)]
+
+
+#: The kinds of fault the supervisor detects (:mod:`hil.bench.safety`), which
+#: ``[criteria] fault_detected`` may name, and ``"any"``.
+DETECTED_FAULTS = (
+    "any",
+    "drive-fault",
+    "loop-stall",
+    "overcurrent",
+    "retreat-done",
+    "sensor-dropout",
+    "sensor-implausible",
+    "software",
+    "stall",
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -395,15 +424,27 @@ class Criteria:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    final_error_max: Annotated[float, quantity("m", gt=0)] | None = None
-    peak_current_max: Annotated[float, quantity("A", gt=0)] | None = None
-    peak_voltage_max: Annotated[float, quantity("V", gt=0)] | None = None
+    final_error_max: Annotated[float, quantity("m", gt=0, le=1.0)] | None = None
+    peak_current_max: Annotated[float, quantity("A", gt=0, le=1e4)] | None = None
+    peak_voltage_max: Annotated[float, quantity("V", gt=0, le=1e4)] | None = None
     no_overrun: Annotated[bool, Field(strict=True)] = False
     fault_detected: Annotated[str, Field(strict=True)] | None = None
-    fault_detected_within: Annotated[float, quantity("s", gt=0)] | None = None
+    fault_detected_within: Annotated[float, quantity("s", gt=0, le=1e4)] | None = None
     no_fault: Annotated[bool, Field(strict=True)] = False
     safe_state: Annotated[bool, Field(strict=True)] = False
     positions: tuple[PositionCheck, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.fault_detected is not None and self.fault_detected not in DETECTED_FAULTS:
+            raise FieldError(
+                "fault_detected",
+                f"{self.fault_detected!r} is not a kind the supervisor detects "
+                f"(one of {', '.join(DETECTED_FAULTS)})",
+            )
+        if self.fault_detected_within is not None and self.fault_detected is None:
+            raise FieldError("fault_detected_within", "needs fault_detected")
+        if self.no_fault and self.fault_detected is not None:
+            raise FieldError("no_fault", "contradicts fault_detected")
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,7 +30,11 @@ schema before anything runs, so a value the schema refuses is one line naming th
 from __future__ import annotations
 
 import copy
+import dataclasses
+import hashlib
 import itertools
+import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -46,6 +50,9 @@ from hil.config.toml import ConfigError, load_toml, validate
 
 OPTION_KEYS = ("controller.name", "estimator.name")
 MOVE_KEYS = ("moves.tf", "moves.target")
+#: The most points a sweep may have: each is parsed and held in memory before anything runs
+#: (a few kB each), and 100,000 runs take hours here.
+MAX_POINTS = 100_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,7 +63,7 @@ class Range:
 
     start: Real
     stop: Real
-    num: Annotated[int, count(ge=1)]
+    num: Annotated[int, count(ge=1, le=MAX_POINTS)]
 
     def values(self) -> list[float]:
         return np.linspace(self.start, self.stop, self.num).tolist()
@@ -100,7 +107,7 @@ class _SweepFile:
     scenario: Annotated[str, Field(strict=True)]
     bench: Annotated[str, Field(strict=True)] | None = None
     description: Annotated[str, Field(strict=True)] = ""
-    samples: Annotated[int, count(ge=1)] = 1
+    samples: Annotated[int, count(ge=1, le=MAX_POINTS)] = 1
     seed: Annotated[int, count()] = 0
     controller: Annotated[str, Field(strict=True)] = "fast-sdre"
     estimator: Annotated[str, Field(strict=True)] = "kf"
@@ -124,7 +131,8 @@ class Point:
 
 @dataclass(frozen=True)
 class Sweep:
-    """A parsed sweep: its file, axes and every point."""
+    """A parsed sweep: its file, axes and every point; ``digest`` identifies what it runs
+    (the file's settings, the base scenario and bench as resolved), for ``--resume``."""
 
     name: str
     source: str
@@ -135,6 +143,7 @@ class Sweep:
     analysis: bool
     seed: int
     samples: int
+    digest: str = ""
 
 
 def sweep_dir() -> Path:
@@ -161,13 +170,24 @@ def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
         base = load_scenario(name, base_bench)
     except ConfigError as exc:
         raise ConfigError(f"{path}: scenario: {exc}") from None
-    for table, keys in (("set", spec.set), ("grid", spec.grid), ("random", spec.random)):
+    tables = (("set", spec.set), ("grid", spec.grid), ("random", spec.random))
+    for n, (table, keys) in enumerate(tables):
         for key in keys:
             _check_key(path, table, key)
-    grid_values = {k: (v.values() if isinstance(v, Range) else list(v)) for k, v in spec.grid.items()}
-    for key, axis in grid_values.items():
-        if not axis:
+            for other, other_keys in tables[n + 1 :]:
+                if key in other_keys:
+                    raise ConfigError(f"{path}: {other}.{key}: also in [{table}]; a key is set in one table")
+    sizes = {k: (v.num if isinstance(v, Range) else len(v)) for k, v in spec.grid.items()}
+    for key, size in sizes.items():
+        if not size:
             raise ConfigError(f"{path}: grid.{key}: needs at least one value")
+    n_points = math.prod(sizes.values()) * n_samples
+    if n_points > MAX_POINTS:
+        raise ConfigError(
+            f"{path}: {n_points:,} points ({' x '.join(map(str, [*sizes.values(), n_samples]))} samples), "
+            f"more than {MAX_POINTS:,}; split the sweep"
+        )
+    grid_values = {k: (v.values() if isinstance(v, Range) else list(v)) for k, v in spec.grid.items()}
     rng = np.random.default_rng(spec.seed)
     draws = {k: d.draw(rng, n_samples) for k, d in spec.random.items()}
     bench_doc = base.bench.document()
@@ -182,6 +202,12 @@ def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
             values.update({k: v[s] for k, v in draws.items()})
             index = g * n_samples + s
             points.append(_point(path, index, values, bench_doc, scen_doc, base.name, spec))
+    settings = {
+        **{k: v for k, v in dataclasses.asdict(spec).items() if k not in ("scenario", "bench")},
+        "samples": n_samples,
+        "base": {"scenario": scen_doc, "bench": bench_doc},
+    }
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True, default=repr).encode()).hexdigest()
     return Sweep(
         name=path.stem,
         source=str(path),
@@ -192,6 +218,7 @@ def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
         analysis=spec.analysis,
         seed=spec.seed,
         samples=n_samples,
+        digest=digest,
     )
 
 
@@ -211,8 +238,6 @@ def _check_key(path: Path, table: str, key: str) -> None:
 
 
 def _criteria_table(criteria: Criteria) -> dict[str, Any]:
-    import dataclasses
-
     return {
         k: list(v) if isinstance(v, tuple) else v
         for k, v in dataclasses.asdict(criteria).items()

@@ -108,9 +108,21 @@ def key_path(prefix: str, loc: tuple[int | str, ...]) -> str:
     return name
 
 
+#: pydantic's errors for a value of the wrong kind (a table where a list was expected, ...).
+_WRONG_KIND = ("tuple_type", "list_type", "dict_type", "dataclass_type", "dataclass_args_type", "model_type")
+
+
 def describe(exc: ValidationError, cls: type, file: Path | str, prefix: str = "") -> str:
     """The first error of ``exc`` as one line, ``FILE: KEY: MESSAGE``."""
-    err = exc.errors(include_url=False)[0]
+    errors = exc.errors(include_url=False)
+    err = errors[0]
+    if err["type"] in _WRONG_KIND:
+        # A union (a list or a {start, stop, num} table): the branch that took the value
+        # errs deeper; name its problem, not the other branch's "must be a list".
+        at = tuple(err["loc"])[:-1]  # (its last part is the branch's tag)
+        deeper = [e for e in errors[1:] if len(e["loc"]) > len(at) + 1 and tuple(e["loc"])[: len(at)] == at]
+        if deeper:
+            err = {**deeper[0], "loc": (*at, *tuple(deeper[0]["loc"])[len(at) + 1 :])}  # (less the tag)
     loc = tuple(err["loc"])
     if err["type"] == "missing" and loc and isinstance(loc[-1], int) and isinstance(err.get("input"), list):
         # A fixed-length list one short: name the list, not its missing entry.

@@ -41,6 +41,98 @@ def claim_folder(path: Path, force: bool) -> Path:
     return path
 
 
+#: Written into every figure hil saves (``savefig(metadata=FIGURE_METADATA)``): PNG, PDF and
+#: SVG keep it, and it marks the file as one ``--force`` may replace.
+FIGURE_METADATA = {"Creator": "hil"}
+
+
+def _figure_is_ours(data: bytes) -> bool:
+    return (
+        b"tEXtCreator\x00hil" in data  # PNG's text chunk
+        or b"/Creator (hil" in data  # PDF's information dictionary
+        or b"<dc:title>hil</dc:title>" in data  # SVG's Dublin Core metadata
+    )
+
+
+#: How each kind of file hil writes outside a run folder shows that hil wrote it.
+_OURS = {
+    ".png": _figure_is_ours,
+    ".pdf": _figure_is_ours,
+    ".svg": _figure_is_ours,
+    ".dbc": lambda data: data.startswith(b'VERSION "hil '),
+    # A rerun recording whose store info names the application "hil".
+    ".rrd": lambda data: data.startswith(b"RRF2") and b"\n\x03hil" in data[:4096],
+}
+
+
+def claim_file(path: Path, force: bool, option: str) -> Path:
+    """Check that ``path`` may be written: a new file, or (with ``force``) one hil wrote that no
+    run folder holds. The same rule as :func:`claim_folder`, for single files.
+
+    Parameters
+    ----------
+    path : Path
+        The file to write.
+    force : bool
+        Whether ``--force`` was given.
+    option : str
+        The option that named it, for the message (``"--plot"``).
+
+    Raises
+    ------
+    ConfigError
+        The file exists (without ``force``), is not hil's, belongs to a run folder, or its
+        folder does not exist.
+    """
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise ConfigError(f"{option} {path}: no folder {path.parent}")
+    if not path.exists():
+        return path
+    if not force:
+        raise ConfigError(f"{option} {path}: already exists; give another name, or --force to replace it")
+    if (path.parent / PROVENANCE).is_file() and path.suffix == ".rrd":
+        raise ConfigError(
+            f"{option} {path}: belongs to the run folder {path.parent}; --force replaces a whole run "
+            "folder with --out, not its files"
+        )
+    is_ours = _OURS.get(path.suffix.lower())
+    try:
+        ours = is_ours is not None and is_ours(path.read_bytes())
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot read: {exc.strerror or exc}") from None
+    if not ours:
+        raise ConfigError(f"{option} {path}: not a file hil wrote; --force replaces only those")
+    return path
+
+
+def save_figure(fig: Any, out: Path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure whole or not at all, marked as hil's (:data:`FIGURE_METADATA`),
+    and close it.
+
+    Raises
+    ------
+    ConfigError
+        Not a .png, .pdf or .svg name, or the file cannot be written.
+    """
+    import matplotlib.pyplot as plt
+
+    try:
+        if out.suffix.lower() not in (".png", ".pdf", ".svg"):
+            raise ConfigError(f"{out}: a figure is a .png, .pdf or .svg file")
+        tmp = out.with_name(out.name + ".tmp" + out.suffix)
+        try:
+            fig.savefig(tmp, dpi=dpi, metadata=FIGURE_METADATA)
+            tmp.replace(out)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise ConfigError(f"{out}: cannot write: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+    return out
+
+
 def check_free_space(folder: Path, needed_bytes: float) -> None:
     """Refuse to start a run whose outputs the filesystem cannot hold.
 

@@ -31,7 +31,7 @@ class LoopResult:
     longest_stall_s : float
         The latest tick (s).
     reason : str
-        ``"completed"``, ``"safe stop: ..."``, ``"interrupted (...)"``, ``"drive fault: ..."``
+        ``"completed"``, ``"safe stop: ..."``, ``"interrupted by SIGINT"``, ``"drive fault: ..."``
         or ``"error: ..."``.
     faults : list of str
         Detected faults, one line each.

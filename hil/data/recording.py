@@ -108,6 +108,14 @@ def check_viewer_url(url: str) -> None:
         raise ConfigError(f"--connect {url}: {exc}") from None
     if not url.startswith(VIEWER_SCHEMES) or not parts.hostname:
         raise ConfigError(f"--connect {url}: not a viewer URL (rerun+http://HOST:PORT/proxy)")
+    import socket
+
+    # rerun itself retries a viewer that is not there for the whole run, printing warnings.
+    port = parts.port or (443 if url.startswith("rerun+https") else 80)
+    try:
+        socket.create_connection((parts.hostname, port), timeout=2).close()
+    except OSError as exc:
+        raise ConfigError(f"--connect {url}: no viewer answers at {parts.hostname}:{port} ({exc})") from None
 
 
 def open_recording(

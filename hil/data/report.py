@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from hil.config import ConfigError
+from hil.data.files import save_figure
 from hil.data.trace import read_trace_csv
 
 #: Figures a comparison lists: (label, key path in metrics.json, unit, scale to the unit).
@@ -114,23 +115,6 @@ def _figure(rows: int) -> tuple[Any, Any]:
     return fig, np.atleast_1d(axes)
 
 
-def _save(fig: Any, out: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    if out.suffix.lower() not in (".png", ".pdf", ".svg"):
-        plt.close(fig)
-        raise ConfigError(f"--out {out}: a .png, .pdf or .svg file")
-    tmp = out.with_name(out.name + ".tmp" + out.suffix)
-    try:
-        fig.savefig(tmp, dpi=110)
-        tmp.replace(out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"{out}: cannot write: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
-
-
 #: The panels of a run's figure: (title, unit, scale, [(column, label, style)]).
 PANELS = (
     ("position", "mm", 1e3, [("x", "plant", "-"), ("x_meas", "measured", ":"), ("x_hat", "estimate", "--"),
@@ -162,7 +146,7 @@ def plot_run(run: Run, out: Path) -> None:
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(caption(run.metrics), fontsize=8, wrap=True)
     fig.tight_layout()
-    _save(fig, out)
+    save_figure(fig, out)
 
 
 def plot_comparison(runs: list[Run], out: Path) -> None:
@@ -182,7 +166,7 @@ def plot_comparison(runs: list[Run], out: Path) -> None:
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("; ".join(r.metrics["scenario"] for r in runs), fontsize=8)
     fig.tight_layout()
-    _save(fig, out)
+    save_figure(fig, out)
 
 
 def comparison(runs: list[Run]) -> list[dict[str, Any]]:

@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from hil.data.files import save_figure
+
 #: Metrics summarised by percentiles, with their units.
 MAIN_METRICS = {
     "final_position_error_m": "m",
@@ -79,14 +81,8 @@ def _figure(n: int = 1) -> tuple[Any, Any]:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    tmp.replace(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_histograms(table: pa.Table, folder: Path) -> Path:

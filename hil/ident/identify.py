@@ -17,6 +17,7 @@ Two methods:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,12 +295,22 @@ def report_of(exp: Experiment, result: Identified, holdout: Experiment | None = 
     return report
 
 
+def undetermined(result: Identified) -> list[str]:
+    """The parameters the data do not determine: a standard deviation as large as the value."""
+    return [n for n, v in result.parameters.items() if not result.std.get(n, math.inf) < abs(v)]
+
+
 def bench_fragment(result: Identified) -> str:
-    """A ``bench.toml`` fragment with the identified plant parameters, to paste."""
+    """A ``bench.toml`` fragment with the identified plant parameters, to paste; those the data
+    do not determine (:func:`undetermined`) only as comments, never as values."""
     from drivers.plant import PlantParams
 
+    vague = undetermined(result)
     lines = [f"# identified by hil identify ({result.method}); std in comments", "[plant]"]
     for name, value in result.parameters.items():
         line = f"{name} = {value:.6g}  # +- {result.std.get(name, float('nan')):.3g}"
-        lines.append(line if name in PlantParams.names() else f"# {line}  (not a bench parameter)")
+        if name in vague:
+            lines.append(f"# {line}  (not determined by the data: left out)")
+        else:
+            lines.append(line if name in PlantParams.names() else f"# {line}  (not a bench parameter)")
     return "\n".join(lines) + "\n"

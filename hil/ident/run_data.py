@@ -8,11 +8,14 @@ and the data are cleaned as a run leaves them:
   are left out or filled;
 - periods the loop skipped after a stall (``t`` jumps), and the jittered time stamps of a CAN
   log, are resampled onto the control grid: the command held (zero-order hold, as the drive
-  applied it), position and current interpolated linearly. The experiment's notes say so.
+  applied it), position and current interpolated linearly. The experiment's notes say so;
+- a run that detected a fault (and braked: the model has no brake) or had one injected is used
+  only up to the first of them, as its ``metrics.json`` records; the notes say so.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +57,7 @@ def experiment_from_run(path: Path) -> Experiment:
         t, u, x, i = _from_trace(path, notes)
     else:
         t, u, x, i = _from_can_log(path, bench, notes)
+    t, u, x, i = _before_faults(path, folder, t, u, x, i, notes)
     t, u, x, i = _on_grid(path, t, u, x, i, dt, notes)
     model = {n: float(getattr(bench.plant, n)) for n in MODEL_PARAMETERS if hasattr(bench.plant, n)}
     model["offset"] = 0.0
@@ -75,6 +79,51 @@ def experiment_from_run(path: Path) -> Experiment:
         limits=bench.limits,
         substeps=bench.substeps,
     )
+
+
+#: The least data a fit is made from (s): a few mechanical time constants (M / beta = 0.18 s).
+MIN_SPAN_S = 0.5
+
+
+def _before_faults(
+    path: Path,
+    folder: Path,
+    t: np.ndarray,
+    u: np.ndarray,
+    x: np.ndarray,
+    i: np.ndarray | None,
+    notes: list[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The data before the run's first detected or injected fault (``metrics.json``): after it
+    the drive braked, or the plant or sensor was not the model's.
+
+    Raises
+    ------
+    ConfigError
+        Too little data before the fault.
+    """
+    metrics = folder / "metrics.json"
+    if not metrics.is_file():
+        return t, u, x, i
+    try:
+        safety = json.loads(metrics.read_text()).get("safety") or {}
+        starts = [(float(e["t"]), f"detected {e['kind']}") for e in safety.get("events", [])]
+        starts += [(float(e["t"]), f"injected {e['kind']}") for e in safety.get("injected", [])]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ConfigError(f"{metrics}: not the metrics of a run: {exc}") from None
+    if not starts:
+        return t, u, x, i
+    when, what = min(starts)
+    keep = t < when
+    if t[keep].size == 0 or t[keep][-1] - t[0] < MIN_SPAN_S:
+        raise ConfigError(
+            f"{path}: only {max(when - t[0], 0.0):.3g} s of data before the {what} fault at {when:g} s; "
+            f"a fit needs {MIN_SPAN_S:g} s of fault-free data"
+        )
+    notes.append(
+        f"used up to {when:g} s only: the run {what} there (after it, the drive braked or the plant changed)"
+    )
+    return t[keep], u[keep], x[keep], None if i is None else i[keep]
 
 
 def _bench_beside(folder: Path) -> tuple[Bench, str]:

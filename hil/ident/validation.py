@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.plant import Limits, PlantIntegrator
+from hil.data.files import save_figure
 from hil.ident.experiment import Experiment
 
 
@@ -162,5 +163,4 @@ def plot_validation(png: Path, exp: Experiment, sim: Simulated, scores: dict[str
     np.atleast_1d(axes)[-1].set_xlabel("time (s)")
     fig.suptitle(f"{exp.name}: {exp.description}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    save_figure(fig, png)

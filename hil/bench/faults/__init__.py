@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, cast
 
@@ -136,6 +137,8 @@ class FaultInjector:
         The simulated plant, for plant faults.
     seed : int
         Seed of the faults' random draws.
+    end : float
+        The run's end (s): an injected stall lasts at most until then.
 
     Raises
     ------
@@ -143,13 +146,20 @@ class FaultInjector:
         Plant faults without a simulated plant.
     """
 
-    def __init__(self, events: tuple[FaultEvent, ...], plant: PlantHandle | None, seed: int = 7) -> None:
+    def __init__(
+        self,
+        events: tuple[FaultEvent, ...],
+        plant: PlantHandle | None,
+        seed: int = 7,
+        end: float = math.inf,
+    ) -> None:
         self.kinds = {e.kind: cast(type[FaultKind], FAULT_KINDS.get(e.kind)) for e in events}
         if plant is None and any(k.category == "plant" for k in self.kinds.values()):
             raise ValueError(
                 "plant faults need the simulated plant (--drive sim, or --drive can on a virtual bus)"
             )
         self.events = [Active(e) for e in events]
+        self.end = end
         self.plant = plant
         self._nominal = (plant.params, plant.limits) if plant is not None else None
         self.rng = np.random.default_rng(seed)
@@ -243,8 +253,10 @@ class FaultyDrive:
         m = self.inner.read()
         inj = self.injector
         position = self._truth.true_state()[0] if self._truth is not None else m.position
-        for a in inj.update(self._clock.now(), position):
-            lost = inj.kinds[a.event.kind].stall(a.event.params)
+        now = self._clock.now()
+        for a in inj.update(now, position):
+            # Bounded by the run: the simulated plant is integrated through the lost time.
+            lost = min(inj.kinds[a.event.kind].stall(a.event.params), max(inj.end - now, 0.0))
             if lost:
                 self._clock.sleep(lost)  # the read blocks: the loop stalls
         self._history.append(m)

@@ -14,7 +14,7 @@ from hil.config import FAULT_KINDS
 @FAULT_KINDS.register("load-step", "an external force (N) opposing +x")
 class LoadStep(FaultKind):
     category = "plant"
-    Params = parameters("load-step", force=Annotated[float, quantity("N")])
+    Params = parameters("load-step", force=Annotated[float, quantity("N", ge=-1e4, le=1e4)])
 
     @staticmethod
     def plant(params: dict[str, float], change: PlantChange) -> None:
@@ -24,7 +24,7 @@ class LoadStep(FaultKind):
 @FAULT_KINDS.register("friction-increase", "Fc, Fm and beta times factor")
 class FrictionIncrease(FaultKind):
     category = "plant"
-    Params = parameters("friction-increase", factor=Annotated[float, quantity("1", ge=0)])
+    Params = parameters("friction-increase", factor=Annotated[float, quantity("1", ge=0, le=1e3)])
 
     @staticmethod
     def plant(params: dict[str, float], change: PlantChange) -> None:
@@ -35,7 +35,7 @@ class FrictionIncrease(FaultKind):
 @FAULT_KINDS.register("end-stop-early", "an obstruction at position (m)")
 class EndStopEarly(FaultKind):
     category = "plant"
-    Params = parameters("end-stop-early", position=Annotated[float, quantity("m")])
+    Params = parameters("end-stop-early", position=Annotated[float, quantity("m", ge=-10.0, le=10.0)])
 
     @staticmethod
     def plant(params: dict[str, float], change: PlantChange) -> None:
@@ -47,7 +47,7 @@ class EndStopEarly(FaultKind):
 @FAULT_KINDS.register("clutch-release", "the slip clutch slips above current (A)")
 class ClutchRelease(FaultKind):
     category = "plant"
-    Params = parameters("clutch-release", current=Annotated[float, quantity("A", ge=0)])
+    Params = parameters("clutch-release", current=Annotated[float, quantity("A", ge=0, le=1e3)])
 
     @staticmethod
     def plant(params: dict[str, float], change: PlantChange) -> None:
@@ -57,7 +57,7 @@ class ClutchRelease(FaultKind):
 @FAULT_KINDS.register("supply-sag", "the supply drops to voltage (V); below 60 % undervoltage")
 class SupplySag(FaultKind):
     category = "plant"
-    Params = parameters("supply-sag", voltage=Annotated[float, quantity("V", ge=0)])
+    Params = parameters("supply-sag", voltage=Annotated[float, quantity("V", ge=0, le=1e3)])
 
     @staticmethod
     def plant(params: dict[str, float], change: PlantChange) -> None:

@@ -25,7 +25,7 @@ class SensorStuck(FaultKind):
 @FAULT_KINDS.register("sensor-bias", "a constant offset (value, m)")
 class SensorBias(FaultKind):
     category = "sensor"
-    Params = parameters("sensor-bias", value=Annotated[float, quantity("m")])
+    Params = parameters("sensor-bias", value=Annotated[float, quantity("m", ge=-1.0, le=1.0)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
@@ -35,7 +35,7 @@ class SensorBias(FaultKind):
 @FAULT_KINDS.register("sensor-drift", "an offset growing at rate (m/s) from the fault's start")
 class SensorDrift(FaultKind):
     category = "sensor"
-    Params = parameters("sensor-drift", rate=Annotated[float, quantity("m/s")])
+    Params = parameters("sensor-drift", rate=Annotated[float, quantity("m/s", ge=-1.0, le=1.0)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
@@ -45,7 +45,7 @@ class SensorDrift(FaultKind):
 @FAULT_KINDS.register("sensor-noise", "extra white noise (std, m)")
 class SensorNoise(FaultKind):
     category = "sensor"
-    Params = parameters("sensor-noise", std=Annotated[float, quantity("m", ge=0)])
+    Params = parameters("sensor-noise", std=Annotated[float, quantity("m", ge=0, le=0.1)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:
@@ -57,7 +57,7 @@ class SensorSpikes(FaultKind):
     category = "sensor"
     Params = parameters(
         "sensor-spikes",
-        amplitude=Annotated[float, quantity("m", ge=0)],
+        amplitude=Annotated[float, quantity("m", ge=0, le=1.0)],
         probability=(Annotated[float, quantity("1", ge=0, le=1)], 0.05),
     )
 
@@ -72,7 +72,7 @@ class SensorSpikes(FaultKind):
 @FAULT_KINDS.register("sensor-quantisation", "a coarser resolution (step, m)")
 class SensorQuantisation(FaultKind):
     category = "sensor"
-    Params = parameters("sensor-quantisation", step=Annotated[float, quantity("m", ge=0)])
+    Params = parameters("sensor-quantisation", step=Annotated[float, quantity("m", ge=0, le=0.1)])
 
     @staticmethod
     def position(z: float, active: Active, m: Measurement, rng: np.random.Generator) -> float:

@@ -14,7 +14,7 @@ from hil.config import FAULT_KINDS
 @FAULT_KINDS.register("measurement-delay", "every sample arrives delay (s) old")
 class MeasurementDelay(FaultKind):
     category = "timing"
-    Params = parameters("measurement-delay", delay=Annotated[float, quantity("s", ge=0)])
+    Params = parameters("measurement-delay", delay=Annotated[float, quantity("s", ge=0, le=1.0)])
 
     @staticmethod
     def delay(params: dict[str, float], rng: np.random.Generator) -> float:
@@ -24,7 +24,7 @@ class MeasurementDelay(FaultKind):
 @FAULT_KINDS.register("measurement-jitter", "samples up to jitter (s) old, uniformly")
 class MeasurementJitter(FaultKind):
     category = "timing"
-    Params = parameters("measurement-jitter", jitter=Annotated[float, quantity("s", ge=0)])
+    Params = parameters("measurement-jitter", jitter=Annotated[float, quantity("s", ge=0, le=1.0)])
 
     @staticmethod
     def delay(params: dict[str, float], rng: np.random.Generator) -> float:
@@ -37,7 +37,7 @@ class StatusLate(FaultKind):
     Params = parameters(
         "status-late",
         probability=Annotated[float, quantity("1", ge=0, le=1)],
-        delay=Annotated[float, quantity("s", ge=0)],
+        delay=Annotated[float, quantity("s", ge=0, le=1.0)],
     )
 
     @staticmethod
@@ -68,7 +68,7 @@ class SensorDropout(FaultKind):
 @FAULT_KINDS.register("loop-stall", "the loop loses stall (s) once, as a blocking call or the OS would")
 class LoopStall(FaultKind):
     category = "timing"
-    Params = parameters("loop-stall", stall=Annotated[float, quantity("s", gt=0)])
+    Params = parameters("loop-stall", stall=Annotated[float, quantity("s", gt=0, le=3600.0)])
 
     @staticmethod
     def stall(params: dict[str, float]) -> float:
