@@ -47,7 +47,7 @@ BAD_BENCHES = [
     ('R = ["1/R"]', "R = [0.0]", "R must be symmetric positive definite"),
     ('R = ["1/R"]', "R = [-2.0]", "R must be symmetric positive definite"),
     ("kf = 0.02 ", "kf = 0.0 ", "not controllable"),
-    ("rate_hz = 1000.0", "rate_hz = 0", "loop.rate_hz: must be positive"),
+    ("rate_hz = 1000.0", "rate_hz = 0", "loop.rate_hz: must be at least 10"),
     ("[loop]", "[loop\n", "not valid TOML"),
     ('Q = [0, "beta", "R"]', 'Q = [0, "gamma", "R"]', "unknown symbol 'gamma'"),
     ("S = [1e9, 1e6, 0]", "S = [1e9, 1e6]", "controller.S: must be 3 rows of 3 numbers"),

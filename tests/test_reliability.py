@@ -1,0 +1,437 @@
+"""Nothing hangs, nothing is overwritten, no input is taken on faith (issue 16).
+
+Each row of the issue has a test here that reproduces it: bad inputs that used to run, stalls
+that used to hang, sweeps that ignored Ctrl-C, files replaced without ``--force``, fits on
+faulted data. Signals are real signals sent to real processes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import time
+import tomllib
+import typing
+from pathlib import Path
+
+import annotated_types
+import pyarrow.parquet as pq
+import pytest
+import tomli_w
+from helpers import HIL, HIL_ENV, ROOT, hil_process, wait_for_rows
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.data.trace import read_trace_csv
+
+BENCH = (ROOT / "bench.toml").read_text()
+MOVE = "[limits]\nsupply_voltage = 100.0\n[[moves]]\ntarget = 0.05\ntf = 0.8\n"
+
+
+def hil(*args: str, cwd: Path, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*HIL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=HIL_ENV
+    )
+
+
+def assert_refused(r: subprocess.CompletedProcess[str], message: str) -> None:
+    """One line naming the problem, exit status 2, never a traceback."""
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert message in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+BAD_BENCH_VALUES = [
+    ("supply_voltage = 24.0", "supply_voltage = 1e12", "limits.supply_voltage: must be at most"),
+    ("latency = 0.0 ", "latency = 1e6 ", "sensor.latency: must be at most"),
+    (
+        "stall_voltage_fraction = 0.3",
+        "stall_voltage_fraction = 2.0",
+        "stall_voltage_fraction: must be at most",
+    ),
+    ("rate_hz = 1000.0", "rate_hz = 0.37", "loop.rate_hz: must be at least"),
+    (
+        'on_sensor_loss = "brake"',
+        'on_sensor_loss = "retreat"\nretreat_position = 5.0',
+        "safety.retreat_position: 5 m is outside the stroke",
+    ),
+    ("soft_margin = 1e-3", "soft_margin = 0.09", "safety.soft_margin"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), BAD_BENCH_VALUES)
+def test_a_non_physical_bench_value_is_refused_and_leaves_no_folder(tmp_path, old, new, message):
+    assert old in BENCH
+    bench = tmp_path / "bench.toml"
+    bench.write_text(BENCH.replace(old, new, 1))
+    r = hil("run", "paper-tf2", "--bench", str(bench), "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert_refused(r, message)
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_empty_bench_file_is_refused(tmp_path):
+    (tmp_path / "empty.toml").write_text("# nothing\n")
+    r = hil("run", "paper-tf2", "--bench", "empty.toml", cwd=tmp_path)
+    assert_refused(r, "the bench file is empty")
+
+
+BAD_SCENARIOS = [
+    ("initial_state = [0.1, 1e6, 0.0]\n" + MOVE, "initial_state: speed 1e+06 m/s is beyond"),
+    ("initial_state = [0.1, 0.0, 1e4]\n" + MOVE, "initial_state: current 10000 A is beyond"),
+    ("[open_loop]\nvoltage = 1e6\n", "open_loop: the step at t = 0 s, 1e+06 V, is beyond the supply"),
+    ("[[moves]]\ntarget = 0.05\ntf = 1e-9\n", "shorter than one control period"),
+    ('initial_state = [0.1, 0.0, 0.0]\n[[moves]]\ntarget = 0.1\ntf = "min"\n', "nothing to move"),
+    ("moves = []\n", "moves: has no move or step"),
+    (MOVE + '[criteria]\nfault_detected = "sensor-explode"\n', "'sensor-explode' is not a kind"),
+    (
+        MOVE + "[criteria]\npositions = [{t = 50.0, target = 0.05, tolerance = 1e-3}]\n",
+        "criteria.positions[0].t: 50 s is after the scenario's end",
+    ),
+    (MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 1e9\n', "faults[0].stall: must be at most"),
+    (MOVE + "[criteria]\nfault_detected_within = 0.1\n", "fault_detected_within: needs fault_detected"),
+]
+
+
+@pytest.mark.parametrize(("body", "message"), BAD_SCENARIOS)
+def test_a_scenario_that_cannot_be_run_or_checked_is_refused(tmp_path, body, message):
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 1.0\n" + body)
+    r = hil("run", str(path), "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert_refused(r, message)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_retreat_outside_the_stroke_is_refused_in_a_scenario(tmp_path):
+    text = (ROOT / "scenarios" / "passing-car-sensor-dropout.toml").read_text()
+    assert "retreat_position = " in text
+    lines = [
+        "retreat_position = 5.0" if line.startswith("retreat_position") else line
+        for line in text.splitlines()
+    ]
+    path = tmp_path / "s.toml"
+    path.write_text("\n".join(lines) + "\n")
+    assert_refused(hil("run", str(path), cwd=tmp_path), "retreat_position: 5 m is outside the stroke")
+
+
+def test_an_injected_stall_is_bounded_by_the_run(tmp_path):
+    """A stall of 3000 s in a 1 s move used to integrate 3000 s of plant: now the run ends on
+    time, with the stall detected and every file complete."""
+    path = tmp_path / "stall.toml"
+    path.write_text("duration = 1.0\n" + MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 3000.0\n')
+    out = tmp_path / "run"
+    r = hil("run", str(path), "--out", str(out), cwd=tmp_path, timeout=60)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [e["kind"] for e in metrics["safety"]["events"]] == ["loop-stall"]
+    tr = read_trace_csv(out / "trace.csv")
+    assert len(tr["t"]) == metrics["loop"]["steps"] + 1 and tr["t"][-1] == pytest.approx(1.0)
+    assert tr["u"][-1] == 0.0
+
+
+def test_a_signal_ends_a_real_time_stall_at_once(tmp_path):
+    """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short."""
+    path = tmp_path / "stall.toml"
+    path.write_text("duration = 30.0\n" + MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 3000.0\n')
+    out = tmp_path / "run"
+    proc = hil_process("run", str(path), "--realtime", "--out", str(out), cwd=tmp_path)
+    wait_for_rows(out, size=100, timeout=120)  # the loop runs; the stall starts at 0.3 s
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    waited = time.monotonic() - t0
+    assert proc.returncode == 1 and "Traceback" not in stderr, stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["end_reason"] == "interrupted by SIGINT"
+    assert metrics["loop"]["steps"] < 10_000  # it did not sleep on to the end
+    tr = read_trace_csv(out / "trace.csv")
+    assert len(tr["t"]) == metrics["loop"]["steps"] + 1 and tr["u"][-1] == 0.0
+    assert waited < 15.0  # about a second here: the outputs are written, not the analysis
+
+
+SWEEP = """scenario = "paper-tf2"
+controller = "sdre"
+[set]
+duration = 1.2
+[grid]
+"moves.tf" = {start = 0.9, stop = 1.1, num = 12}
+"""
+
+
+def test_ctrl_c_stops_a_sweep_with_workers_and_resume_always_makes_progress(tmp_path):
+    """SIGINT used to leave the workers running and throw away what they had done: now each
+    round of Ctrl-C and --resume keeps every run that finished, and the sweep completes."""
+    spec = tmp_path / "s.toml"
+    spec.write_text(SWEEP)
+    out = tmp_path / "sweep"
+    counts = []
+    for round_ in range(12):
+        args = ["sweep", str(spec), "--workers", "2", "--out", str(out), *(["--resume"] if round_ else [])]
+        proc = hil_process(*args, cwd=tmp_path)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        if proc.poll() is not None:
+            proc.communicate()
+            break
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+        assert time.monotonic() - t0 < 10.0, stderr  # about 2 s here, most of it writing the summary
+        assert "Traceback" not in stderr, stderr
+        rows = pq.read_table(out / "results.parquet").num_rows if (out / "results.parquet").exists() else 0
+        counts.append(rows)
+        if rows == 12:
+            break  # the signal came after the last run had finished, while the summary was written
+        assert proc.returncode == 1 and (round_ == 0 or rows > counts[-2]), (counts, stderr)
+    table = pq.read_table(out / "results.parquet")
+    assert sorted(table.column("index").to_pylist()) == list(range(12))
+    assert len(counts) >= 1  # it was interrupted at least once
+    assert not [p for p in _children_of_sweeps()]  # no worker left behind
+
+
+def _children_of_sweeps() -> list[str]:
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
+    return [line for line in ps if "multiprocessing.spawn" in line and "hil" in line]
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ("samples = 1000000000\n", "samples: must be at most"),
+        (
+            '[grid]\n"moves.tf" = {start = 0.5, stop = 1.0, num = 10000000}\n',
+            "grid.moves.tf.num: must be at most",
+        ),
+        (
+            '[grid]\n"moves.tf" = {start = 0.5, stop = 1.0, num = 0}\n',
+            "grid.moves.tf.num: must be at least 1",
+        ),
+        (
+            '[grid]\n"moves.tf" = {start = 0.5, stop = 1.0, num = 1000}\n'
+            '"limits.supply_voltage" = {start = 50.0, stop = 100.0, num = 1000}\n',
+            "1,000,000 points",
+        ),
+        (
+            '[grid]\n"moves.tf" = [1.0, 1.5]\n[random]\n"moves.tf" = {uniform = [1.0, 1.5]}\n',
+            "also in [grid]",
+        ),
+        ('[set]\n"moves.tf" = 1.2\n[grid]\n"moves.tf" = [1.0, 1.5]\n', "grid.moves.tf: also in [set]"),
+    ],
+)
+def test_a_sweep_that_means_two_things_or_is_too_big_is_refused(tmp_path, body, message):
+    spec = tmp_path / "s.toml"
+    spec.write_text('scenario = "paper-tf2"\n' + body)
+    t0 = time.monotonic()
+    r = hil("sweep", str(spec), "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert_refused(r, message)
+    assert time.monotonic() - t0 < 30 and not (tmp_path / "out").exists()
+
+
+def test_resume_of_an_edited_sweep_is_refused(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text('scenario = "paper-tf2"\n[grid]\n"moves.tf" = [0.8, 1.0]\n')
+    out = tmp_path / "out"
+    assert hil("sweep", str(spec), "--out", str(out), cwd=tmp_path).returncode == 0
+    spec.write_text('scenario = "paper-tf2"\n[grid]\n"moves.tf" = [0.85, 1.0]\n')
+    r = hil("sweep", str(spec), "--out", str(out), "--resume", cwd=tmp_path)
+    assert_refused(r, "this one changed since (digest")
+    assert_refused(hil("sweep", str(spec), "--resume", cwd=tmp_path), "--resume: give the sweep folder")
+
+
+def test_workers_are_capped_at_the_points_and_cores_and_said_so(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text('scenario = "paper-tf2"\n[grid]\n"moves.tf" = [0.8, 1.0, 1.2]\n')
+    r = hil("sweep", str(spec), "--workers", "10000", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "--workers 10000 capped at" in r.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert 1 <= summary["workers"] <= 3
+
+
+def test_a_scheduler_that_is_not_dask_is_one_line_within_seconds(tmp_path):
+    import http.server
+    import threading
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        t0 = time.monotonic()
+        r = hil(
+            "sweep", "feasibility-map", "--scheduler", f"tcp://127.0.0.1:{server.server_port}", cwd=tmp_path
+        )
+        assert_refused(r, "not a Dask scheduler")
+        assert time.monotonic() - t0 < 40
+    finally:
+        server.shutdown()
+
+
+@pytest.fixture(scope="module")
+def a_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "run"
+    r = hil("run", "paper-tf2", "--out", str(out), cwd=out.parent)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_no_output_file_is_replaced_without_force(tmp_path, a_run):
+    existing = tmp_path / "mine.png"
+    existing.write_bytes(b"a user's own file")
+    other = tmp_path / "other.rrd"
+    other.write_bytes(b"not a recording")
+    for args, option in (
+        (("run", "paper-tf2", "--rrd", str(other)), "--rrd"),
+        (("dbc", "--out", str(existing)), "--out"),
+        (("plot", str(a_run), "--out", str(existing)), "--out"),
+        (("compare", str(a_run), str(a_run), "--plot", str(existing)), "--plot"),
+    ):
+        assert_refused(hil(*args, cwd=tmp_path), f"{option} ")
+        assert_refused(hil(*args, "--force", cwd=tmp_path), "not a file hil wrote")
+    assert existing.read_bytes() == b"a user's own file" and other.read_bytes() == b"not a recording"
+    # Another run's recording is never replaced, with --force or without.
+    r = hil("run", "paper-tf2", "--rrd", str(a_run / "run.rrd"), "--force", cwd=tmp_path)
+    assert_refused(r, "belongs to the run folder")
+
+
+def test_force_replaces_a_figure_hil_wrote(tmp_path, a_run):
+    figure = tmp_path / "plot.pdf"
+    assert hil("plot", str(a_run), "--out", str(figure), cwd=tmp_path).returncode == 0
+    first = figure.stat().st_mtime_ns
+    assert_refused(hil("plot", str(a_run), "--out", str(figure), cwd=tmp_path), "already exists")
+    assert hil("plot", str(a_run), "--out", str(figure), "--force", cwd=tmp_path).returncode == 0
+    assert figure.stat().st_mtime_ns > first
+
+
+def test_a_viewer_that_is_not_there_is_refused_before_any_folder(tmp_path):
+    r = hil("run", "paper-tf2", "--connect", "rerun+http://127.0.0.1:1/proxy", "--out", "run", cwd=tmp_path)
+    assert_refused(r, "no viewer answers at 127.0.0.1:1")
+    assert not (tmp_path / "run").exists()
+
+
+def test_identification_uses_only_the_data_before_a_fault(tmp_path):
+    """A fit over a run that braked used to give M = 0.036 (truth 0.25) and ke 1.7e-12 +- 84,
+    and wrote them into a bench fragment."""
+    run = tmp_path / "run"
+    hil("run", "fault-sensor-dropout", "--out", str(run), cwd=tmp_path)  # (it passes: the fault is expected)
+    assert (run / "metrics.json").is_file()
+    out = tmp_path / "id"
+    r = hil("identify", str(run), "--out", str(out), cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "used up to 1 s only: the run injected sensor-dropout" in r.stdout
+    report = json.loads((out / "identified.json").read_text())
+    values, std = report["parameters"], report["std"]
+    assert values["M"] == pytest.approx(0.25, rel=0.1)
+    fragment = tomllib.loads((out / "bench-fragment.toml").read_text())["plant"]
+    assert fragment and all(std[k] < abs(v) for k, v in fragment.items())
+    assert set(values) - set(fragment) == {k for k in values if not std[k] < abs(values[k])}
+
+
+def test_too_little_fault_free_data_is_refused(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("duration = 1.0\n" + MOVE + '[[faults]]\nkind = "sensor-dropout"\nt = 0.2\n')
+    run = tmp_path / "run"
+    hil("run", str(path), "--out", str(run), cwd=tmp_path)
+    assert_refused(hil("identify", str(run), cwd=tmp_path), "a fit needs 0.5 s of fault-free data")
+
+
+def test_a_drive_fault_is_named_in_words(tmp_path):
+    out = tmp_path / "run"
+    hil("run", "fault-clutch-release", "--out", str(out), cwd=tmp_path)
+    causes = [e["cause"] for e in json.loads((out / "metrics.json").read_text())["safety"]["events"]]
+    assert causes and all("<Fault" not in c for c in causes)
+    assert any(c == "the drive reports overcurrent" for c in causes), causes
+
+
+# The property: at and beyond every bound of the schema, one of two outcomes.
+
+
+def _bounded_keys() -> list[tuple[str, str, float | None, float | None, bool]]:
+    """``(table, key, low, high, integer)`` of every bounded number of the bench tables."""
+    from drivers.can_protocol import CanConfig
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+    from hil.config.schema import ControllerConfig, LoopConfig, SafetyConfig
+
+    found = []
+    for table, cls in (
+        ("plant", PlantParams),
+        ("limits", Limits),
+        ("sensor", SensorConfig),
+        ("loop", LoopConfig),
+        ("controller", ControllerConfig),
+        ("safety", SafetyConfig),
+        ("can", CanConfig),
+    ):
+        for key, hint in typing.get_type_hints(cls, include_extras=True).items():
+            low = high = None
+            for arg in typing.get_args(hint)[1:]:
+                for m in getattr(arg, "metadata", []):
+                    if isinstance(m, annotated_types.Gt | annotated_types.Ge):
+                        low = float(m.gt if isinstance(m, annotated_types.Gt) else m.ge)
+                    if isinstance(m, annotated_types.Le):
+                        high = float(m.le)
+            base = typing.get_args(hint)[0] if typing.get_args(hint) else hint
+            if low is not None or high is not None:
+                found.append((table, key, low, high, base is int))
+    return found
+
+
+BOUNDED = _bounded_keys()
+
+
+def _near(bound: float, integer: bool) -> st.SearchStrategy[float]:
+    step = max(abs(bound), 1.0) * 1e-6
+    values = [bound, bound - step, bound + step, bound * 10 + 1, bound / 10 - 1]
+    return st.sampled_from([round(v) if integer else v for v in values])
+
+
+@st.composite
+def _edge(draw: st.DrawFn) -> tuple[str, str, float]:
+    table, key, low, high, integer = draw(st.sampled_from(BOUNDED))
+    bound = draw(st.sampled_from([b for b in (low, high) if b is not None]))
+    return table, key, draw(_near(bound, integer))
+
+
+def test_every_bench_table_key_has_bounds():
+    keys = {(t, k) for t, k, *_ in BOUNDED}
+    assert ("limits", "supply_voltage") in keys and ("sensor", "latency") in keys
+    unbounded = [k for t, k, low, high, _ in BOUNDED if t in ("limits", "sensor", "safety") and high is None]
+    assert unbounded == ["seed"]  # a seed has no physical bound
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(_edge(), st.sampled_from([0.03, 0.0, 0.12]), st.sampled_from([0.05, 0.3]))
+def test_values_at_and_beyond_every_bound_are_refused_or_run_inside_the_stroke(tmp_path, edge, target, tf):
+    """A one-line refusal and no folder, or a run whose commanded positions all lie in the stroke
+    and whose files are complete."""
+    from hil.bench.runner import RunOptions, run_scenario
+    from hil.config import ConfigError, load_bench, load_scenario
+
+    table, key, value = edge
+    n = len(list(tmp_path.iterdir()))
+    doc = tomllib.loads(BENCH)
+    doc.setdefault(table, {})[key] = value
+    bench_file = tmp_path / f"bench{n}.toml"
+    bench_file.write_text(tomli_w.dumps(doc))
+    scenario = tmp_path / f"s{n}.toml"
+    scenario.write_text(
+        f"duration = 0.4\ninitial_state = [0.1, 0.0, 0.0]\n[[moves]]\ntarget = {target}\ntf = {tf}\n"
+    )
+    out = tmp_path / f"run{n}"
+    try:
+        bench = load_bench(bench_file)
+        parsed = load_scenario(str(scenario), bench)
+        outcome = run_scenario(parsed, RunOptions(out=out, analysis=False, record=False))
+    except ConfigError as exc:
+        assert "\n" not in str(exc) and str(exc)
+        assert not out.exists()
+        return
+    lim = parsed.bench.limits
+    tr = read_trace_csv(out / "trace.csv")
+    targets = [t for t in tr["target"] if not math.isnan(t)]
+    assert all(lim.stroke_min < t < lim.stroke_max for t in targets)
+    assert len(tr["t"]) == outcome.metrics["loop"]["steps"] + 1 and tr["u"][-1] == 0.0
+    assert (out / "metrics.json").is_file()
