@@ -112,7 +112,7 @@ class Limits:
 
     stroke_min: Annotated[float, quantity("m", ge=-10.0, le=10.0)] = -0.01
     stroke_max: Annotated[float, quantity("m", ge=-10.0, le=10.0)] = 0.15
-    supply_voltage: Annotated[float, quantity("V", gt=0, le=1000.0)] = 24.0
+    supply_voltage: Annotated[float, quantity("V", gt=0, le=10e3)] = 24.0
     clutch_current: Annotated[float, quantity("A", gt=0, le=1000.0)] = 15.0
 
     def __post_init__(self) -> None:

@@ -52,8 +52,8 @@ class SensorConfig:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    noise_std: Annotated[float, quantity("m", ge=0, le=0.01)] = 10e-6
-    resolution: Annotated[float, quantity("m", ge=0, le=0.01)] = 1e-6
+    noise_std: Annotated[float, quantity("m", ge=0, le=0.1)] = 10e-6
+    resolution: Annotated[float, quantity("m", ge=0, le=0.1)] = 1e-6
     latency: Annotated[float, quantity("s", ge=0, le=0.5)] = 0.0
     current_noise_std: Annotated[float, quantity("A", ge=0, le=10.0)] = 0.01
     measure_current: Annotated[bool, Field(strict=True)] = True

@@ -409,6 +409,7 @@ def test_values_at_and_beyond_every_bound_are_refused_or_run_inside_the_stroke(t
     and whose files are complete."""
     from hil.bench.runner import RunOptions, run_scenario
     from hil.config import ConfigError, load_bench, load_scenario
+    from hil.control import DesignError
 
     table, key, value = edge
     n = len(list(tmp_path.iterdir()))
@@ -425,7 +426,7 @@ def test_values_at_and_beyond_every_bound_are_refused_or_run_inside_the_stroke(t
         bench = load_bench(bench_file)
         parsed = load_scenario(str(scenario), bench)
         outcome = run_scenario(parsed, RunOptions(out=out, analysis=False, record=False))
-    except ConfigError as exc:
+    except (ConfigError, DesignError) as exc:  # (the CLI's one line and exit status 2)
         assert "\n" not in str(exc) and str(exc)
         assert not out.exists()
         return

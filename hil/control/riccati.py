@@ -141,7 +141,7 @@ def dre_backward(
         if not np.all(np.isfinite(K)):
             raise DesignError(
                 f"the Riccati solution escapes to infinity {j * dt:.3f} s before t_f "
-                "(indefinite terminal weight S?)"
+                "(an indefinite terminal weight S, or weights far from the plant's scale)"
             )
         table[j] = K
     return table
