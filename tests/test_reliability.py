@@ -24,6 +24,7 @@ from helpers import HIL, HIL_ENV, ROOT, hil_process, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hil.bench.sweep import STOP_GRACE_S
 from hil.data.trace import read_trace_csv
 
 BENCH = (ROOT / "bench.toml").read_text()
@@ -180,7 +181,8 @@ def test_ctrl_c_stops_a_sweep_with_workers_and_resume_always_makes_progress(tmp_
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
-        assert time.monotonic() - t0 < 10.0, stderr  # about 2 s here, most of it writing the summary
+        # About 2 s here; the sweep waits at most STOP_GRACE_S for its workers' runs.
+        assert time.monotonic() - t0 < STOP_GRACE_S, stderr
         assert "Traceback" not in stderr, stderr
         rows = pq.read_table(out / "results.parquet").num_rows if (out / "results.parquet").exists() else 0
         counts.append(rows)
@@ -402,7 +404,12 @@ def test_every_bench_table_key_has_bounds():
     assert unbounded == ["seed"]  # a seed has no physical bound
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(_edge(), st.sampled_from([0.03, 0.0, 0.12]), st.sampled_from([0.05, 0.3]))
 def test_values_at_and_beyond_every_bound_are_refused_or_run_inside_the_stroke(tmp_path, edge, target, tf):
     """A one-line refusal and no folder, or a run whose commanded positions all lie in the stroke
