@@ -39,6 +39,7 @@ import numpy as np
 from drivers.base import Fault, Measurement
 from drivers.plant import Limits, PlantParams
 from hil.config import Move, SafetyConfig
+from hil.config.schema import DETECTED_FAULTS
 from hil.data.outcome import SafetyEvent
 
 
@@ -128,6 +129,7 @@ class Supervisor:
 
     def trip(self, t: float, kind: str, cause: str, sensor_loss: bool = False) -> str:
         """Record a fault and choose the reaction; returns it."""
+        assert kind in DETECTED_FAULTS, f"{kind!r}: add it to DETECTED_FAULTS, which criteria name"
         reaction = "brake"
         if (
             sensor_loss
@@ -274,6 +276,7 @@ class BatchSupervisor:
         self, t: float, runs: np.ndarray, kind: str, cause: Callable[[int], str], sensor_loss: bool = False
     ) -> None:
         """Record a fault in the runs ``runs`` (a mask) that are not braked yet; brake them."""
+        assert kind in DETECTED_FAULTS, f"{kind!r}: add it to DETECTED_FAULTS, which criteria name"
         for r in np.flatnonzero(runs & ~self.braked).tolist():
             if sensor_loss and self.retreats[r]:
                 self.unsupported[r] = True

@@ -18,7 +18,8 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -65,8 +66,11 @@ class _WorkerStop:
 
     @classmethod
     def interrupt(cls, name: str = "SIGINT") -> None:
+        first = not cls.requested.is_set()
         cls.requested.set()
-        if cls.in_job:  # cut the run short: it is not kept (see _rows_until_stopped)
+        # Cut the run short (it is not kept: see _rows_until_stopped), once: a second signal
+        # must not land in the handing back of the runs that finished.
+        if cls.in_job and first:
             raise StopRunError(name)
 
     @classmethod
@@ -377,29 +381,43 @@ def _pool(
             futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
         finally:
             signal.signal(signal.SIGINT, previous)
-        if guard.requested:
-            stop()
-        deadline: float | None = None
-        pending = set(futures)
-        while pending:
-            if guard.requested and deadline is None:
-                deadline = time.monotonic() + STOP_GRACE_S
-            timeout = 0.2 if deadline is None else max(deadline - time.monotonic(), 0.0)
+
+        def first_done(pending: set[Any], timeout: float) -> set[Any]:
+            return futures_wait(pending, timeout, return_when=FIRST_COMPLETED).done
+
+        # A signal during the submission found no worker to pass itself on to: pass it now.
+        for future in _as_finished(futures, first_done, guard, on_stop=stop if guard.requested else None):
             try:
-                for future in as_completed(pending, timeout=timeout):
-                    pending.discard(future)
-                    yield future.result()
-                    if guard.requested and deadline is None:
-                        break  # to set the deadline
-            except TimeoutError:
-                if deadline is not None and time.monotonic() >= deadline:
-                    return
+                yield future.result()
             except BrokenProcessPool:
                 if guard.requested:
                     return
                 raise
     finally:
         pool.shutdown(wait=guard.requested is None, cancel_futures=True)
+
+
+def _as_finished(
+    futures: list[Any],
+    first_done: Callable[[set[Any], float], set[Any]],
+    guard: SignalGuard,
+    on_stop: Callable[[], Any] | None,
+) -> Iterator[Any]:
+    """The futures (a pool's or Dask's) as they finish. Once a signal is recorded (``guard``),
+    ``on_stop`` is called and the workers have :data:`STOP_GRACE_S` to hand back their runs."""
+    pending = set(futures)
+    deadline: float | None = None
+    while pending:
+        if guard.requested and deadline is None:
+            if on_stop is not None:
+                on_stop()
+            deadline = time.monotonic() + STOP_GRACE_S
+        left = 0.2 if deadline is None else deadline - time.monotonic()
+        if left <= 0:
+            return
+        for future in first_done(pending, min(left, 0.2)):
+            pending.discard(future)
+            yield future
 
 
 def cluster_workers(scheduler: str) -> int:
@@ -467,22 +485,17 @@ def _dask(
     stop = Event(name, client=client)
     try:
         futures = [client.submit(job, c, stop_event=name, pure=False, retries=2) for c in chunks]
-        pending = set(futures)
-        deadline: float | None = None
+
+        def first_done(pending: set[Any], timeout: float) -> set[Any]:
+            try:
+                return set(wait(list(pending), timeout=timeout, return_when="FIRST_COMPLETED").done)
+            except TimeoutError:
+                return set()
+
         try:
-            while pending:
-                if guard.requested and deadline is None:
-                    stop.set()  # here, not in the handler: the client's calls take locks
-                    deadline = time.monotonic() + STOP_GRACE_S
-                if deadline is not None and time.monotonic() >= deadline:
-                    return
-                try:
-                    done, _ = wait(list(pending), timeout=0.2, return_when="FIRST_COMPLETED")
-                except TimeoutError:
-                    continue
-                for future in done:
-                    pending.discard(future)
-                    yield future.result()
+            # The event is set here, not in the signal handler: the client's calls take locks.
+            for future in _as_finished(futures, first_done, guard, on_stop=stop.set):
+                yield future.result()
         finally:
             client.cancel(futures)
     finally:

@@ -65,6 +65,11 @@ _OURS = {
 }
 
 
+#: Kinds of file that, in a run folder, are the run's own (its recording, its DBC): never
+#: replaced from outside, even with ``--force`` (the run's metrics name them).
+RUN_OWNED = (".rrd", ".dbc")
+
+
 def claim_file(path: Path, force: bool, option: str) -> Path:
     """Check that ``path`` may be written: a new file, or (with ``force``) one hil wrote that no
     run folder holds. The same rule as :func:`claim_folder`, for single files.
@@ -92,7 +97,7 @@ def claim_file(path: Path, force: bool, option: str) -> Path:
         return path
     if not force:
         raise ConfigError(f"{option} {path}: already exists; give another name, or --force to replace it")
-    if (path.parent / PROVENANCE).is_file() and path.suffix == ".rrd":
+    if (path.parent / PROVENANCE).is_file() and path.suffix in RUN_OWNED:
         raise ConfigError(
             f"{option} {path}: belongs to the run folder {path.parent}; --force replaces a whole run "
             "folder with --out, not its files"
