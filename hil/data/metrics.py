@@ -245,6 +245,10 @@ def _total(moves: list[dict[str, Any]], key: str) -> float | None:
 
 def _estimation_rms(col: dict[str, np.ndarray]) -> dict[str, float]:
     body = slice(0, -1)  # the final row is the stop, not an estimate
-    return {
-        q: float(np.sqrt(np.nanmean((col[f"{q}_hat"][body] - col[q][body]) ** 2))) for q in ("x", "v", "i")
-    }
+    rms = {}
+    for q in ("x", "v", "i"):
+        error = col[f"{q}_hat"][body] - col[q][body]
+        error = error[np.isfinite(error)]
+        # (none: a run stopped before its first period, or a drive that does not know the truth)
+        rms[q] = float(np.sqrt(np.mean(error**2))) if error.size else math.nan
+    return rms
