@@ -46,6 +46,7 @@ class Fault(enum.IntFlag):
     COMMAND_REJECTED = 16  # a command out of range or with a bad counter
     STATUS_TIMEOUT = 32  # bench side: no fresh status from the drive
     BUS_ERROR = 64  # bench side: the bus reported an error
+    DRIVE_FAULT = 128  # the drive reports a fault state of its own (a mapped drive's state signal)
 
     def describe(self) -> str:
         """The set bits in words (``"overcurrent, end stop"``; ``"none"``)."""

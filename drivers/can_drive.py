@@ -28,6 +28,7 @@ from drivers.base import (
     DriveKind,
     DriveSetup,
     DriveTimeoutError,
+    Fault,
     Measurement,
     TimeSource,
 )
@@ -35,11 +36,10 @@ from drivers.can_protocol import (
     STATUS,
     CanConfig,
     Receiver,
-    encode_command,
-    faults_of,
     node_database,
     open_bus,
     parse_bus_spec,
+    signal_map_of,
 )
 from drivers.emulator import DriveEmulator
 
@@ -47,7 +47,7 @@ _FIRST_STATUS_WAIT = 2.0  # s to wait for the drive's first status on open
 
 
 class CanDrive(DriveBase):
-    """A drive on a python-can bus speaking ``actuator.dbc``.
+    """A drive on a python-can bus speaking its DBC through a signal map (``[can] map``).
 
     Parameters
     ----------
@@ -72,8 +72,13 @@ class CanDrive(DriveBase):
         self._writer: can.Listener | None = None
         self._log_lock = threading.Lock()
         self._log_epoch = time.time() - time.monotonic()  # log stamp = this + monotonic time
-        self._receiver = Receiver(STATUS, config.status_id)
-        self._latest: tuple[float, dict[str, float]] | None = None  # (monotonic t_rx, values)
+        self._map = signal_map_of(config)
+        self._command_id = config.command_id
+        command = self._map.command
+        self._modulus = command.counter_modulus if command.counter is not None else 256
+        self._receiver = Receiver(STATUS, config.status_id, self._map)
+        # (monotonic t_rx, (position m, current A, faults, enabled, command counter))
+        self._latest: tuple[float, tuple[float, float | None, Fault, bool, int | None]] | None = None
         self._enabled = False
         self._clear_faults = True  # the first commands clear what a previous run latched
         self._counter = 0
@@ -132,9 +137,13 @@ class CanDrive(DriveBase):
 
     def _send(self, voltage: float) -> None:
         assert self._bus is not None
-        self._counter = (self._counter + 1) % 256
-        msg = encode_command(
-            self.config, voltage if self._enabled else 0.0, self._enabled, self._clear_faults, self._counter
+        self._counter = (self._counter + 1) % self._modulus
+        msg = self._map.encode_command(
+            voltage if self._enabled else 0.0,
+            self._enabled,
+            self._clear_faults,
+            self._counter,
+            self._command_id,
         )
         self._clear_faults = False
         try:
@@ -152,17 +161,11 @@ class CanDrive(DriveBase):
         latest = self._latest
         if latest is None:
             raise DriveTimeoutError("no status from the drive")
-        t_rx, values = latest
+        t_rx, (position, current, faults, _enabled, _echo) = latest
         age = time.monotonic() - t_rx
         if age > self.config.status_timeout:
             raise DriveTimeoutError(f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms")
-        return Measurement(
-            t=self._now() - age,
-            position=values["position"],
-            current=values["current"],
-            faults=faults_of(values),
-            age=age,
-        )
+        return Measurement(t=self._now() - age, position=position, current=current, faults=faults, age=age)
 
     # Notifier thread ---------------------------------------------------------------------
     def _on_message(self, msg: can.Message) -> None:
@@ -181,11 +184,14 @@ class CanDrive(DriveBase):
             if gap > 1.5 * self.config.status_period:
                 self.late_status += 1
         self._last_rx = t_rx
-        sent = self._sent_at[int(values["command_counter"])]
-        if not np.isnan(sent):
-            self._latencies.append(t_rx - sent)
-            self._sent_at[int(values["command_counter"])] = np.nan  # first status only
-        self._latest = (t_rx, values)
+        status = self._map.status_of(values)
+        echo = status[4]
+        if echo is not None:  # (a drive that echoes the command counter: the latency)
+            sent = self._sent_at[echo]
+            if not np.isnan(sent):
+                self._latencies.append(t_rx - sent)
+                self._sent_at[echo] = np.nan  # first status only
+        self._latest = (t_rx, status)
 
     def _log(self, msg: can.Message, rx: bool) -> None:
         writer = self._writer
@@ -226,6 +232,11 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
     """The CAN drive on ``setup.can.bus``. On a ``virtual`` bus (one process) the drive emulator
     runs in a thread of this process, and its simulated plant is the handle's plant."""
     config = setup.can
+    lim = setup.limits
+    # Before the bus opens: a signal too narrow for the bench's limits (MapError).
+    signal_map_of(config).check_ranges(
+        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current
+    )
     interface, _ = parse_bus_spec(config.bus)
     stop = threading.Event()
     thread = None
@@ -250,6 +261,6 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
             thread.join(5.0)
 
 
-DRIVES.register("can", "a drive on a CAN bus speaking actuator.dbc (python-can), in real time")(
-    DriveKind(_start, realtime=True, uses_bus=True)
-)
+DRIVES.register(
+    "can", "a drive on a CAN bus speaking its DBC through a signal map (python-can), in real time"
+)(DriveKind(_start, realtime=True, uses_bus=True))

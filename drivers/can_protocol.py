@@ -1,14 +1,18 @@
-"""The drive's CAN protocol: ``actuator.dbc`` read by cantools, plus the checks a receiver makes.
+"""A CAN drive's protocol: a DBC read by cantools through a signal map, plus the checks a
+receiver makes.
 
-Two frames (see the DBC for bit layout, scaling, ranges and cycle times):
+The drive's DBC and which of its signals carry what are a signal map
+(:mod:`drivers.signal_map`, ``[can] map``). The packaged ``actuator`` map is the bench's own
+protocol, ``actuator.dbc``:
 
 - ``BENCH_COMMAND`` (bench -> drive, ID ``command_base_id + node_id``): voltage set-point,
   enable, clear-faults, rolling counter.
 - ``DRIVE_STATUS`` (drive -> bench, ID ``status_base_id + node_id``): position, current, fault
   bits by name, enabled, rolling counter, and the counter of the last command applied.
 
-A receiver accepts a frame only if its ID is its own, its length is the DBC's, every signal is
-within the DBC's range and its counter is the previous one + 1 (mod 256). Anything else is
+A receiver accepts a frame only if it is its own (ID; for J1939 the PGN and the source
+address), its length is the DBC's, every signal is within the DBC's range, its checksum is
+right and its counter is the previous one + 1 (modulo the counter's width). Anything else is
 counted by reason and never applied; after a skipped counter the receiver re-synchronises on
 the frame it rejected, so one lost frame costs one frame, not the link.
 """
@@ -30,18 +34,12 @@ import cantools.database
 from pydantic import BeforeValidator, Field
 
 from drivers.base import Fault
+from drivers.signal_map import MessageMap, SignalMap, load_signal_map, resolve_map
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
-COMMAND = "BENCH_COMMAND"
-STATUS = "DRIVE_STATUS"
-#: Fault bits carried in the status frame, by DBC signal name.
-FAULT_SIGNALS = {
-    "fault_overcurrent": Fault.OVERCURRENT,
-    "fault_end_stop": Fault.END_STOP,
-    "fault_watchdog": Fault.WATCHDOG,
-    "fault_undervoltage": Fault.UNDERVOLTAGE,
-    "fault_command_rejected": Fault.COMMAND_REJECTED,
-}
+#: The two parts of a drive's protocol.
+COMMAND = "command"
+STATUS = "status"
 
 
 def _options(value: Any) -> Any:
@@ -62,34 +60,31 @@ def decode(message: cantools.database.can.Message, data: bytes) -> dict[str, flo
     return cast(dict[str, float], message.decode(data, decode_choices=False))
 
 
-def signal_range(message: cantools.database.can.Message, name: str) -> tuple[float, float]:
-    """The DBC's ``[minimum, maximum]`` of a signal (unbounded where the DBC gives none)."""
-    sig = message.get_signal_by_name(name)
-    low = -math.inf if sig.minimum is None else float(sig.minimum)
-    return low, math.inf if sig.maximum is None else float(sig.maximum)
-
-
 def node_database(config: CanConfig) -> cantools.database.can.Database:
-    """The DBC with the frame IDs of ``config``'s node (base + ``node_id``), as they appear on
-    the bus: a capture decodes with it in cantools, CANalyzer, SavvyCAN or ``can.viewer`` as is.
-    The packaged ``actuator.dbc`` carries the base IDs (node 0)."""
-    db = _load()  # a copy of its own: the shared one keeps its IDs
-    for name, frame_id in ((COMMAND, config.command_id), (STATUS, config.status_id)):
-        message = db.get_message_by_name(name)
+    """The map's DBC with the frame IDs of ``config``'s node, as they appear on the bus: a
+    capture decodes with it in cantools, CANalyzer, SavvyCAN or ``can.viewer`` as is. (The
+    packaged ``actuator.dbc`` carries the base IDs, node 0.)"""
+    smap = signal_map_of(config)
+    db = cast(cantools.database.can.Database, cantools.database.load_file(smap.database_file))
+    for part, frame_id in ((smap.command, config.command_id), (smap.status, config.status_id)):
+        message = db.get_message_by_name(part.message.name)
         message.frame_id = frame_id
         message.comment = f"{message.comment or ''} This file: node {config.node_id}.".strip()
     db.refresh()
     return db
 
 
+def signal_map_of(config: CanConfig) -> SignalMap:
+    """The signal map ``config`` names (parsed once per file).
+
+    :raises drivers.signal_map.MapError: the map or its DBC cannot be used.
+    """
+    return _map_named(config.map)
+
+
 @cache
-def database() -> cantools.database.can.Database:
-    """The protocol, parsed once (shared: do not modify it)."""
-    return _load()
-
-
-def _load() -> cantools.database.can.Database:
-    return cast(cantools.database.can.Database, cantools.database.load_file(dbc_path()))
+def _map_named(name: str) -> SignalMap:
+    return load_signal_map(resolve_map(name))
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +99,8 @@ class CanConfig:
     options : tuple of (str, value)
         Further python-can arguments (``[can.options]``: ``bitrate``, ...).
     node_id : int
-        Added to both base IDs.
+        The drive's node: added to both base IDs (the ``actuator`` map), or its J1939
+        source address (a ``j1939`` map; up to 253).
     command_base_id, status_base_id : int
         Arbitration IDs before the node ID.
     status_period : float
@@ -115,38 +111,45 @@ class CanConfig:
         Bench side: no fresh status for this long stops the run (s).
     bitrate : int
         For the bus-load figure (bit/s).
+    map : str
+        The signal map: a packaged one (``actuator``, ``spreader-ecu``) or a map file (a
+        bench file's relative path is resolved beside it).
     """
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     bus: Annotated[str, Field(strict=True)] = "virtual:bench"
     options: Annotated[tuple[tuple[str, Any], ...], BeforeValidator(_options)] = ()
-    node_id: Annotated[int, count(ge=1, le=127)] = 1
+    node_id: Annotated[int, count(ge=1, le=253)] = 1
     command_base_id: Annotated[int, count(le=0x7FF)] = 0x200
     status_base_id: Annotated[int, count(le=0x7FF)] = 0x180
     status_period: Annotated[float, quantity("s", gt=0, le=1.0)] = 1e-3
     watchdog_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
     status_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
     bitrate: Annotated[int, count(ge=10_000, le=8_000_000)] = 500_000
+    map: Annotated[str, Field(strict=True, min_length=1)] = "actuator"
 
     def __post_init__(self) -> None:
         try:
             parse_bus_spec(self.bus)
         except ValueError as exc:
             raise FieldError("bus", str(exc)) from None
-        for key, can_id in (("command_base_id", self.command_id), ("status_base_id", self.status_id)):
-            if can_id > 0x7FF:
-                raise FieldError(key, f"ID {can_id:#x} (base + node_id) exceeds 11 bits")
-        if self.command_id == self.status_id:
+        bases = (("command_base_id", self.command_base_id), ("status_base_id", self.status_base_id))
+        for key, can_id in bases:
+            if can_id + self.node_id > 0x7FF:
+                raise FieldError(key, f"ID {can_id + self.node_id:#x} (base + node_id) exceeds 11 bits")
+        if self.command_base_id == self.status_base_id:
             raise FieldError("status_base_id", "command and status frames need different IDs")
 
     @property
     def command_id(self) -> int:
-        return self.command_base_id + self.node_id
+        """The command frame's ID on the bus (the map's rule: base + node, the DBC's, J1939)."""
+        return signal_map_of(self).frame_id("command", self.node_id, self.command_base_id)
 
     @property
     def status_id(self) -> int:
-        return self.status_base_id + self.node_id
+        """The status frame's ID on the bus."""
+        return signal_map_of(self).frame_id("status", self.node_id, self.status_base_id)
 
     def with_bus(self, bus: str | None) -> CanConfig:
         return self if bus is None else dataclasses.replace(self, bus=bus)
@@ -176,25 +179,26 @@ def open_bus(config: CanConfig, **extra: Any) -> can.BusABC:
         raise can.CanError(f"cannot open bus {config.bus}: {exc}") from exc
 
 
-def frame_bits(data_bytes: int) -> tuple[int, int]:
-    """Bits on the wire of a classic CAN frame with an 11-bit ID: (no stuffing, worst case).
+def frame_bits(data_bytes: int, extended: bool = False) -> tuple[int, int]:
+    """Bits on the wire of a classic CAN frame: (no stuffing, worst case).
 
-    47 bits of framing + 8 per data byte; worst-case bit stuffing adds one bit per four of the
-    34 + 8n stuffable bits (ISO 11898-1).
+    47 bits of framing (67 with a 29-bit ID) + 8 per data byte; worst-case bit stuffing adds
+    one bit per four of the 34 + 8n stuffable bits (54 + 8n with a 29-bit ID; ISO 11898-1).
     """
-    bare = 47 + 8 * data_bytes
-    return bare, bare + (34 + 8 * data_bytes - 1) // 4
+    framing, stuffable = (67, 54) if extended else (47, 34)
+    bare = framing + 8 * data_bytes
+    return bare, bare + (stuffable + 8 * data_bytes - 1) // 4
 
 
 def bus_load(config: CanConfig, command_rate_hz: float) -> dict[str, float]:
     """Bus load (%) of one command and one status stream at their rates."""
-    db = database()
+    smap = signal_map_of(config)
     streams = [
-        (db.get_message_by_name(COMMAND).length, command_rate_hz),
-        (db.get_message_by_name(STATUS).length, 1.0 / config.status_period),
+        (smap.command.message.length, command_rate_hz),
+        (smap.status.message.length, 1.0 / config.status_period),
     ]
-    best = sum(frame_bits(n)[0] * rate for n, rate in streams)
-    worst = sum(frame_bits(n)[1] * rate for n, rate in streams)
+    best = sum(frame_bits(n, smap.extended)[0] * rate for n, rate in streams)
+    worst = sum(frame_bits(n, smap.extended)[1] * rate for n, rate in streams)
     return {
         "frames_per_s": sum(rate for _, rate in streams),
         "load_percent_min": 100.0 * best / config.bitrate,
@@ -204,29 +208,36 @@ def bus_load(config: CanConfig, command_rate_hz: float) -> dict[str, float]:
 
 @dataclass
 class Receiver:
-    """Validates frames of one message: ID, length, ranges, rolling counter.
+    """Validates frames of one part (``"command"`` or ``"status"``) of a signal map: ID (for
+    J1939: PGN and source address), length, ranges, checksum, rolling counter.
 
     ``rejected`` counts refusals by reason; ``lost`` counts frames missing between counters.
     """
 
-    message_name: str
+    part_name: str
     frame_id: int
+    signal_map: SignalMap | None = None  # default: the actuator map
     rejected: Counter[str] = field(default_factory=Counter)
     accepted: int = 0
     lost: int = 0
     _last_counter: int | None = None
 
     def __post_init__(self) -> None:
-        self.message = database().get_message_by_name(self.message_name)
-        self._ranges = [(s.name, *signal_range(self.message, s.name)) for s in self.message.signals]
+        if self.signal_map is None:
+            self.signal_map = signal_map_of(CanConfig())
+        self.part: MessageMap = getattr(self.signal_map, self.part_name)
+        self.message = self.part.message
+        # Ranges as the DBC states them (a field's bits may hold more): out of range is refused.
+        self._ranges = [(s.name, *_stated_range(s)) for s in self.message.signals]
+        self._modulus = self.part.counter_modulus if self.part.counter is not None else 0
 
     def accept(self, msg: can.Message) -> dict[str, float] | None:
         """The decoded signals of a valid frame, else ``None`` (and the reason counted)."""
+        assert self.signal_map is not None
         if (
-            msg.arbitration_id != self.frame_id
-            or msg.is_extended_id
-            or msg.is_remote_frame
+            msg.is_remote_frame
             or msg.is_error_frame
+            or not self.signal_map.matches(self.part_name, msg, self.frame_id)  # type: ignore[arg-type]
         ):
             return None  # not ours: ignored, not counted
         if len(msg.data) != self.message.length or msg.dlc != self.message.length:
@@ -237,23 +248,28 @@ class Receiver:
         except (cantools.database.errors.DecodeError, ValueError):
             self.rejected["undecodable"] += 1
             return None
+        checksum = self.part.checksum
+        if checksum is not None and msg.data[checksum.byte] != checksum.compute(bytes(msg.data)):
+            self.rejected["checksum"] += 1
+            return None
         for name, low, high in self._ranges:
             v = values[name]
             if v < low or v > high:
                 self.rejected["range"] += 1
                 return None
-        counter = int(values["counter"])
-        last = self._last_counter
-        self._last_counter = counter
-        if last is not None:
-            if counter == last:
-                self.rejected["repeated_counter"] += 1
-                return None
-            gap = (counter - last) % 256 - 1
-            if gap:
-                self.lost += gap
-                self.rejected["skipped_counter"] += 1
-                return None
+        if self.part.counter is not None:
+            counter = int(values[self.part.counter])
+            last = self._last_counter
+            self._last_counter = counter
+            if last is not None:
+                if counter == last:
+                    self.rejected["repeated_counter"] += 1
+                    return None
+                gap = (counter - last) % self._modulus - 1
+                if gap:
+                    self.lost += gap
+                    self.rejected["skipped_counter"] += 1
+                    return None
         self.accepted += 1
         return values
 
@@ -261,22 +277,18 @@ class Receiver:
         self._last_counter = None
 
 
+def _stated_range(sig: Any) -> tuple[float, float]:
+    return (
+        -math.inf if sig.minimum is None else float(sig.minimum),
+        math.inf if sig.maximum is None else float(sig.maximum),
+    )
+
+
 def encode_command(
     config: CanConfig, voltage: float, enable: bool, clear_faults: bool, counter: int
 ) -> can.Message:
-    """A ``BENCH_COMMAND`` frame; the voltage is limited to the DBC's range first."""
-    msg = database().get_message_by_name(COMMAND)
-    low, high = signal_range(msg, "voltage_setpoint")
-    volts = min(max(voltage, low), high)
-    data = msg.encode(
-        {
-            "voltage_setpoint": volts,
-            "enable": int(enable),
-            "clear_faults": int(clear_faults),
-            "counter": counter % 256,
-        }
-    )
-    return can.Message(arbitration_id=config.command_id, data=data, is_extended_id=False)
+    """A command frame of ``config``'s map; the voltage is limited to the DBC's range first."""
+    return signal_map_of(config).encode_command(voltage, enable, clear_faults, counter, config.command_id)
 
 
 def encode_status(
@@ -288,20 +300,7 @@ def encode_status(
     counter: int,
     command_counter: int,
 ) -> can.Message:
-    """A ``DRIVE_STATUS`` frame; position and current are limited to the DBC's ranges."""
-    msg = database().get_message_by_name(STATUS)
-    values: dict[str, float] = {name: int(bool(faults & bit)) for name, bit in FAULT_SIGNALS.items()}
-    for name, value in (("position", position), ("current", current)):
-        low, high = signal_range(msg, name)
-        values[name] = min(max(value, low), high)
-    values.update(enabled=int(enabled), counter=counter % 256, command_counter=command_counter % 256)
-    return can.Message(arbitration_id=config.status_id, data=msg.encode(values), is_extended_id=False)
-
-
-def faults_of(values: dict[str, float]) -> Fault:
-    """The fault bits of a decoded status frame."""
-    f = Fault.NONE
-    for name, bit in FAULT_SIGNALS.items():
-        if values[name]:
-            f |= bit
-    return f
+    """A status frame of ``config``'s map; position and current limited to the DBC's ranges."""
+    return signal_map_of(config).encode_status(
+        position, current, faults, enabled, counter, command_counter, config.status_id
+    )

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import can
 
 from drivers.base import Fault
-from drivers.can_protocol import COMMAND, CanConfig, Receiver, encode_status, open_bus
+from drivers.can_protocol import COMMAND, CanConfig, Receiver, open_bus, signal_map_of
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig, SimulatedDrive
 
@@ -49,6 +49,11 @@ class DriveEmulator:
         Initial true state ``(x, v, i)`` (m, m/s, A).
     substeps : int
         Plant sub-steps around events.
+
+    Raises
+    ------
+    drivers.signal_map.MapError
+        The signal map's signals are too narrow for the actuator's limits.
     """
 
     def __init__(
@@ -64,7 +69,13 @@ class DriveEmulator:
         self._t0 = time.monotonic()
         self.drive = SimulatedDrive(params, limits, sensor, config.status_period, self._clock, x0, substeps)
         self.drive.open()  # configured from the start: a command may arrive before serve() runs
-        self.receiver = Receiver(COMMAND, config.command_id)
+        self.map = signal_map_of(config)
+        # A map too narrow for the actuator it serves (MapError), before the bus opens.
+        self.map.check_ranges(
+            (limits.stroke_min, limits.stroke_max), limits.supply_voltage, limits.clutch_current
+        )
+        self._status_id = config.status_id
+        self.receiver = Receiver(COMMAND, config.command_id, self.map)
         self.stats = EmulatorStats()
         self.faults = Fault.NONE
         self._rejected_since_status = False
@@ -84,11 +95,12 @@ class DriveEmulator:
             if sum(self.receiver.rejected.values()) != rejected_before:
                 self._rejected_since_status = True
             return
+        voltage, enable, clear_faults = self.map.command_of(values)
+        counter = self.map.command.counter
         with self._lock:
             self._last_valid = time.monotonic()
-            self._command_counter = int(values["counter"])
-            enable = bool(values["enable"])
-            if values["clear_faults"]:
+            self._command_counter = int(values[counter]) if counter is not None else 0
+            if clear_faults:
                 self.faults &= ~LATCHING
             rising = enable and not self._enable_seen
             self._enable_seen = enable
@@ -96,7 +108,7 @@ class DriveEmulator:
                 self.drive.disable()
             elif rising or self.drive.enabled:
                 self.drive.enable()
-                self.drive.command(values["voltage_setpoint"])
+                self.drive.command(voltage)
                 self.stats.commands_applied += 1
 
     def serve(
@@ -137,8 +149,8 @@ class DriveEmulator:
                     enabled = self.drive.enabled
                     command_counter = self._command_counter
                 counter = (counter + 1) % 256
-                msg = encode_status(
-                    self.config, m.position, m.current or 0.0, faults, enabled, counter, command_counter
+                msg = self.map.encode_status(
+                    m.position, m.current or 0.0, faults, enabled, counter, command_counter, self._status_id
                 )
                 try:
                     bus.send(msg)

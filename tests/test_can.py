@@ -20,8 +20,6 @@ from hypothesis import strategies as st
 from drivers.base import DriveError, Fault
 from drivers.can_drive import CanDrive
 from drivers.can_protocol import (
-    COMMAND,
-    STATUS,
     CanConfig,
     Receiver,
     bus_load,
@@ -37,6 +35,8 @@ from hil.bench.rig import stop_process
 from hil.config import load_bench
 
 CONFIG = CanConfig()
+#: The messages of the packaged actuator map's DBC.
+COMMAND, STATUS = "BENCH_COMMAND", "DRIVE_STATUS"
 
 
 def test_dbc_defines_the_documented_frames():
@@ -74,7 +74,7 @@ def status_frames(n: int, start: int = 0) -> list[can.Message]:
 
 
 def test_receiver_rejects_and_counts_bad_frames():
-    rx = Receiver(STATUS, CONFIG.status_id)
+    rx = Receiver("status", CONFIG.status_id)
     good = status_frames(6)
     assert rx.accept(good[0]) is not None
     assert rx.accept(can.Message(arbitration_id=0x123, data=good[1].data, is_extended_id=False)) is None
@@ -108,7 +108,7 @@ def test_fuzzed_frames_never_crash_and_are_never_applied_unless_valid(arbitratio
     emulator = DriveEmulator_for_fuzz()
     msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
     emulator.on_message(msg)
-    values = Receiver(COMMAND, CONFIG.command_id).accept(msg)
+    values = Receiver("command", CONFIG.command_id).accept(msg)
     applied = emulator.stats.commands_applied
     # A frame applies only if it is a valid enabling command (first counter: no history).
     assert applied == (1 if values is not None and values["enable"] else 0)

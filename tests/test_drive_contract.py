@@ -166,17 +166,26 @@ class RealTimeCan(DriveContract):
         time.sleep(0.01)  # the next status frames report where the stroke went
 
 
+#: The signal maps of the CAN drive, and the node each serves at (a J1939 ECU's address).
+MAPS = {"actuator": 1, "spreader-ecu": 0x80}
+
+
 class TestCanDriveOnVirtualBus(RealTimeCan):
     """The CAN backend as ``hil run --drive can --bus virtual:...`` starts it: the emulator in a
-    thread of this process."""
+    thread of this process, on the packaged ``actuator`` map."""
 
     __test__ = True
+    can_map = "actuator"
 
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:
         b = BENCH
         can = dataclasses.replace(
-            b.can, bus=f"virtual:contract-{os.getpid()}-{time.monotonic_ns()}", **CI_CAN
+            b.can,
+            bus=f"virtual:contract-{os.getpid()}-{time.monotonic_ns()}",
+            map=self.can_map,
+            node_id=MAPS[self.can_map],
+            **CI_CAN,
         )
         t0 = time.monotonic()
         setup = DriveSetup(
@@ -194,13 +203,19 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
 
     __test__ = True
     start = 0.0
+    can_map = "actuator"
 
     @pytest.fixture(autouse=True)
-    def _rig(self, remote_bus: str) -> Iterator[None]:
+    def _rig(self, remote_bus: str, tmp_path) -> Iterator[None]:
         from hil.bench.rig import start_emulator, stop_process
 
         self.spec = remote_bus
-        emulator = start_emulator(remote_bus, bench=BENCH_FILE.parent / "tests" / "ci_bench.toml")
+        bench = tmp_path / "bench.toml"  # the CI bench, on this class's map
+        ci_bench = (BENCH_FILE.parent / "tests" / "ci_bench.toml").read_text()
+        bench.write_text(
+            ci_bench.replace("[can]\n", f'[can]\nmap = "{self.can_map}"\nnode_id = {MAPS[self.can_map]}\n', 1)
+        )
+        emulator = start_emulator(remote_bus, bench=bench)
         try:
             yield
         finally:
@@ -209,9 +224,23 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:
         t0 = time.monotonic()
-        drive = CanDrive(CanConfig(bus=self.spec, **CI_CAN), lambda: time.monotonic() - t0)
+        config = CanConfig(bus=self.spec, map=self.can_map, node_id=MAPS[self.can_map], **CI_CAN)
+        drive = CanDrive(config, lambda: time.monotonic() - t0)
         try:
             yield drive
         finally:
             with contextlib.suppress(DriveError):
                 drive.close()
+
+
+class TestJ1939EcuOnVirtualBus(TestCanDriveOnVirtualBus):
+    """The CAN drive on the J1939 example map (``spreader-ecu``: 29-bit IDs, mm and mA, a state
+    enum, a 4-bit counter, a CRC-8), the emulator in a thread."""
+
+    can_map = "spreader-ecu"
+
+
+class TestJ1939EcuOverRemoteBus(TestCanDriveOverRemoteBus):
+    """The J1939 example map across processes: ``hil emulate`` configured by a bench file."""
+
+    can_map = "spreader-ecu"

@@ -92,7 +92,7 @@ class SampleUse(enum.IntEnum):
 REACQUIRE = SampleUse.REACQUIRE
 
 #: Drive fault bits that trip the supervisor.
-TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP
+TRIPPING = Fault.OVERCURRENT | Fault.WATCHDOG | Fault.UNDERVOLTAGE | Fault.END_STOP | Fault.DRIVE_FAULT
 _TRIPPING_MASK = int(TRIPPING)
 
 

@@ -8,6 +8,7 @@ import click
 
 from drivers.base import DRIVES
 from drivers.registry import Registry
+from drivers.signal_map import CHECKSUMS, map_names, maps_dir
 from estimators.base import ESTIMATORS
 from hil.cli.options import bad_input_exits_2, main
 from hil.config import FAULT_KINDS, SCENARIO_KINDS, load_toml, resolve_scenario, scenario_names
@@ -22,14 +23,15 @@ REGISTRIES: dict[str, Registry[Any]] = {
     "faults": FAULT_KINDS,
     "scenario-kinds": SCENARIO_KINDS,
     "data-formats": READERS,
+    "checksums": CHECKSUMS,
 }
 
 
 @main.command("list")
-@click.argument("kind", type=click.Choice(["scenarios", "sweeps", *REGISTRIES]), default="scenarios")
+@click.argument("kind", type=click.Choice(["scenarios", "sweeps", "maps", *REGISTRIES]), default="scenarios")
 @bad_input_exits_2
 def list_things(kind: str) -> None:
-    """List the packaged scenarios or sweeps, or the registered KIND (controllers, drives, ...)."""
+    """List the packaged scenarios, sweeps or signal maps, or the registered KIND (controllers, ...)."""
     if kind == "scenarios":
         rows = [(n, str(load_toml(resolve_scenario(n)).get("description", ""))) for n in scenario_names()]
     elif kind == "sweeps":
@@ -37,6 +39,8 @@ def list_things(kind: str) -> None:
 
         paths = sorted(sweep_dir().glob("*.toml"))
         rows = [(p.stem, str(load_toml(p).get("description", ""))) for p in paths]
+    elif kind == "maps":
+        rows = [(n, str(load_toml(maps_dir() / f"{n}.toml").get("description", ""))) for n in map_names()]
     else:
         rows = [(e.name, e.summary) for e in REGISTRIES[kind].entries()]
     width = max(len(name) for name, _ in rows)

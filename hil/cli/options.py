@@ -14,6 +14,7 @@ import click
 from drivers.base import DRIVES
 from drivers.can_protocol import parse_bus_spec
 from drivers.registry import Registry
+from drivers.signal_map import MapError
 from estimators.base import ESTIMATORS
 from hil.config import ConfigError, Scenario
 from hil.control import CONTROLLERS, DesignError
@@ -28,7 +29,7 @@ def bad_input_exits_2(func: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
-        except (ConfigError, DesignError) as exc:
+        except (ConfigError, DesignError, MapError) as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
 

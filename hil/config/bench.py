@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from importlib import resources
 from pathlib import Path
@@ -9,6 +10,7 @@ from typing import Any
 
 from drivers.can_protocol import CanConfig
 from drivers.plant import Limits, PlantParams
+from drivers.signal_map import MapError, load_signal_map, map_names, resolve_map
 from drivers.simulated import SensorConfig
 from hil.config.schema import (
     BENCH_TABLES,
@@ -107,6 +109,24 @@ def check_safety(safety: SafetyConfig, limits: Limits, file: Path | str) -> None
         )
 
 
+def _with_map(can: CanConfig, given: bool, file: Path | str) -> CanConfig:
+    """``[can]`` with its signal map resolved (a map file beside the bench file) and checked,
+    before any bus is opened.
+
+    Raises
+    ------
+    ConfigError
+        The map or its DBC cannot be used.
+    """
+    beside = Path(str(file)).parent if given else None
+    try:
+        path = resolve_map(can.map, beside)
+        load_signal_map(path)
+    except MapError as exc:
+        raise ConfigError(f"{file}: can.map: {exc}") from None
+    return can if can.map in map_names() else dataclasses.replace(can, map=str(path.resolve()))
+
+
 def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None = None) -> Bench:
     """The bench tables of ``document`` over ``base`` (a scenario overrides only some keys).
 
@@ -143,6 +163,7 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
     limits = validate(Limits, merged["limits"], file, "limits")
     safety = validate(SafetyConfig, merged["safety"], file, "safety")
     check_safety(safety, limits, file)
+    can = _with_map(validate(CanConfig, merged["can"], file, "can"), "can" in document, file)
     return Bench(
         source=str(file),
         plant=plant,
@@ -151,7 +172,7 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         loop=validate(LoopConfig, merged["loop"], file, "loop"),
         estimator=validate(EstimatorConfig, merged["estimator"], file, "estimator"),
         controller=validate(ControllerConfig, merged["controller"], file, "controller", {"symbols": symbols}),
-        can=validate(CanConfig, merged["can"], file, "can"),
+        can=can,
         safety=safety,
         substeps=simulation.substeps,
         true_plant=true_plant,

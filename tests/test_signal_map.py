@@ -1,0 +1,217 @@
+"""Signal maps (:mod:`drivers.signal_map`): a drive's own DBC, read by cantools, mapped onto what
+the bench needs. The J1939 example map is checked against its DBC read by cantools alone, and
+its CRC against a bitwise CRC-8/SAE-J1850 written from the standard's parameters."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+import tomli_w
+from helpers import HIL, HIL_ENV, ROOT
+
+from drivers.base import DriveTimeoutError, Fault
+from drivers.can_drive import CanDrive
+from drivers.can_protocol import CanConfig, Receiver, signal_map_of
+from drivers.emulator import DriveEmulator
+from drivers.signal_map import MapError, crc8_sae_j1850, load_signal_map, maps_dir
+from hil.config import load_bench
+
+MAPS = maps_dir()
+ECU = CanConfig(map="spreader-ecu", node_id=0x80)
+ECU_DBC = cantools.database.load_file(MAPS / "spreader-ecu.dbc")
+BENCH = tomllib.loads((ROOT / "bench.toml").read_text())
+
+
+def bench_with(path: Path, **can: object) -> Path:
+    """The default bench with some ``[can]`` keys changed, written to ``path``."""
+    doc = {**BENCH, "can": {**BENCH["can"], **can}}
+    path.write_text(tomli_w.dumps(doc))
+    return path
+
+
+def crc8_j1850_bitwise(data: bytes) -> int:
+    """CRC-8/SAE-J1850 bit by bit: poly 0x1D, init 0xFF, no reflection, xorout 0xFF."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_the_crc_is_the_standards():
+    assert crc8_sae_j1850(b"123456789") == crc8_j1850_bitwise(b"123456789") == 0x4B
+    for data in (b"", b"\x00" * 7, bytes(range(7)), b"\xff" * 7):
+        assert crc8_sae_j1850(data) == crc8_j1850_bitwise(data)
+
+
+def test_a_j1939_command_decodes_with_the_dbc_alone():
+    smap = signal_map_of(ECU)
+    msg = smap.encode_command(-23.456, True, False, 37, ECU.command_id)
+    assert msg.is_extended_id
+    pgn = cantools.j1939.frame_id_unpack(msg.arbitration_id)
+    assert (pgn.priority, pgn.pdu_format, pgn.pdu_specific, pgn.source_address) == (3, 0xEF, 0x80, 0xF9)
+    values = ECU_DBC.get_message_by_name("ACT_CMD").decode(msg.data)
+    assert values["ACT_VoltReq"] == pytest.approx(-23.46, abs=0.006)  # 0.01 V, offset -320 V
+    assert values["ACT_Enable"] == "ON" and values["ACT_ClrFlt"] == "NO" and values["ACT_Mode"] == "VOLTAGE"
+    assert values["ACT_AliveCnt"] == 37 % 16  # a 4-bit counter
+    assert msg.data[7] == crc8_j1850_bitwise(bytes(msg.data[:7]))
+
+
+def test_a_j1939_status_carries_mm_ma_the_state_and_the_fault_code():
+    smap = signal_map_of(ECU)
+    msg = smap.encode_status(0.0123456, -2.5, Fault.WATCHDOG, False, 7, 0, ECU.status_id)
+    values = ECU_DBC.get_message_by_name("ACT_STAT").decode(msg.data)
+    assert values["ACT_Pos"] == pytest.approx(12.35, abs=0.006) and values["ACT_Curr"] == -2500
+    assert values["ACT_State"] == "FAULT" and values["ACT_FltCode"] == "WATCHDOG"
+    position, current, faults, enabled, echo = smap.status_of(
+        ECU_DBC.get_message_by_name("ACT_STAT").decode(msg.data, decode_choices=False)
+    )
+    assert position == pytest.approx(0.01235, abs=6e-6) and current == pytest.approx(-2.5)
+    assert faults == Fault.WATCHDOG | Fault.DRIVE_FAULT and not enabled and echo is None
+
+
+def _status_frames(n: int, start: int = 0) -> list[can.Message]:
+    smap = signal_map_of(ECU)
+    return [smap.encode_status(0.01, 0.0, Fault.NONE, True, start + k, 0, ECU.status_id) for k in range(n)]
+
+
+def test_the_receiver_checks_crc_counter_pgn_and_source_address():
+    rx = Receiver("status", ECU.status_id, signal_map_of(ECU))
+    frames = _status_frames(20, start=10)  # the 4-bit counter wraps 15 -> 0 inside
+    assert all(rx.accept(f) is not None for f in frames[:10])
+    bad = frames[10]
+    bad.data = bytearray(bad.data)
+    bad.data[0] ^= 0x01  # one bit flipped: the CRC no longer holds
+    assert rx.accept(bad) is None and rx.rejected["checksum"] == 1
+    assert rx.accept(frames[12]) is None and rx.rejected["skipped_counter"] == 1  # frame 11 lost
+    assert rx.accept(frames[13]) is not None
+    other_source = can.Message(arbitration_id=ECU.status_id + 1, data=frames[14].data, is_extended_id=True)
+    assert rx.accept(other_source) is None  # another ECU's status: not ours, not counted
+    standard = can.Message(arbitration_id=ECU.status_id & 0x7FF, data=frames[14].data, is_extended_id=False)
+    assert rx.accept(standard) is None
+    assert sum(rx.rejected.values()) == 2
+
+
+def test_a_drive_at_another_source_address_is_never_taken_for_ours():
+    bus = f"virtual:other-{time.monotonic_ns()}"
+    b = load_bench(ROOT / "bench.toml")
+    emulated = dataclasses.replace(ECU, bus=bus, node_id=0x81)
+    emulator = DriveEmulator(b.plant, b.limits, b.sensor, emulated)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        drive = CanDrive(dataclasses.replace(ECU, bus=bus), time.monotonic)
+        with pytest.raises(DriveTimeoutError, match="no status from the drive"):
+            drive.open()
+    finally:
+        stop.set()
+        thread.join(5)
+
+
+def _map_file(tmp_path: Path, old: str, new: str, dbc: str | None = None) -> Path:
+    text = (MAPS / "spreader-ecu.toml").read_text()
+    assert old in text, old
+    dbc_text = (MAPS / "spreader-ecu.dbc").read_text()
+    (tmp_path / "spreader-ecu.dbc").write_text(dbc if dbc is not None else dbc_text)
+    path = tmp_path / "my-map.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+DBC = (MAPS / "spreader-ecu.dbc").read_text()
+BAD_MAPS = [
+    ('message = "ACT_CMD"', 'message = "ACT_COMMAND"', None, "command.message: no message 'ACT_COMMAND'"),
+    ('voltage = "ACT_VoltReq"', 'voltage = "ACT_Volt"', None, "command.voltage: no signal 'ACT_Volt'"),
+    ('position = "ACT_Pos"\n', "", None, "status.position: the bench needs it mapped"),
+    (
+        'algorithm = "crc8-sae-j1850" }\nconstants',
+        'algorithm = "crc16" }\nconstants',
+        None,
+        "'crc16' is not one of",
+    ),
+    ('enabled = ["ACTIVE"]', 'enabled = ["RUNNING"]', None, "'RUNNING' is not a value of ACT_State"),
+    ("OVERCURRENT = ", "OVERHEAT = ", None, "'OVERHEAT' is not a value of ACT_FltCode"),
+    ('"overcurrent"', '"explosion"', None, "'explosion' is not a fault"),
+    ('ids = "j1939"', 'ids = "j1940"', None, 'ids: must be "node", "dbc" or "j1939"'),
+    ("dbc = ", "dbcfile = ", None, "dbcfile: unknown key"),
+    ("[command]", "[command]\nvoltage_gain = 2", None, "command.voltage_gain: unknown key"),
+    (
+        'dbc = "spreader-ecu.dbc"',
+        'dbc = "spreader-ecu.dbc"',
+        DBC.replace("BO_ 2364506361", "BO_ x"),
+        "not a DBC",
+    ),
+    (
+        'dbc = "spreader-ecu.dbc"',
+        'dbc = "spreader-ecu.dbc"',
+        DBC.replace('"mm"', '"in"'),
+        "unit 'in' of ACT_Pos",
+    ),
+    # Too narrow: a set-point of +-10 V cannot carry the 24 V supply.
+    (
+        'dbc = "spreader-ecu.dbc"',
+        'dbc = "spreader-ecu.dbc"',
+        DBC.replace("(0.01,-320) [-320|335.35]", "(0.001,-10) [-10|10]"),
+        "ACT_VoltReq: carries -10 to 10 (V), narrower than the supply",
+    ),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "dbc", "message"), BAD_MAPS)
+def test_a_bad_map_or_dbc_is_one_line_before_the_bus_opens(tmp_path, old, new, dbc, message):
+    path = _map_file(tmp_path, old, new, dbc)
+    bench = bench_with(tmp_path / "bench.toml", node_id=128, map=path.name)
+    for args in (["run", "paper-tf2", "--drive", "can", "--out", "run"], ["emulate", "--duration", "1"]):
+        r = subprocess.run(
+            [*HIL, *args, "--bench", str(bench)], cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV,
+            timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 2, (args, r.stderr)
+        assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert not (tmp_path / "run").exists()
+
+
+def test_an_unknown_map_name_is_refused(tmp_path):
+    bench = bench_with(tmp_path / "bench.toml", map="vendor-x")
+    r = subprocess.run([*HIL, "run", "paper-tf2", "--bench", str(bench)], cwd=tmp_path, capture_output=True,
+                       text=True, env=HIL_ENV, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "can.map: map 'vendor-x': not a packaged map" in r.stderr, r.stderr
+
+
+def test_every_packaged_map_loads_and_covers_the_default_limits():
+    for path in sorted(MAPS.glob("*.toml")):
+        smap = load_signal_map(path)
+        smap.check_ranges((-0.01, 0.15), 100.0, 15.0)
+    with pytest.raises(MapError, match="narrower than the supply"):
+        load_signal_map(MAPS / "actuator.toml").check_ranges((-0.01, 0.15), 2000.0, 15.0)
+
+
+def test_the_paper_move_over_the_j1939_map_and_its_log_decodes_with_the_dbc_alone(tmp_path):
+    bench = bench_with(tmp_path / "bench.toml", node_id=128, map="spreader-ecu")
+    out = tmp_path / "run"
+    r = subprocess.run([*HIL, "run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out)],
+                       cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    db = cantools.database.load_file(out / "can.dbc")  # the run's DBC, IDs as on the bus
+    names: dict[str, int] = {}
+    positions = []
+    for msg in can.LogReader(str(out / "can.asc")):
+        message = db.get_message_by_frame_id(msg.arbitration_id)
+        values = message.decode(msg.data)
+        names[message.name] = names.get(message.name, 0) + 1
+        if message.name == "ACT_STAT":
+            positions.append(values["ACT_Pos"] * 1e-3)
+    assert names["ACT_CMD"] > 1500 and names["ACT_STAT"] > 1500
+    assert min(positions) > -0.01 and max(positions) < 0.15
+    assert abs(positions[-1]) < 0.5e-3  # it arrived at the target, 0
