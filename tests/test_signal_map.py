@@ -27,12 +27,13 @@ from hil.config import load_bench
 MAPS = maps_dir()
 ECU = CanConfig(map="spreader-ecu", node_id=0x80)
 ECU_DBC = cantools.database.load_file(MAPS / "spreader-ecu.dbc")
-BENCH = tomllib.loads((ROOT / "bench.toml").read_text())
+#: The bench of the real-time CAN tests (timeouts for a shared CI machine).
+BENCH = tomllib.loads((ROOT / "tests" / "ci_bench.toml").read_text())
 
 
 def bench_with(path: Path, **can: object) -> Path:
-    """The default bench with some ``[can]`` keys changed, written to ``path``."""
-    doc = {**BENCH, "can": {**BENCH["can"], **can}}
+    """The CI bench with some ``[can]`` keys changed, written to ``path``."""
+    doc = {**BENCH, "can": {**BENCH.get("can", {}), **can}}
     path.write_text(tomli_w.dumps(doc))
     return path
 
