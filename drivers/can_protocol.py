@@ -34,7 +34,7 @@ import cantools.database
 from pydantic import BeforeValidator, Field
 
 from drivers.base import Fault
-from drivers.signal_map import MessageMap, SignalMap, load_signal_map, resolve_map
+from drivers.signal_map import MapError, MessageMap, SignalMap, load_signal_map, resolve_map
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
 #: The two parts of a drive's protocol.
@@ -79,12 +79,18 @@ def signal_map_of(config: CanConfig) -> SignalMap:
 
     :raises drivers.signal_map.MapError: the map or its DBC cannot be used.
     """
-    return _map_named(config.map)
+    return _map_named(_map_key(config))
 
 
 @cache
 def _map_named(name: str) -> SignalMap:
     return load_signal_map(resolve_map(name))
+
+
+def _map_key(config: CanConfig) -> str:
+    if not isinstance(config.map, str):
+        raise MapError("[can] map: an inline table is resolved by the bench file's parser first")
+    return config.map
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,8 +118,9 @@ class CanConfig:
     bitrate : int
         For the bus-load figure (bit/s).
     map : str
-        The signal map: a packaged one (``actuator``, ``spreader-ecu``) or a map file (a
-        bench file's relative path is resolved beside it).
+        The signal map: a packaged one (``actuator``, ``spreader-ecu``), a map file (a bench
+        file's relative path is resolved beside it), or an inline ``[can.map]`` table, which
+        the bench resolves to :func:`drivers.signal_map.inline_map_name`.
     """
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
@@ -127,7 +134,8 @@ class CanConfig:
     watchdog_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
     status_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
     bitrate: Annotated[int, count(ge=10_000, le=8_000_000)] = 500_000
-    map: Annotated[str, Field(strict=True, min_length=1)] = "actuator"
+    # A name or file, or (as a bench file gives it, before the bench resolves it) a table.
+    map: Annotated[str, Field(strict=True, min_length=1)] | dict[str, Any] = "actuator"
 
     def __post_init__(self) -> None:
         try:

@@ -36,6 +36,7 @@ limits.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from collections.abc import Callable
@@ -71,6 +72,12 @@ def xor_checksum(data: bytes) -> int:
     for b in data:
         value ^= b
     return value
+
+
+@CHECKSUMS.register("sum8", "the sum of the frame's other bytes, modulo 256")
+def sum8_checksum(data: bytes) -> int:
+    """The sum of ``data``'s bytes modulo 256."""
+    return sum(data) & 0xFF
 
 
 @CHECKSUMS.register("crc8-sae-j1850", "CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF)")
@@ -398,14 +405,17 @@ def map_names() -> list[str]:
     return sorted(p.stem for p in maps_dir().glob("*.toml"))
 
 
-def resolve_map(name_or_path: str, beside: Path | None = None) -> Path:
-    """A packaged map by name (``actuator``) or a map file (relative to ``beside``).
+def resolve_map(name_or_path: str, beside: Path | None = None) -> Path | str:
+    """A packaged map by name (``actuator``), a map file (relative to ``beside``) or an inline
+    map's name (:func:`inline_map_name`, returned as it is).
 
     Raises
     ------
     MapError
-        Neither.
+        None of those.
     """
+    if name_or_path.startswith(INLINE):
+        return name_or_path
     if name_or_path in map_names():
         return maps_dir() / f"{name_or_path}.toml"
     path = Path(name_or_path)
@@ -426,7 +436,7 @@ STATUS_KEYS = (
 
 
 @cache
-def load_signal_map(path: Path) -> SignalMap:
+def load_signal_map(path: Path | str) -> SignalMap:
     """Read and check a map file and its DBC (cached: the drive, the emulator and the log reader
     share one).
 
@@ -435,15 +445,55 @@ def load_signal_map(path: Path) -> SignalMap:
     MapError
         One line naming the file and the key.
     """
+    if isinstance(path, str):
+        if not path.startswith(INLINE):
+            path = Path(path)
+        else:
+            doc = json.loads(path[len(INLINE) :])
+            return parse_signal_map(doc, "[can.map]", Path(doc.pop(_BESIDE)), "inline")
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise MapError(f"{path}: not a readable map file: {exc}") from None
-    where = str(path)
+    return parse_signal_map(doc, str(path), path.parent, path.stem)
+
+
+#: How an inline ``[can.map]`` table of a bench file is named (a string keeps ``[can]``
+#: hashable and the same in every process that reads the bench): this prefix, then the table
+#: as JSON, with the folder its ``dbc`` is relative to.
+INLINE = "inline:"
+_BESIDE = "__beside__"
+
+
+def inline_map_name(table: dict[str, Any], beside: Path) -> str:
+    """The name of an inline ``[can.map]`` table whose ``dbc`` is relative to ``beside``."""
+    return INLINE + json.dumps({**table, _BESIDE: str(beside.resolve())}, sort_keys=True)
+
+
+def inline_map_table(name: str) -> dict[str, Any] | None:
+    """The table of an inline map name (its ``dbc`` made absolute), else ``None``."""
+    if not name.startswith(INLINE):
+        return None
+    doc = json.loads(name[len(INLINE) :])
+    beside = Path(doc.pop(_BESIDE))
+    if isinstance(doc.get("dbc"), str):
+        doc["dbc"] = str(beside / doc["dbc"])
+    return dict(doc)
+
+
+def parse_signal_map(doc: dict[str, Any], where: str, beside: Path, name: str) -> SignalMap:
+    """A map table (a map file's, or a bench file's ``[can.map]``) with its ``dbc`` relative to
+    ``beside``, checked.
+
+    Raises
+    ------
+    MapError
+        One line naming ``where`` and the key.
+    """
     _known(doc, ("dbc", "ids", "j1939", "command", "status", "units", "description"), where, "")
     dbc = _str(doc, "dbc", where, "")
-    dbc_file = path.parent / dbc
+    dbc_file = beside / dbc
     try:
         db = cast(cantools.database.can.Database, cantools.database.load_file(dbc_file, strict=True))
     except FileNotFoundError:
@@ -493,7 +543,7 @@ def load_signal_map(path: Path) -> SignalMap:
             if not part.message.is_extended_frame:
                 raise MapError(f"{where}: {part.message.name}: a J1939 map needs 29-bit (extended) frames")
     return SignalMap(
-        name=path.stem,
+        name=name,
         source=where,
         database=db,
         database_file=dbc_file,
@@ -638,7 +688,9 @@ def _message_map(
             known = ", ".join(CHECKSUMS.names())
             raise MapError(f"{where}: {part}.checksum.algorithm: {algorithm!r} is not one of {known}")
         field_ = message.get_signal_by_name(sig_name)
-        if field_.length != 8 or field_.start % 8 or field_.byte_order != "little_endian":
+        # A Motorola (big-endian) signal starts at its most significant bit.
+        offset = 7 if field_.byte_order == "big_endian" else 0
+        if field_.length != 8 or (field_.start - offset) % 8:
             raise MapError(f"{where}: {part}.checksum.signal: {sig_name} must be one whole, aligned byte")
         checksum = Checksum(sig_name, str(algorithm), field_.start // 8)
     constants = doc.get("constants", {})

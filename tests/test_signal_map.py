@@ -5,6 +5,8 @@ its CRC against a bitwise CRC-8/SAE-J1850 written from the standard's parameters
 from __future__ import annotations
 
 import dataclasses
+import functools
+import operator
 import subprocess
 import threading
 import time
@@ -216,3 +218,36 @@ def test_the_paper_move_over_the_j1939_map_and_its_log_decodes_with_the_dbc_alon
     assert names["ACT_CMD"] > 1500 and names["ACT_STAT"] > 1500
     assert min(positions) > -0.01 and max(positions) < 0.15
     assert abs(positions[-1]) < 0.5e-3  # it arrived at the target, 0
+
+
+def test_a_map_inline_in_the_bench_file_runs_and_its_resolved_bench_repeats_it(tmp_path):
+    """``[can.map]`` in the bench file itself, its DBC beside the bench: a device configured only
+    through its own DBC and the bench file."""
+    (tmp_path / "ecu.dbc").write_text(DBC)
+    table = tomllib.loads((MAPS / "spreader-ecu.toml").read_text())
+    table["dbc"] = "ecu.dbc"
+    bench = bench_with(tmp_path / "bench.toml", node_id=128, map=table)
+    for out, args in (
+        ("run", ["paper-tf2", "--bench", str(bench)]),
+        ("again", ["run/scenario.resolved.toml", "--bench", "run/bench.resolved.toml"]),
+    ):
+        r = subprocess.run([*HIL, "run", *args, "--drive", "can", "--out", out], cwd=tmp_path,
+                           capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert cantools.database.load_file(tmp_path / out / "can.dbc").get_message_by_name("ACT_CMD")
+    resolved = tomllib.loads((tmp_path / "run" / "bench.resolved.toml").read_text())
+    assert resolved["can"]["map"]["command"]["voltage"] == "ACT_VoltReq"
+
+
+@pytest.mark.parametrize("algorithm", ["xor", "sum8", "crc8-sae-j1850"])
+def test_a_checksum_in_a_big_endian_byte_is_found_and_checked(tmp_path, algorithm):
+    dbc = DBC.replace("ACT_Crc : 56|8@1+", "ACT_Crc : 63|8@0+")  # Motorola: starts at the MSB
+    old = 'algorithm = "crc8-sae-j1850" }\nconstants'
+    path = _map_file(tmp_path, old, old.replace("crc8-sae-j1850", algorithm), dbc)
+    smap = load_signal_map(path)
+    msg = smap.encode_command(12.0, True, False, 3, ECU.command_id)
+    expected = {"xor": lambda d: functools.reduce(operator.xor, d, 0), "sum8": lambda d: sum(d) % 256,
+                "crc8-sae-j1850": crc8_j1850_bitwise}[algorithm]  # fmt: skip
+    assert msg.data[7] == expected(bytes(msg.data[:7]))
+    rx = Receiver("command", ECU.command_id, smap)
+    assert rx.accept(msg) is not None

@@ -10,7 +10,7 @@ from typing import Any
 
 from drivers.can_protocol import CanConfig
 from drivers.plant import Limits, PlantParams
-from drivers.signal_map import MapError, load_signal_map, map_names, resolve_map
+from drivers.signal_map import MapError, inline_map_name, load_signal_map, map_names, resolve_map
 from drivers.simulated import SensorConfig
 from hil.config.schema import (
     BENCH_TABLES,
@@ -119,12 +119,17 @@ def _with_map(can: CanConfig, given: bool, file: Path | str) -> CanConfig:
         The map or its DBC cannot be used.
     """
     beside = Path(str(file)).parent if given else None
+    name = can.map
     try:
-        path = resolve_map(can.map, beside)
+        if isinstance(name, dict):  # an inline [can.map] table
+            name = inline_map_name(name, beside or Path.cwd())
+        path = resolve_map(name, beside)
         load_signal_map(path)
     except MapError as exc:
         raise ConfigError(f"{file}: can.map: {exc}") from None
-    return can if can.map in map_names() else dataclasses.replace(can, map=str(path.resolve()))
+    if isinstance(path, Path) and name not in map_names():
+        name = str(path.resolve())
+    return dataclasses.replace(can, map=name)
 
 
 def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None = None) -> Bench:

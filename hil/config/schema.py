@@ -19,6 +19,7 @@ from pydantic import Field, PlainValidator, ValidationInfo
 
 from drivers.can_protocol import CanConfig
 from drivers.plant import Limits, PlantParams
+from drivers.signal_map import inline_map_table
 from drivers.simulated import SensorConfig
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
@@ -326,7 +327,12 @@ class Bench:
             },
             "estimator": _table(self.estimator),
             "controller": _table(self.controller),
-            "can": {**_table(self.can), "options": dict(self.can.options)},
+            "can": {
+                **_table(self.can),
+                "options": dict(self.can.options),
+                # An inline [can.map] as the table it was (its dbc made absolute).
+                **({"map": table} if (table := inline_map_table(str(self.can.map))) else {}),
+            },
             "safety": _table(self.safety),
         }
 
