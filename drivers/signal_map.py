@@ -495,7 +495,8 @@ def parse_signal_map(doc: dict[str, Any], where: str, beside: Path, name: str) -
     dbc = _str(doc, "dbc", where, "")
     dbc_file = beside / dbc
     try:
-        db = cast(cantools.database.can.Database, cantools.database.load_file(dbc_file, strict=True))
+        # Not strict: vendors' DBCs with overlapping signals load in their tools, and here too.
+        db = cast(cantools.database.can.Database, cantools.database.load_file(dbc_file, strict=False))
     except FileNotFoundError:
         raise MapError(f"{where}: dbc: no file {dbc_file}") from None
     except Exception as exc:  # cantools raises many kinds of parse errors
