@@ -25,12 +25,14 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 
 from drivers.registry import Registry
 
 if TYPE_CHECKING:
     from drivers.can_protocol import CanConfig
+    from drivers.cia402 import Cia402Config
+    from drivers.current_loop import DriveConfig
     from drivers.plant import Limits, PlantParams
     from drivers.simulated import SensorConfig
 
@@ -93,6 +95,9 @@ class CommandInterface(enum.Enum):
     VOLTAGE = "voltage"
     CURRENT = "current"
 
+
+#: The ``interfaces`` of a controller or estimator that works on either kind of drive.
+ANY_INTERFACE = tuple(i.value for i in CommandInterface)
 
 S = DriveState
 #: (state, call) -> the state after it. A pair that is not here raises DriveStateError.
@@ -285,6 +290,13 @@ class TrueStateSource(Protocol):
     def true_state(self) -> tuple[float, float, float]: ...
 
 
+@runtime_checkable
+class BusFigures(Protocol):
+    """A drive on a bus: its figures and events, for ``metrics.json``'s ``can``."""
+
+    def can_metrics(self) -> dict[str, Any]: ...
+
+
 TimeSource = Callable[[], float]
 
 
@@ -309,6 +321,13 @@ class DriveSetup:
         Plant sub-steps around events.
     log_dir : Path or None
         Where a backend writes its logs (``can.asc``).
+    drive : DriveConfig or None
+        The ``[drive]`` table (``None``: its defaults): the interface of a simulated drive,
+        the current loop and limit.
+    cia402 : Cia402Config or None
+        The ``[cia402]`` table (``None``: its defaults).
+    spin_s : float
+        The loop's busy-wait before each tick (s): a period's work ends before it.
     """
 
     params: PlantParams
@@ -320,6 +339,9 @@ class DriveSetup:
     x0: tuple[float, float, float]
     substeps: int
     log_dir: Path | None = None
+    drive: DriveConfig | None = None
+    cia402: Cia402Config | None = None
+    spin_s: float = 0.0
 
 
 class PlantHandle(Protocol):

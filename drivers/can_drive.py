@@ -39,6 +39,7 @@ from drivers.can_protocol import (
     node_database,
     open_bus,
     parse_bus_spec,
+    send_frame,
     signal_map_of,
 )
 from drivers.emulator import DriveEmulator
@@ -147,7 +148,7 @@ class CanDrive(DriveBase):
         )
         self._clear_faults = False
         try:
-            self._bus.send(msg)
+            send_frame(self._bus, msg)
         except can.CanError as exc:
             self.bus_errors.append(str(exc))
             raise DriveConnectionError(f"bus error sending a command: {exc}") from None

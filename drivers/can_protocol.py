@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import socket
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cache
@@ -176,15 +178,49 @@ def parse_bus_spec(spec: str) -> tuple[str, str]:
 
 
 def open_bus(config: CanConfig, **extra: Any) -> can.BusABC:
-    """A python-can bus for ``config.bus``; failures become ``can.CanError``."""
+    """A python-can bus for ``config.bus``; failures become ``can.CanError``.
+
+    A received frame's ``timestamp`` is when it was put on the bus (wall clock), as a CAN
+    controller's would be: a ``virtual`` bus stamps it as it is sent; python-can-remote's
+    server would stamp it as it relays it, perhaps a stall later, so its bus keeps the stamp
+    the sender gave (:func:`send_frame`).
+    """
     interface, channel = parse_bus_spec(config.bus)
     kwargs = {**dict(config.options), **extra}
     if interface == "virtual":
         kwargs.setdefault("preserve_timestamps", False)
+    elif interface == "remote":
+        kwargs.setdefault("preserve_timestamps", True)  # (a request to the server's own bus)
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except Exception as exc:
         raise can.CanError(f"cannot open bus {config.bus}: {exc}") from exc
+    sock = getattr(bus, "socket", None)
+    if interface == "remote" and sock is not None:
+        # python-can-remote leaves Nagle on: a frame would wait for the last one's ACK.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return bus
+
+
+def send_frame(bus: can.BusABC, msg: can.Message) -> None:
+    """Send ``msg`` stamped with the wall-clock time it goes on the bus (see :func:`open_bus`).
+
+    :raises can.CanError: it cannot be sent.
+    """
+    msg.timestamp = time.time()
+    bus.send(msg)
+
+
+#: A frame's stamp further than this (s) from now is not believed (a sender that does not stamp).
+_STAMP_PLAUSIBLE = 1.0
+
+
+def arrival(stamp: float) -> float:
+    """When a frame stamped ``stamp`` (a ``can.Message.timestamp``) was put on the bus, on the
+    monotonic clock (s): from the stamp where it is plausible, else now."""
+    now = time.monotonic()
+    delay = time.time() - stamp
+    return now - delay if 0.0 <= delay < _STAMP_PLAUSIBLE else now
 
 
 def frame_bits(data_bytes: int, extended: bool = False) -> tuple[int, int]:

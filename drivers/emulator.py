@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import can
 
 from drivers.base import Fault
-from drivers.can_protocol import COMMAND, CanConfig, Receiver, open_bus, signal_map_of
+from drivers.can_protocol import COMMAND, CanConfig, Receiver, arrival, open_bus, send_frame, signal_map_of
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig, SimulatedDrive
 
@@ -98,7 +98,9 @@ class DriveEmulator:
         voltage, enable, clear_faults = self.map.command_of(values)
         counter = self.map.command.counter
         with self._lock:
-            self._last_valid = time.monotonic()
+            # The watchdog counts from when the command was on the bus, as a drive's would, not
+            # from when this thread got round to it (a stall of this process is not the bench's).
+            self._last_valid = arrival(msg.timestamp)
             self._command_counter = int(values[counter]) if counter is not None else 0
             if clear_faults:
                 self.faults &= ~LATCHING
@@ -153,7 +155,7 @@ class DriveEmulator:
                     m.position, m.current or 0.0, faults, enabled, counter, command_counter, self._status_id
                 )
                 try:
-                    bus.send(msg)
+                    send_frame(bus, msg)  # stamped now: its content is the state of now
                     self.stats.status_sent += 1
                 except can.CanError:
                     pass  # a real drive keeps going; the bench sees the gap
@@ -162,6 +164,15 @@ class DriveEmulator:
             with self._lock:
                 self.drive.disable()
             bus.shutdown()
+
+    def describe(self) -> str:
+        """Its frames and what it has done, in one line."""
+        c, s = self.config, self.stats
+        return (
+            f"commands {c.command_id:#x}, status {c.status_id:#x} every {c.status_period * 1e3:g} ms; "
+            f"{s.status_sent} status sent, {s.commands_applied} commands applied, "
+            f"{dict(self.receiver.rejected)} rejected, {s.watchdog_trips} watchdog trips"
+        )
 
     def _watchdog(self) -> None:
         with self._lock:

@@ -47,11 +47,15 @@ class Entry(Generic[T]):
         What builds it (a class or a function).
     summary : str
         One line for ``hil list``.
+    interfaces : tuple of str
+        The drive command interfaces (``"voltage"``, ``"current"``) a controller or estimator
+        works on; the paper's voltage unless its registration says more.
     """
 
     name: str
     factory: T
     summary: str
+    interfaces: tuple[str, ...] = ("voltage",)
 
 
 class Registry(Generic[T]):
@@ -77,8 +81,10 @@ class Registry(Generic[T]):
         self._entries: dict[str, Entry[T]] = {}
         self._loaded = False
 
-    def register(self, name: str, summary: str = "") -> Callable[[T], T]:
-        """Decorator: register ``factory`` under ``name``.
+    def register(
+        self, name: str, summary: str = "", interfaces: tuple[str, ...] = ("voltage",)
+    ) -> Callable[[T], T]:
+        """Decorator: register ``factory`` under ``name`` (working on drives of ``interfaces``).
 
         Raises
         ------
@@ -91,7 +97,7 @@ class Registry(Generic[T]):
             if known is not None and known.factory is not factory:
                 raise ValueError(f"{self.kind} {name!r} is registered twice")
             doc = (getattr(factory, "__doc__", None) or "").strip().splitlines()
-            self._entries[name] = Entry(name, factory, summary or (doc[0] if doc else ""))
+            self._entries[name] = Entry(name, factory, summary or (doc[0] if doc else ""), interfaces)
             return factory
 
         return decorate
@@ -126,6 +132,24 @@ class Registry(Generic[T]):
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise UnknownNameError(f"unknown {self.kind} {name!r}{hint} (known: {', '.join(self.names())})")
         return entry.factory
+
+    def check_interface(self, name: str, interface: str) -> None:
+        """Refuse ``name`` on a drive of ``interface`` it does not declare.
+
+        Raises
+        ------
+        UnknownNameError
+            No implementation of that name.
+        ValueError
+            One line: what it works on.
+        """
+        self.get(name)
+        supported = self._entries[name].interfaces
+        if interface not in supported:
+            raise ValueError(
+                f"{self.kind} {name!r} works on {' or '.join(supported)} drives, and this drive "
+                f"takes {interface}"
+            )
 
     def names(self) -> tuple[str, ...]:
         """The registered names, in registration order."""

@@ -23,6 +23,7 @@ from drivers.base import (
     Measurement,
     TimeSource,
 )
+from drivers.current_loop import CurrentLoop, DriveConfig
 from drivers.plant import EnergyLedger, Limits, PlantIntegrator, PlantParams
 from drivers.units import FORBID_EXTRA, count, quantity
 
@@ -81,10 +82,14 @@ class SimulatedDrive(DriveBase):
         Initial true state ``(x, v, i)`` (m, m/s, A).
     substeps : int
         Sub-steps around non-smooth events.
+    drive : DriveConfig, optional
+        With ``interface = "current"`` the drive takes a current set-point (A), limited to
+        ``max_current``, and closes a PI current loop on the motor (:class:`CurrentLoop`).
+    account_energy : bool
+        Keep the energy balance (:meth:`energy`).
     """
 
     name = "sim"
-    interface = CommandInterface.VOLTAGE
 
     def __init__(
         self,
@@ -95,6 +100,8 @@ class SimulatedDrive(DriveBase):
         now: TimeSource,
         x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
         substeps: int = 20,
+        drive: DriveConfig | None = None,
+        account_energy: bool = True,
     ) -> None:
         super().__init__()
         self.params = params
@@ -102,9 +109,16 @@ class SimulatedDrive(DriveBase):
         self.sensor = sensor
         self.dt = dt
         self._now = now
-        self._plant = PlantIntegrator(params, limits, dt, substeps)
-        self._plant.ledger = self.ledger = EnergyLedger(params, x0, (dt, dt / substeps))
+        self.drive_config = drive or DriveConfig()
+        current = self.drive_config.interface == "current"
+        self.interface = CommandInterface.CURRENT if current else CommandInterface.VOLTAGE
+        steps = CurrentLoop.step_lengths(dt, self.drive_config, substeps) if current else (dt, dt / substeps)
+        # The energy balance costs ~5 us a step; an emulator, which reports none, goes without.
+        self.ledger: EnergyLedger | None = EnergyLedger(params, x0, steps) if account_energy else None
         self._substeps = substeps
+        self._plant = self._stepper()
+        if isinstance(self._plant, CurrentLoop):
+            self._plant.reset(x0[2], x0[1])
         self.nominal_supply = limits.supply_voltage
         self._x = x0
         self._k = 0  # periods integrated; the plant's time is k dt
@@ -136,8 +150,25 @@ class SimulatedDrive(DriveBase):
         if not self._ready:
             raise self._not_ready("command")
         self._advance()
-        v_max = self.limits.supply_voltage
+        v_max = self.command_limit
         self._u = min(max(voltage, -v_max), v_max) if self._enabled else 0.0
+
+    @property
+    def command_limit(self) -> float:
+        """What ``command`` saturates to: the supply (V), or the current limit (A)."""
+        if self.interface is CommandInterface.CURRENT:
+            return self.drive_config.max_current
+        return self.limits.supply_voltage
+
+    def _stepper(self) -> PlantIntegrator | CurrentLoop:
+        """The plant's integrator, behind the drive's current loop where it closes one."""
+        if self.interface is CommandInterface.CURRENT:
+            return CurrentLoop(
+                self.params, self.limits, self.dt, self.drive_config, self._substeps, self.ledger
+            )
+        plant = PlantIntegrator(self.params, self.limits, self.dt, self._substeps)
+        plant.ledger = self.ledger
+        return plant
 
     def read(self) -> Measurement:
         if not self._ready:
@@ -174,10 +205,13 @@ class SimulatedDrive(DriveBase):
         self._advance()
         self.params = params or self.params
         self.limits = limits or self.limits
-        self._plant = PlantIntegrator(self.params, self.limits, self.dt, self._substeps)
-        self._plant.ledger = self.ledger
-        self.ledger.replant(self.params)  # from now on the energies are the changed plant's
-        v_max = self.limits.supply_voltage
+        old = self._plant
+        self._plant = self._stepper()
+        if isinstance(old, CurrentLoop) and isinstance(self._plant, CurrentLoop):
+            self._plant.integral = old.integral  # the drive's loop goes on; only the motor changed
+        if self.ledger is not None:
+            self.ledger.replant(self.params)  # from now on the energies are the changed plant's
+        v_max = self.command_limit
         self._u = min(max(self._u, -v_max), v_max)
 
     # Simulation extras -----------------------------------------------------------------
@@ -189,10 +223,15 @@ class SimulatedDrive(DriveBase):
         """The energy balance of the run so far (J), exact over every period
         (:class:`~drivers.plant.EnergyLedger`)."""
         self._advance()
+        if self.ledger is None:
+            raise RuntimeError("this simulated drive keeps no energy balance (account_energy=False)")
         return self.ledger.report(self._x)
 
     @property
     def applied_voltage(self) -> float:
+        """The terminal voltage (V): the command, or the current loop's last output."""
+        if isinstance(self._plant, CurrentLoop):
+            return self._plant.voltage
         return self._u
 
     def faults(self) -> Fault:
@@ -219,7 +258,7 @@ class SimulatedDrive(DriveBase):
 @contextmanager
 def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
     sim = SimulatedDrive(
-        setup.params, setup.limits, setup.sensor, setup.dt, setup.now, setup.x0, setup.substeps
+        setup.params, setup.limits, setup.sensor, setup.dt, setup.now, setup.x0, setup.substeps, setup.drive
     )
     yield DriveHandle(sim, sim)
 

@@ -20,6 +20,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from drivers.base import ANY_INTERFACE
 from drivers.plant import (
     Limits,
     PlantIntegrator,
@@ -267,14 +268,18 @@ class NonlinearUKF:
 
 
 @ESTIMATORS.register(
-    "kf", "linear Kalman filter (filterpy) on the exact ZOH model, friction as a known input"
+    "kf", "linear Kalman filter (filterpy) on the exact ZOH model, friction as a known input", ANY_INTERFACE
 )
 def linear_kf(setup: EstimatorSetup) -> LinearKF:
     """The linear KF on the setup's plant."""
     return LinearKF(setup.params, setup.dt, setup.x0, setup.P0, setup.q, setup.r)
 
 
-@ESTIMATORS.register("ukf", "unscented Kalman filter (filterpy) on the full nonlinear plant")
+@ESTIMATORS.register(
+    "ukf",
+    "unscented Kalman filter (filterpy) on the full nonlinear plant",
+    ANY_INTERFACE,
+)
 def nonlinear_ukf(setup: EstimatorSetup) -> NonlinearUKF:
     """The UKF with the plant integrator as its process model."""
     return NonlinearUKF(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.base import TrueStateSource
+from drivers.base import ANY_INTERFACE, TrueStateSource
 from estimators.base import BATCH_ESTIMATORS, ESTIMATORS, BatchTruth, EstimatorSetup
 
 
@@ -33,7 +33,9 @@ class TrueState:
         pass
 
 
-@ESTIMATORS.register("none", "the true state of the simulated drive (no estimator; simulation only)")
+@ESTIMATORS.register(
+    "none", "the true state of the simulated drive (no estimator; simulation only)", ANY_INTERFACE
+)
 def true_state(setup: EstimatorSetup) -> TrueState:
     """Raises ``ValueError`` without a simulated drive."""
     if setup.truth is None:

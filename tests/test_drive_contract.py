@@ -45,6 +45,7 @@ class DriveContract:
 
     __test__ = False
     start = X0[0]
+    push = 12.0  # what moves the stroke out: V, or A for a current interface
 
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:
@@ -97,7 +98,7 @@ class DriveContract:
         with self.drive() as drive:
             drive.open()
             before = drive.read().position
-            self.hold(drive, 12.0, 0.2)
+            self.hold(drive, self.push, 0.2)
             assert abs(drive.read().position - before) < 5e-5
 
     def test_an_enabled_drive_follows_the_command(self) -> None:
@@ -105,14 +106,14 @@ class DriveContract:
             drive.open()
             drive.enable()
             before = drive.read().position
-            self.hold(drive, 12.0, 0.3)
-            assert drive.read().position > before + 1e-4  # +12 V moves the stroke out
+            self.hold(drive, self.push, 0.3)
+            assert drive.read().position > before + 1e-4  # +12 V (or 3 A) moves the stroke out
             drive.disable()
             # Let the disable reach the drive and its status come back (over CAN a status may be
             # a few periods old, more on a loaded machine) before taking the held position.
             self.hold(drive, 0.0, 0.05)
             stopped = drive.read().position
-            self.hold(drive, 12.0, 0.1)
+            self.hold(drive, self.push, 0.1)
             assert abs(drive.read().position - stopped) < 5e-5  # disabled: 0 V, brake
 
     def test_as_a_context_manager_it_ends_finalized(self) -> None:
@@ -120,7 +121,7 @@ class DriveContract:
             with drive:  # type: ignore[attr-defined]
                 assert drive.state in READY
                 drive.enable()
-                self.hold(drive, 6.0, 0.05)
+                self.hold(drive, self.push / 2, 0.05)
             assert drive.state is DriveState.FINALIZED
 
     def test_a_failing_block_still_ends_finalized(self) -> None:

@@ -81,6 +81,8 @@ def refusal(scenario: Scenario, options: RunOptions) -> str | None:
         return "injected faults"
     if scenario.is_open_loop:
         return "open loop"
+    if scenario.bench.drive.interface != "voltage":
+        return "a current-commanded drive"
     if options.controller not in BATCH_CONTROLLERS:
         return f"controller {options.controller} has no batch form"
     if options.estimator not in BATCH_ESTIMATORS:

@@ -73,13 +73,14 @@ def run_loop(
     retreating = False
     signals = signals or SignalGuard()
     try:
-        try:
+        try:  # a drive that cannot start is bad set-up (one line, no run), not a failed run
             drive.open()
+            first_measurement = drive.read()
+            drive.enable()
         except DriveError as exc:
             result.setup_error = str(exc)
             raise
-        estimator = make_estimator(drive.read())
-        drive.enable()
+        estimator = make_estimator(first_measurement)
         clock.start()
         signals.poll(clock.interrupt)
         while k < n_steps:

@@ -53,11 +53,23 @@ def start_emulator(
     env: Mapping[str, str] | None = None,
     timeout: float = 30.0,
     bench: Path | None = None,
+    drive: str = "can",
 ) -> subprocess.Popen[str]:
-    """``hil emulate --bus BUS [--scenario S] [--bench FILE]`` in its own process, returned once
-    it serves. Its stderr stays a pipe (read it with ``communicate`` after :func:`stop_process`).
+    """``hil emulate --bus BUS --drive DRIVE [--scenario S] [--bench FILE]`` in its own process,
+    returned once it serves. Its stderr stays a pipe (read it with ``communicate`` after
+    :func:`stop_process`).
     """
-    args = [sys.executable, "-P", "-m", "hil.cli", "emulate", "--bus", bus]  # -P: the installed hil
+    args = [
+        sys.executable,
+        "-P",
+        "-m",
+        "hil.cli",
+        "emulate",
+        "--bus",
+        bus,
+        "--drive",
+        drive,
+    ]  # -P: installed hil
     if scenario is not None:
         args += ["--scenario", scenario]
     if bench is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -16,10 +17,20 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from drivers.base import DRIVES, Drive, DriveKind, DriveSetup, Measurement, TrueStateSource
+from drivers.base import (
+    DRIVES,
+    BusFigures,
+    CommandInterface,
+    Drive,
+    DriveError,
+    DriveKind,
+    DriveSetup,
+    Measurement,
+    TrueStateSource,
+)
 from drivers.can_drive import CanDrive
 from drivers.can_protocol import bus_load
-from drivers.registry import UnknownNameError
+from drivers.registry import Registry, UnknownNameError
 from drivers.simulated import SimulatedDrive
 from estimators.base import ESTIMATORS, Estimator, EstimatorSetup
 from hil.bench.clock import Clock, RealTimeClock, VirtualClock
@@ -28,8 +39,8 @@ from hil.bench.loop import run_loop
 from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
 from hil.bench.signals import StopRunError, stop_on_signals
-from hil.config import Bench, ConfigError, Scenario
-from hil.control import Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.config import Bench, ConfigError, Scenario, model_bench
+from hil.control import CONTROLLERS, Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
 from hil.control.optimum import optimal_move
 from hil.data.criteria import evaluate_criteria
 from hil.data.files import check_free_space, claim_file, write_json, write_text
@@ -188,6 +199,9 @@ class Assembly:
         Virtual or real time.
     design : FastSDRE or None
         The fast-SDRE design that feasibility is judged on (none in open loop).
+    model : Scenario
+        The scenario as the controller sees the drive (:func:`~hil.config.model_bench`): the
+        one the loop runs and the analysis judges.
     """
 
     drive: Drive
@@ -199,11 +213,12 @@ class Assembly:
     injector: FaultInjector
     clock: Clock
     design: FastSDRE | None
+    model: Scenario
 
-    def run(self, scenario: Scenario, trace: TraceBuffer, **kwargs: Any) -> LoopResult:
+    def run(self, trace: TraceBuffer, **kwargs: Any) -> LoopResult:
         """:func:`~hil.bench.loop.run_loop` on this bench (``kwargs``: its callbacks)."""
         return run_loop(
-            scenario,
+            self.model,
             self.drive,
             self.estimator_for,
             self.controller,
@@ -227,6 +242,24 @@ def drive_kind(name: str) -> DriveKind:
         return DRIVES.get(name)
     except UnknownNameError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def check_interface(options: RunOptions, scenario: Scenario, interface: CommandInterface) -> None:
+    """The controller and estimator work on a drive of ``interface`` (their registrations say).
+
+    Raises
+    ------
+    ConfigError
+        One line: which part, and what it works on.
+    """
+    parts: list[tuple[Registry[Any], str]] = [(ESTIMATORS, options.estimator)]
+    if not scenario.is_open_loop:
+        parts.append((CONTROLLERS, options.controller))
+    for registry, name in parts:
+        try:
+            registry.check_interface(name, interface.value)
+        except (UnknownNameError, ValueError) as exc:
+            raise ConfigError(f"--drive {options.drive}: {exc}") from None
 
 
 @contextmanager
@@ -259,13 +292,24 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
         scenario.initial_state,
         bench.substeps,
         out,
+        bench.drive,
+        bench.cia402,
+        bench.loop.spin_s if realtime else 0.0,
     )
-    with kind.start(setup) as (backend, plant):
+    with contextlib.ExitStack() as stack:
+        try:
+            backend, plant = stack.enter_context(kind.start(setup))
+        except DriveError as exc:  # a backend refusing its settings, before any bus traffic
+            raise ConfigError(f"--drive {options.drive}: {exc}") from None
         truth = backend if isinstance(backend, TrueStateSource) else None
         if options.estimator == "none" and truth is None:
             raise ConfigError(
                 f"--estimator none needs the simulated drive (the true state), not --drive {options.drive}"
             )
+        # The physical actuator is the backend's; what follows sees the drive's interface.
+        check_interface(options, scenario, backend.interface)
+        scenario = dataclasses.replace(scenario, bench=model_bench(bench, backend.interface))
+        bench = scenario.bench
         controller = build_controller(scenario, options.controller)
         design = feasibility_design(scenario, controller)
         try:
@@ -283,7 +327,9 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
             return FaultyEstimator(est, injector) if scenario.faults else est
 
         supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
-        yield Assembly(drive, backend, truth, controller, estimator_for, supervisor, injector, clock, design)
+        yield Assembly(
+            drive, backend, truth, controller, estimator_for, supervisor, injector, clock, design, scenario
+        )
 
 
 def run_scenario(
@@ -346,11 +392,12 @@ def run_scenario(
                 priority = bench.loop.priority if realtime else 0
                 with realtime_priority(priority) as scheduling:
                     # A signal ends the loop at a period boundary; none cuts the safe stop short.
-                    result = rig.run(scenario, trace, on_progress=on_progress, signals=signals)
+                    result = rig.run(trace, on_progress=on_progress, signals=signals)
             if result.setup_error is not None:
                 raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
             loop_ran = True
             supervisor, injector = rig.supervisor, rig.injector
+            scenario = rig.model
             if options.optimum and rig.truth is not None:
                 write_optimum(out, scenario, trace, rec)
             if rec is not None:
@@ -429,9 +476,10 @@ class RunParts:
 def _parts(scenario: Scenario, rig: Assembly) -> RunParts:
     """A protocol run's :class:`RunParts`, read off its assembly after the loop."""
     backend, supervisor = rig.backend, rig.supervisor
-    can = None
+    can = backend.can_metrics() if isinstance(backend, BusFigures) else None
     if isinstance(backend, CanDrive):
-        can = {**backend.can_metrics(), "bus_load": bus_load(backend.config, scenario.bench.loop.rate_hz)}
+        assert can is not None
+        can["bus_load"] = bus_load(backend.config, scenario.bench.loop.rate_hz)
     return RunParts(
         controller_name=rig.controller.name,
         drive_name=backend.name,
@@ -565,10 +613,11 @@ def simulate_run(scenario: Scenario, options: RunOptions) -> tuple[dict[str, Any
     """
     with threadpool_limits(limits=1), assemble(scenario, options, None) as rig:
         trace = TraceBuffer(chunk_rows=1000)
-        result = rig.run(scenario, trace)
+        result = rig.run(trace)
         if result.setup_error is not None:
             raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
-        return run_metrics(scenario, options, _parts(scenario, rig), trace, result, options.analysis), trace
+        model = rig.model
+        return run_metrics(model, options, _parts(model, rig), trace, result, options.analysis), trace
 
 
 def run_events(

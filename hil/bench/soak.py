@@ -97,7 +97,7 @@ def soak(
         threadpool_limits(limits=1),
         assemble(scenario, RunOptions(), out) as rig,
     ):
-        result = rig.run(scenario, trace, signals=signals)
+        result = rig.run(trace, signals=signals)
     warm = check.rss[min(len(check.rss) - 1, 10)] if check.rss else rss0
     reached = sum(e <= tolerance for e in check.errors)
     return {

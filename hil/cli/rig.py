@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import can
 import click
 
+from drivers.can_protocol import CanConfig
+from hil.bench.rig import EMULATOR_READY
 from hil.bench.signals import StopRunError
 from hil.cli.options import (
     POSITIVE,
@@ -18,12 +21,20 @@ from hil.cli.options import (
     force_option,
     main,
 )
-from hil.config import load_bench, load_scenario
+from hil.config import Bench, ConfigError, load_bench, load_scenario
 
 
 @main.command()
 @bench_option
 @bus_option
+@click.option(
+    "--drive",
+    "kind",
+    type=click.Choice(["can", "cia402"]),
+    default="can",
+    show_default=True,
+    help="What to serve: the [can] map's drive, or a CiA 402 node with the [cia402] EDS.",
+)
 @click.option(
     "--scenario", default=None, help="Take the initial state and bench overrides from this scenario."
 )
@@ -34,11 +45,12 @@ from hil.config import load_bench, load_scenario
     help="Stop after this many seconds (default: run until killed).",
 )
 @bad_input_exits_2
-def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, duration: float | None) -> None:
+def emulate(
+    bench_file: Path | None, bus: str | None, kind: str, scenario: str | None, duration: float | None
+) -> None:
     """Serve the simulated actuator as a drive on a CAN bus, in real time, until stopped."""
     import threading
 
-    from drivers.emulator import DriveEmulator
     from hil.bench.signals import stop_on_signals
 
     bench = load_bench(bench_file)
@@ -48,15 +60,11 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
         bench, x0 = scen.bench, scen.initial_state
     check_bus(bus or bench.can.bus)
     config = bench.can.with_bus(bus)
-    emulator = DriveEmulator(bench.plant, bench.limits, bench.sensor, config, x0, bench.substeps)
+    emulator = _emulator(kind, bench, config, x0)
     stop = threading.Event()
 
     def announce() -> None:  # scripts and tests wait for this line: the drive is on the bus
-        click.echo(
-            f"emulating node {config.node_id} on {config.bus}: commands {config.command_id:#x}, "
-            f"status {config.status_id:#x} every {config.status_period * 1e3:g} ms",
-            err=True,
-        )
+        click.echo(f"{EMULATOR_READY} {config.node_id} on {config.bus}: {emulator.describe()}", err=True)
 
     try:
         with stop_on_signals():
@@ -66,12 +74,30 @@ def emulate(bench_file: Path | None, bus: str | None, scenario: str | None, dura
     except can.CanError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
-    s = emulator.stats
-    click.echo(
-        f"stopped: {s.status_sent} status sent, {s.commands_applied} commands applied, "
-        f"{dict(emulator.receiver.rejected)} rejected, {s.watchdog_trips} watchdog trips",
-        err=True,
-    )
+    click.echo(f"stopped: {emulator.describe()}", err=True)
+
+
+def _emulator(kind: str, bench: Bench, config: CanConfig, x0: tuple[float, float, float]) -> Any:
+    """The emulator ``hil emulate --drive KIND`` serves.
+
+    Raises
+    ------
+    ConfigError
+        A bench the emulator cannot serve (a CANopen node ID beyond 127).
+    """
+    if kind == "cia402":
+        from drivers.cia402 import eds_path
+        from drivers.cia402_emulator import Cia402Emulator
+
+        if config.node_id > 127:
+            raise ConfigError(f"[can] node_id {config.node_id}: a CANopen node ID is 1 to 127")
+        return Cia402Emulator(
+            bench.simulated_plant, bench.limits, bench.sensor, config, bench.cia402, bench.drive,
+            eds_path(bench.cia402.eds), bench.loop.dt, x0, bench.substeps,
+        )  # fmt: skip
+    from drivers.emulator import DriveEmulator
+
+    return DriveEmulator(bench.simulated_plant, bench.limits, bench.sensor, config, x0, bench.substeps)
 
 
 @main.command()

@@ -5,7 +5,7 @@ The lowest layer of ``hil``: it imports only ``drivers`` (whose dataclasses are 
 dataclasses of :mod:`hil.config.schema`, never dicts.
 """
 
-from hil.config.bench import bench_origin, default_bench_path, load_bench, parse_bench
+from hil.config.bench import bench_origin, default_bench_path, load_bench, model_bench, parse_bench
 from hil.config.faults import FAULT_KINDS, parse_faults
 from hil.config.scenario import (
     SCENARIO_KINDS,
@@ -52,6 +52,7 @@ __all__ = [
     "load_bench",
     "load_scenario",
     "load_toml",
+    "model_bench",
     "parse_bench",
     "parse_faults",
     "parse_scenario",

@@ -8,7 +8,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from drivers.base import CommandInterface
 from drivers.can_protocol import CanConfig
+from drivers.cia402 import PACKAGED_EDS, Cia402Config, eds_path, load_eds
+from drivers.current_loop import DriveConfig, current_limits, current_model
 from drivers.plant import Limits, PlantParams
 from drivers.signal_map import MapError, inline_map_name, load_signal_map, map_names, resolve_map
 from drivers.simulated import SensorConfig
@@ -181,4 +186,50 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         safety=safety,
         substeps=simulation.substeps,
         true_plant=true_plant,
+        drive=validate(DriveConfig, merged["drive"], file, "drive"),
+        cia402=_with_eds(validate(Cia402Config, merged["cia402"], file, "cia402"), document, can, file),
+    )
+
+
+def _with_eds(
+    config: Cia402Config, document: dict[str, Any], can: CanConfig, file: Path | str
+) -> Cia402Config:
+    """``[cia402]`` with its EDS found (a file beside the bench file) and read, before any bus
+    is opened.
+
+    Raises
+    ------
+    ConfigError
+        The EDS cannot be read or is not a drive the bench can map.
+    """
+    if "eds" not in document.get("cia402", {}):
+        return config  # the packaged EDS, or one a bench below this scenario checked
+    beside = Path(str(file)).parent
+    path = eds_path(config.eds, beside)
+    try:
+        load_eds(path, min(can.node_id, 127))
+    except ValueError as exc:
+        raise ConfigError(f"{file}: cia402.eds: {exc}") from None
+    name = config.eds if config.eds in PACKAGED_EDS else str(path.resolve())
+    return dataclasses.replace(config, eds=name)
+
+
+def model_bench(bench: Bench, interface: CommandInterface) -> Bench:
+    """The bench as the controller, estimator and supervisor see a drive of ``interface``.
+
+    For the voltage interface it is ``bench``. A drive that closes its own current loop is the
+    mechanics with the current loop as a lag, and its current limit in place of the supply
+    (:func:`~drivers.current_loop.current_model`); the simulated actuator behind it stays
+    ``bench``'s.
+    """
+    if interface is CommandInterface.VOLTAGE:
+        return bench
+    c = bench.controller
+    weight = c.current_R if c.current_R is not None else np.array([[bench.plant.R]])
+    return bench.replace(
+        plant=current_model(bench.plant, bench.drive),
+        limits=current_limits(bench.limits, bench.drive),
+        controller=dataclasses.replace(c, R=weight),
+        true_plant=None,
+        drive=dataclasses.replace(bench.drive, interface=interface.value),
     )

@@ -18,6 +18,8 @@ import numpy as np
 from pydantic import Field, PlainValidator, ValidationInfo
 
 from drivers.can_protocol import CanConfig
+from drivers.cia402 import Cia402Config
+from drivers.current_loop import DriveConfig
 from drivers.plant import Limits, PlantParams
 from drivers.signal_map import inline_map_table
 from drivers.simulated import SensorConfig
@@ -200,6 +202,10 @@ class ControllerConfig:
         (:func:`drivers.plant.friction_sdc`).
     arrival_tolerance : float
         A move is feasible when its nominal run ends this close (m) to the target at ``t_f``.
+    current_R : (1, 1) ndarray or None
+        The input weight when the drive takes a current (``[drive]``, CiA 402): ``None`` weighs
+        the set-point by the copper loss it costs, ``R i*^2`` (the plant's ``R``), as the
+        paper's ``1/R`` weighs a voltage by ``u^2 / R``.
     """
 
     __pydantic_config__: ClassVar = {**FORBID_EXTRA, "arbitrary_types_allowed": True}
@@ -212,6 +218,7 @@ class ControllerConfig:
     pid: Triple = (12000.0, 20000.0, 1500.0)
     sdc_v_min: Annotated[float, quantity("m/s", gt=0, le=1.0)] = 1e-3
     arrival_tolerance: Annotated[float, quantity("m", gt=0, le=0.1)] = 0.5e-3
+    current_R: Annotated[np.ndarray, _matrix(1)] | None = None
 
     def __post_init__(self) -> None:
         if min(self.pid) < 0:
@@ -291,6 +298,10 @@ class Bench:
     true_plant : PlantParams or None
         ``[plant]`` with ``[simulation] plant`` over it: the simulated actuator, where it
         differs from the design model.
+    drive : DriveConfig
+        ``[drive]``: the command interface of the simulated drive, the current loop and limit.
+    cia402 : Cia402Config
+        ``[cia402]``: a CiA 402 drive's EDS, scaling, heartbeats and timeouts.
     """
 
     source: str
@@ -304,6 +315,8 @@ class Bench:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     substeps: int = 20
     true_plant: PlantParams | None = None
+    drive: DriveConfig = field(default_factory=DriveConfig)
+    cia402: Cia402Config = field(default_factory=Cia402Config)
 
     @property
     def simulated_plant(self) -> PlantParams:
@@ -334,6 +347,8 @@ class Bench:
                 **({"map": table} if (table := inline_map_table(str(self.can.map))) else {}),
             },
             "safety": _table(self.safety),
+            "drive": _table(self.drive),
+            "cia402": _table(self.cia402),
         }
 
 
@@ -353,7 +368,10 @@ def _table(obj: Any) -> dict[str, Any]:
 
 
 #: The tables of a bench file; a scenario may override any of them.
-BENCH_TABLES = ("plant", "limits", "sensor", "loop", "estimator", "controller", "simulation", "can", "safety")
+BENCH_TABLES = (
+    "plant", "limits", "sensor", "loop", "estimator", "controller", "simulation", "can", "safety", "drive",
+    "cia402",
+)  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)

@@ -135,6 +135,7 @@ def compute_metrics(
     pos = col["x"] if has_truth else col["x_meas"]
     cur = col["i"] if has_truth else col["i_meas"]
     w = bench.controller.weights
+    by_current = bench.drive.interface == "current"
 
     moves = []
     for m in scenario.moves:
@@ -186,8 +187,13 @@ def compute_metrics(
         "max_abs_current_a": float(np.nanmax(np.abs(cur))) if not np.all(np.isnan(cur)) else None,
         # Exact (the plant's own integrals over every period) where the drive is simulated;
         # from the measured current, a rectangle rule, over CAN.
-        "energy_delivered_j": energy["delivered_j"] if energy else _integral(u * cur, dt),
-        "copper_loss_j": energy["copper_j"] if energy else _integral(bench.plant.R * cur**2, dt),
+        # Without the simulated drive's ledger, from u and i; a current set-point is no voltage.
+        "energy_delivered_j": (
+            energy["delivered_j"] if energy else None if by_current else _integral(u * cur, dt)
+        ),
+        "copper_loss_j": (
+            energy["copper_j"] if energy else None if by_current else _integral(bench.plant.R * cur**2, dt)
+        ),
         "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
         # J* of every move (analysis), and the run's J against it (moves whose J* exists).
@@ -206,6 +212,9 @@ def compute_metrics(
         "min_time_bound_s": last.get("min_time_bound_s") if last else None,
         "tf_ratio_to_bound": last.get("tf_ratio_to_bound") if last else None,
         "supply_voltage_v": bench.limits.supply_voltage,
+        # u is the terminal voltage (V), or a current set-point (A) to a drive's current loop;
+        # supply_voltage_v then holds the current limit (hil.config.model_bench).
+        "command_interface": bench.drive.interface,
         "estimation_rms": _estimation_rms(col) if has_truth else None,
         "loop": {
             "rate_hz": bench.loop.rate_hz,

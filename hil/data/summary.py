@@ -24,6 +24,14 @@ def _triple(*values: Any) -> str:
     return "/".join(_fmt(v, digits=3) for v in values) + " us"
 
 
+def _command_row(m: dict[str, Any]) -> tuple[str, str]:
+    """The peak command: a voltage and the supply, or a current set-point and its limit."""
+    peak, limit = m["max_abs_voltage_v"], m["supply_voltage_v"]
+    if m.get("command_interface") == "current":
+        return "max |i*|", _fmt(peak, "A") + f"  (current limit {limit:g} A)"
+    return "max |u|", _fmt(peak, "V") + f"  (supply {limit:g} V)"
+
+
 def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
     """The summary of a run's ``metrics.json`` as (label, text) rows."""
     loop, steps = m["loop"], m["step_time_us"]
@@ -33,7 +41,7 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         ("ended", m["end_reason"]),
         ("t_f", _fmt(m["tf_s"], "s")),
         ("final position error", _fmt(m["final_position_error_m"], "mm", 1e3)),
-        ("max |u|", _fmt(m["max_abs_voltage_v"], "V") + f"  (supply {m['supply_voltage_v']:g} V)"),
+        _command_row(m),
         ("max |i|", _fmt(m["max_abs_current_a"], "A")),
         ("energy delivered", _fmt(m["energy_delivered_j"], "J")),
         ("copper loss", _fmt(m["copper_loss_j"], "J")),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.base import ANY_INTERFACE
 from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move, Weights
 from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller, SDCModel, actuator_sdc, linear_sdc
@@ -166,7 +167,9 @@ class FastSDREBatch:
         return u
 
 
-@CONTROLLERS.register("fast-sdre", "the paper's fast finite-time SDRE: K1(t) from one DRE solve, K2 = G+ A2")
+@CONTROLLERS.register(
+    "fast-sdre", "the paper's fast finite-time SDRE: K1(t) from one DRE solve, K2 = G+ A2", ANY_INTERFACE
+)
 def fast_sdre(
     params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> FastSDRE:
@@ -174,7 +177,7 @@ def fast_sdre(
     return FastSDRE(actuator_sdc(params, config.sdc_v_min), config.weights, dt, horizon)
 
 
-@CONTROLLERS.register("lqr", "finite-horizon LQR on A1 (the fast SDRE with A2 = 0)")
+@CONTROLLERS.register("lqr", "finite-horizon LQR on A1 (the fast SDRE with A2 = 0)", ANY_INTERFACE)
 def lqr(
     params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> FiniteHorizonLQR:

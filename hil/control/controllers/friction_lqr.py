@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from drivers.base import ANY_INTERFACE
 from drivers.plant import Limits, PlantParams, linear_matrices, zoh_matrices
 from hil.config import ControllerConfig, Move
 from hil.control.base import CONTROLLERS
@@ -129,7 +130,9 @@ class FrictionLQR:
 
 
 @CONTROLLERS.register(
-    "friction-lqr", "discrete finite-horizon LQR on the ZOH grid with the friction as feedforward (J/J* ~ 1)"
+    "friction-lqr",
+    "discrete finite-horizon LQR on the ZOH grid with the friction as feedforward (J/J* ~ 1)",
+    ANY_INTERFACE,
 )
 def friction_lqr(
     params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.base import ANY_INTERFACE
 from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move
 from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller
@@ -103,7 +104,11 @@ class PIDBatch:
         return np.where(self._active, u, 0.0)
 
 
-@CONTROLLERS.register("pid", "position PID on a minimum-jerk reference with speed feedforward")
+@CONTROLLERS.register(
+    "pid",
+    "position PID on a minimum-jerk reference with speed feedforward",
+    ANY_INTERFACE,
+)
 def pid(params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits) -> PID:
     """The PID with the ``pid`` gains of ``[controller]``."""
     return PID(config.pid, params, dt, limits.supply_voltage)

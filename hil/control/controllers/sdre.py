@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.base import ANY_INTERFACE
 from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move, Weights
 from hil.control.base import CONTROLLERS, SDCModel, actuator_sdc
@@ -37,7 +38,9 @@ class ClassicSDRE:
         return float(-(self.Rinv_BT @ P @ (x_hat - self._x_ref))[0])
 
 
-@CONTROLLERS.register("sdre", "classic SDRE: the ARE of A1 + A2(x) solved every period (infinite horizon)")
+@CONTROLLERS.register(
+    "sdre", "classic SDRE: the ARE of A1 + A2(x) solved every period (infinite horizon)", ANY_INTERFACE
+)
 def sdre(
     params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> ClassicSDRE:

@@ -1,0 +1,839 @@
+"""A CANopen CiA 402 servo drive in cyclic synchronous torque mode (CST), on canopen.
+
+The bench is the CANopen master. It takes from the bench file only the node ID and bitrate
+(``[can]``), the drive's EDS or DCF, the counts per metre (``[cia402]``), the rated current
+and the limits (``[drive]``, ``[limits]``); everything else is configured over SDO, so a drive
+fresh from its box works. Start-up (:meth:`Cia402Drive.open`):
+
+1. reset communication (NMT 0x82) and wait for the boot-up message;
+2. check the identity (1018 against the EDS's ``[DeviceInfo]``) and that 6502 offers CST;
+3. in PRE-OPERATIONAL, map RPDO1 = 6040, 6071 and TPDO1 = 6041, 6064, 6078 (TPDO2 = 606C,
+   6077, 6061, those the EDS has), all synchronous (transmission type 1); other PDOs off;
+4. 6060 = 10 (read back in 6061: canopen's ``op_mode`` setter only logs a failure), the
+   limits 6072/6073/6075/6076, heartbeats both ways (1017; 1016 for the bench's), the abort
+   connection option 6007, the cycle 60C2 and 1006, the SYNC counter 1019;
+5. OPERATIONAL, then the controlword 0x06 -> 0x07 (``open``) and 0x0F (``enable``), each
+   state confirmed from the statusword within ``state_timeout`` (canopen's
+   ``State402.TRANSITIONTABLE`` and ``SW_MASK``).
+
+A step that fails raises :class:`StartupError`: one line naming the step and the object.
+
+Each period the loop's ``read`` sends SYNC (with a counter) and waits for TPDO1 until
+``dt - spin_s`` after it (when the loop spins for its next tick); ``command`` sends RPDO1
+(controlword and target torque, per mille of the rated torque). canopen's ``BaseNode402`` is
+not used: its controlword setter does not transmit a synchronous RPDO, and SDO must never run
+in the notifier's callbacks.
+
+Supervision: the bench produces a heartbeat (its own thread; python-can-remote's periodic
+task cannot be modified) and consumes the drive's with a timeout; missing TPDOs are counted
+and, for ``[can] status_timeout``, stop the run; an EMCY becomes a :class:`Fault` bit and an
+event; a drive in FAULT trips the supervisor. Stopping: torque 0, disable operation (0x07),
+disable voltage (0x00), PRE-OPERATIONAL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal
+
+import can
+import canopen
+import numpy as np
+from canopen.objectdictionary import ODVariable
+from canopen.profiles.p402 import State402
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+from pydantic import Field
+
+from drivers import state402
+from drivers.base import (
+    DRIVES,
+    CommandInterface,
+    DriveBase,
+    DriveConnectionError,
+    DriveError,
+    DriveHandle,
+    DriveKind,
+    DriveSetup,
+    DriveTimeoutError,
+    Fault,
+    Measurement,
+    TimeSource,
+)
+from drivers.can_protocol import CanConfig, arrival, frame_bits, open_bus, parse_bus_spec, send_frame
+from drivers.current_loop import DriveConfig
+from drivers.units import FORBID_EXTRA, FieldError, count, quantity
+
+#: Modes of operation (6060): cyclic synchronous torque.
+CST = 10
+#: 6007 abort connection option codes.
+ABORT_ACTIONS = {"none": 0, "fault": 1, "disable-voltage": 2, "quick-stop": 3}
+#: EMCY error code classes (CiA 301 table 21) -> the bench's fault bits.
+EMCY_CLASSES = {0x2: Fault.OVERCURRENT, 0x3: Fault.UNDERVOLTAGE, 0x8: Fault.WATCHDOG}
+#: The packaged EDS files by name.
+PACKAGED_EDS = ("hil-actuator",)
+#: The mapping the bench writes: (PDO, objects); optional objects are mapped where they fit.
+RPDO_OBJECTS = (0x6040, 0x6071)
+TPDO_OBJECTS = (0x6041, 0x6064, 0x6078)
+TPDO2_OBJECTS = (0x606C, 0x6077, 0x6061)
+#: struct formats of the CiA 301 data types a PDO may map whole (BOOLEAN, INTEGER8-32, UNSIGNED8-32).
+PDO_STRUCT = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x1: "?"}
+
+
+def eds_path(name: str, beside: Path | None = None) -> Path:
+    """A packaged EDS (``hil-actuator``) or a file (relative to ``beside``, a bench file's folder)."""
+    if name in PACKAGED_EDS:
+        return Path(str(resources.files("drivers").joinpath(f"eds/{name}.eds")))
+    path = Path(name)
+    if not path.is_absolute() and beside is not None:
+        path = beside / path
+    return path
+
+
+def load_eds(path: Path, node_id: int) -> canopen.ObjectDictionary:
+    """The object dictionary of an EDS or DCF, checked for what a CST drive needs.
+
+    Raises
+    ------
+    ValueError
+        One line: the file cannot be read, is not an EDS, or lacks a mandatory object.
+    """
+    if not path.is_file():
+        raise ValueError(f"{path}: no such EDS or DCF file")
+    try:
+        od = canopen.import_od(str(path), node_id)
+    except Exception as exc:  # configparser, int() of a value, a missing section: all bad input
+        why = " ".join(str(exc).split())  # (configparser's messages span lines)
+        raise ValueError(f"{path}: not a readable EDS or DCF ({type(exc).__name__}: {why})") from None
+    missing = [f"{i:04X}" for i in (*RPDO_OBJECTS, *TPDO_OBJECTS, 0x6060, 0x1400, 0x1600, 0x1800, 0x1A00)
+               if i not in od]  # fmt: skip
+    if missing:
+        raise ValueError(f"{path}: no object {', '.join(missing)}: not a CiA 402 drive the bench can map")
+    for index in (*RPDO_OBJECTS, *TPDO_OBJECTS):
+        obj = od[index]
+        if not isinstance(obj, ODVariable) or int(obj.data_type or 0) not in PDO_STRUCT:
+            raise ValueError(f"{path}: {index:04X} is not a numeric variable")
+    return od
+
+
+@dataclass(frozen=True, slots=True)
+class Cia402Config:
+    """``[cia402]``: a CiA 402 drive on CANopen (the node ID is ``[can] node_id``).
+
+    Attributes
+    ----------
+    eds : str
+        The drive's EDS or DCF: a packaged one (``hil-actuator``, the emulator's) or a file (a
+        bench file's relative path is resolved beside it).
+    counts_per_metre : float
+        Position counts (6064) per metre of stroke; velocity (606C) is counts per second.
+    bench_node_id : int
+        The bench's own node ID, for its heartbeat (the drive consumes it in 1016).
+    heartbeat_period : float
+        Heartbeat period of drive (1017) and bench (s).
+    heartbeat_timeout : float
+        A heartbeat missing this long is lost, each way (s).
+    boot_timeout : float
+        The wait for the boot-up message after the reset (s).
+    sdo_timeout : float
+        The wait for each SDO response (s).
+    state_timeout : float
+        The wait for each state of the start-up and stop (NMT, 6061, the statusword) (s).
+    abort_action : {"none", "fault", "disable-voltage", "quick-stop"}
+        What the drive does when the bench's heartbeat is lost (6007).
+    reset_fault : bool
+        A drive found in FAULT at start-up is reset (controlword bit 7); otherwise start-up
+        stops there: a fault is reset only when asked for.
+    """
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    eds: Annotated[str, Field(strict=True, min_length=1)] = "hil-actuator"
+    counts_per_metre: Annotated[float, quantity("1/m", gt=0, le=1e12)] = 1e6
+    bench_node_id: Annotated[int, count(ge=1, le=127)] = 127
+    heartbeat_period: Annotated[float, quantity("s", ge=0.001, le=10.0)] = 0.05
+    heartbeat_timeout: Annotated[float, quantity("s", ge=0.002, le=60.0)] = 0.25
+    boot_timeout: Annotated[float, quantity("s", gt=0, le=60.0)] = 2.0
+    sdo_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.5
+    state_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.5
+    abort_action: Literal["none", "fault", "disable-voltage", "quick-stop"] = "quick-stop"
+    reset_fault: Annotated[bool, Field(strict=True)] = False
+
+    def __post_init__(self) -> None:
+        if self.heartbeat_timeout <= self.heartbeat_period:
+            raise FieldError("heartbeat_timeout", "must be longer than heartbeat_period")
+
+
+class StartupError(DriveError):
+    """A start-up step failed; the message names the step and the object."""
+
+
+def _state_of(statusword: int) -> str:
+    """The CiA 402 state a statusword reports (canopen's ``State402.SW_MASK``)."""
+    for name, (mask, value) in State402.SW_MASK.items():
+        if statusword & mask == value:
+            return name
+    return "UNKNOWN"
+
+
+def time_period_code(dt: float) -> tuple[int, int]:
+    """60C2's ``(value, index)`` for a period ``dt`` (s): ``value * 10**index`` s, value <= 255."""
+    for index in range(0, -7, -1):  # the coarsest unit that holds it whole
+        value = dt / 10.0**index
+        if 1 <= round(value) <= 255 and abs(value - round(value)) < 1e-6 * value:
+            return round(value), index
+    return min(255, round(dt / 1e-3)), -3
+
+
+def variable(od: canopen.ObjectDictionary, index: int, subindex: int = 0) -> ODVariable:
+    """The variable ``index.subindex`` of ``od`` (a record's or array's sub-entry if it is one).
+
+    :raises KeyError: not in ``od``, or not a variable.
+    """
+    obj = od[index]
+    if not isinstance(obj, ODVariable):
+        obj = obj[subindex]
+    if not isinstance(obj, ODVariable):
+        raise KeyError(f"{index:04X}.{subindex} is not a variable")
+    return obj
+
+
+def _packer(od: canopen.ObjectDictionary, indices: tuple[int, ...]) -> struct.Struct:
+    return struct.Struct("<" + "".join(PDO_STRUCT[int(variable(od, i).data_type or 0)] for i in indices))
+
+
+class StampingNetwork(canopen.Network):
+    """canopen's network, stamping what it sends (:func:`~drivers.can_protocol.send_frame`) and
+    logging it (received frames are logged by a listener)."""
+
+    def __init__(self, bus: can.BusABC, log: Callable[[can.Message, bool], None] | None = None) -> None:
+        super().__init__(bus)
+        self._log = log
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        msg = can.Message(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data,
+                          is_remote_frame=remote)  # fmt: skip
+        bus = self.bus
+        if bus is None:
+            raise can.CanError("not connected")
+        with self.send_lock:
+            send_frame(bus, msg)
+        if self._log is not None:
+            self._log(msg, False)
+
+
+class Cia402Drive(DriveBase):
+    """A CiA 402 drive in CST on a python-can bus, through canopen.
+
+    Parameters
+    ----------
+    can_config : CanConfig
+        Bus, node ID, bitrate and the status timeout (``[can]``).
+    config : Cia402Config
+        ``[cia402]``.
+    drive : DriveConfig
+        Rated current and torque, and the current limit (``[drive]``).
+    dt : float
+        The control period (s): the SYNC period.
+    spin_s : float
+        The loop's busy-wait before each tick (s): the TPDO deadline is ``dt - spin_s``
+        after the SYNC, when the loop must be done with the period.
+    now : TimeSource
+        The loop's clock (s).
+    eds : Path
+        The drive's EDS or DCF.
+    log_path : Path or None
+        Where to write the CAN log (``.asc``).
+    """
+
+    name = "cia402"
+    interface = CommandInterface.CURRENT
+
+    def __init__(
+        self,
+        can_config: CanConfig,
+        config: Cia402Config,
+        drive: DriveConfig,
+        dt: float,
+        now: TimeSource,
+        eds: Path,
+        log_path: Path | None = None,
+        spin_s: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.can_config = can_config
+        self.config = config
+        self.drive_config = drive
+        self.dt = dt
+        self.node_id = can_config.node_id
+        if self.node_id > 127:
+            raise StartupError(f"[can] node_id {self.node_id}: a CANopen node ID is 1 to 127")
+        if self.node_id == config.bench_node_id:
+            raise StartupError(f"[cia402] bench_node_id {config.bench_node_id} is the drive's node ID too")
+        try:
+            self.od = load_eds(eds, self.node_id)
+        except ValueError as exc:
+            raise StartupError(f"[cia402] eds: {exc}") from None
+        self._now = now
+        self._log_path = log_path
+        # The TPDO may come until the loop starts spinning for the next tick.
+        self._deadline = max(dt - spin_s, 0.25 * dt)
+        self._network: StampingNetwork | None = None
+        self._node: canopen.RemoteNode | None = None
+        self._writer: can.Listener | None = None
+        self._log_lock = threading.Lock()
+        self._log_epoch = time.time() - time.monotonic()
+        self._tpdo = threading.Event()
+        # TPDO1: (sent by the drive, received here: monotonic s; its data)
+        self._status: tuple[float, float, bytes] | None = None
+        self._extra: bytes | None = None  # TPDO2 data
+        self._extra_objects: tuple[int, ...] = ()
+        self._rpdo_id = 0
+        self._rpdo_pack = _packer(self.od, RPDO_OBJECTS)
+        self._tpdo_unpack = _packer(self.od, TPDO_OBJECTS)
+        self._sync_counter = 0
+        self._sync_counted = False
+        self._sync_sent = 0.0
+        self._enabled = False
+        self._bootup = threading.Event()
+        self._heartbeat_at: float | None = None
+        self._heartbeat_state = -1
+        self._heartbeat_stop = threading.Event()
+        self._heartbeat_thread: threading.Thread | None = None
+        self._emcy: list[tuple[float, int, int]] = []  # (t, code, register); code 0 = reset
+        self._emcy_bits = 0
+        self._latest: Measurement | None = None
+        self._last_fresh = 0.0
+        self._scale_position = 1.0 / config.counts_per_metre
+        self._scale_current = drive.rated_current / 1000.0
+        self._limit_permille = round(1000.0 * drive.max_current / drive.rated_current)
+        self.latencies: list[float] = []  # SYNC -> TPDO1 (s)
+        self.tpdo_missed = 0  # TPDO1 not in by the deadline
+        self.tpdo_late = 0  # TPDO1 that came after the next SYNC went out
+        self.tpdo_received = 0
+        self._sync_wall = 0.0
+        self.syncs_sent = 0
+        self.events: list[tuple[float, str]] = []
+        self.notes: list[str] = []
+        self.bus_errors: list[str] = []
+
+    # Start-up ------------------------------------------------------------------------
+    def _open(self) -> None:
+        try:
+            bus = open_bus(self.can_config)
+        except can.CanError as exc:
+            raise DriveConnectionError(str(exc)) from None
+        network = self._network = StampingNetwork(bus, self._log)
+        if self._log_path is not None:
+            self._writer = can.Logger(str(self._log_path))
+            network.listeners.append(_RxLog(self._log))  # type: ignore[arg-type]
+        node = self._node = canopen.RemoteNode(self.node_id, self.od)
+        node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout
+        node.sdo.MAX_RETRIES = 0
+        network.add_node(node)
+        node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        node.emcy.add_callback(self._on_emcy)
+        try:
+            network.connect()
+            self._start_heartbeat()
+            self._start_up(node)
+        except BaseException:
+            self._close()
+            raise
+
+    def _start_up(self, node: canopen.RemoteNode) -> None:
+        cfg = self.config
+        self._bootup.clear()
+        node.nmt.send_command(0x82)  # reset communication
+        if not self._bootup.wait(cfg.boot_timeout):
+            assert self._network is not None
+            scanner = self._network.scanner
+            scanner.reset()
+            scanner.search()  # who is there: an SDO request to every node ID
+            time.sleep(min(0.5, cfg.sdo_timeout))
+            found = sorted(n for n in scanner.nodes if n not in (self.node_id, cfg.bench_node_id))
+            hint = (
+                f"; node {', '.join(map(str, found))} answered instead: is [can] node_id right?"
+                if found
+                else ""
+            )
+            raise StartupError(
+                f"start-up, reset communication: no boot-up from node {self.node_id} "
+                f"(COB-ID {0x700 + self.node_id:#x}) within {cfg.boot_timeout:g} s{hint}"
+            )
+        self._check_identity()
+        node.nmt.state = "PRE-OPERATIONAL"
+        self._map_pdos(node)
+        self._configure()
+        node.nmt.state = "OPERATIONAL"
+        self._wait_heartbeat_state(5, "OPERATIONAL")
+        state = self._exchange_state()
+        if state in (state402.FAULT, state402.FAULT_REACTION):
+            code = self._sdo_read(0x603F, 0, "error code") if 0x603F in self.od else None
+            detail = f" (603F = {code:#06x})" if code is not None else ""
+            if not cfg.reset_fault:
+                raise StartupError(
+                    f"start-up: the drive is in FAULT{detail}; a fault is reset only when asked "
+                    "for: [cia402] reset_fault = true"
+                )
+            self.events.append((self._now(), f"fault reset at start-up{detail}"))
+            self._cycle(0x00, 0)
+            self._walk(0x80, (state402.SWITCH_ON_DISABLED,), "fault reset")
+        self._walk(0x06, (state402.READY,), "shutdown")
+        self._walk(0x07, (state402.SWITCHED_ON,), "switch on")
+
+    def _sdo_read(self, index: int, subindex: int, what: str) -> int:
+        assert self._node is not None
+        try:
+            sdo = self._node.sdo[index]
+            var = sdo[subindex] if subindex or not isinstance(self.od[index], ODVariable) else sdo
+            return int(var.raw)
+        except SdoAbortedError as exc:
+            raise StartupError(f"start-up, {what}: reading {index:04X}.{subindex}: SDO abort {exc}") from None
+        except SdoCommunicationError as exc:
+            raise StartupError(f"start-up, {what}: reading {index:04X}.{subindex}: {exc}") from None
+
+    def _sdo_write(self, index: int, subindex: int, value: int, what: str) -> None:
+        assert self._node is not None
+        try:
+            sdo = self._node.sdo[index]
+            var = sdo[subindex] if subindex or not isinstance(self.od[index], ODVariable) else sdo
+            var.raw = value
+        except SdoAbortedError as exc:
+            raise StartupError(
+                f"start-up, {what}: the drive refused {index:04X}.{subindex} = {value}: SDO abort {exc}"
+            ) from None
+        except SdoCommunicationError as exc:
+            raise StartupError(f"start-up, {what}: writing {index:04X}.{subindex}: {exc}") from None
+        except (ValueError, struct.error, OverflowError) as exc:
+            raise StartupError(f"start-up, {what}: {index:04X}.{subindex} = {value}: {exc}") from None
+
+    def _check_identity(self) -> None:
+        info = self.od.device_information
+        for sub, name, expected in (
+            (1, "vendor-ID", info.vendor_number),
+            (2, "product code", info.product_number),
+        ):
+            actual = self._sdo_read(0x1018, sub, "identity")
+            if expected is not None and actual != expected:
+                raise StartupError(
+                    f"start-up, identity: 1018.{sub} {name} is {actual:#010x}, the EDS says "
+                    f"{expected:#010x}: another device, or the wrong EDS"
+                )
+        if 0x6502 in self.od:
+            modes = self._sdo_read(0x6502, 0, "supported drive modes")
+            if not modes & (1 << (CST - 1)):
+                raise StartupError(
+                    f"start-up, modes: 6502 supported drive modes {modes:#010x} lacks cyclic "
+                    "synchronous torque (bit 9)"
+                )
+        else:
+            self.notes.append("6502 is not in the EDS: CST support assumed")
+
+    def _map_pdos(self, node: canopen.RemoteNode) -> None:
+        extra = tuple(i for i in TPDO2_OBJECTS if i in self.od and variable(self.od, i).pdo_mappable)
+        if 0x1801 not in self.od or 0x1A01 not in self.od:
+            extra = ()
+        self._extra_objects = extra
+        plan = [(node.rpdo[1], RPDO_OBJECTS, "RPDO1"), (node.tpdo[1], TPDO_OBJECTS, "TPDO1")]
+        if extra:
+            plan.append((node.tpdo[2], extra, "TPDO2"))
+        for pdo, objects, label in plan:
+            try:
+                pdo.read(from_od=True)  # COB-ID and layout from the EDS, then ours
+                pdo.clear()
+                for index in objects:
+                    pdo.add_variable(index)
+                pdo.trans_type = 1
+                pdo.enabled = True
+                pdo.save()
+            except SdoAbortedError as exc:
+                names = ", ".join(f"{i:04X}" for i in objects)
+                raise StartupError(
+                    f"start-up, PDO mapping: the drive refused {label} = {names}: SDO abort {exc}"
+                ) from None
+            except SdoCommunicationError as exc:
+                raise StartupError(f"start-up, PDO mapping {label}: {exc}") from None
+        used = {0x1400, 0x1800} | ({0x1801} if extra else set())
+        for base in (0x1400, 0x1800):
+            for index in range(base, base + 0x200):
+                if index in self.od and index not in used:
+                    cob = variable(self.od, index, 1)
+                    if cob.default is not None and not cob.default & 0x80000000:
+                        self._sdo_write(index, 1, (cob.default | 0x80000000) & 0xFFFFFFFF, "PDO mapping")
+        self._rpdo_id = node.rpdo[1].cob_id
+        node.tpdo[1].add_callback(self._on_status)
+        if extra:
+            node.tpdo[2].add_callback(self._on_extra)
+
+    def _configure(self) -> None:
+        cfg, drive = self.config, self.drive_config
+        self._sdo_write(0x6060, 0, CST, "mode")
+        deadline = time.monotonic() + cfg.state_timeout
+        while (mode := self._sdo_read(0x6061, 0, "mode")) != CST:
+            if time.monotonic() > deadline:
+                raise StartupError(
+                    f"start-up, mode: 6061 shows mode {mode} {cfg.state_timeout:g} s after 6060 = {CST} "
+                    "(cyclic synchronous torque): the drive does not take it"
+                )
+            time.sleep(0.01)
+        writes = [
+            (0x6075, 0, round(drive.rated_current * 1000.0), "rated current (mA)"),
+            (0x6076, 0, round(drive.rated_torque * 1000.0), "rated torque (mN m)"),
+            (0x6073, 0, self._limit_permille, "max current"),
+            (0x6072, 0, self._limit_permille, "max torque"),
+            (0x1017, 0, round(cfg.heartbeat_period * 1000.0), "producer heartbeat"),
+            (0x6007, 0, ABORT_ACTIONS[cfg.abort_action], "abort connection option"),
+        ]
+        value, index = time_period_code(self.dt)
+        writes += [(0x60C2, 1, value, "interpolation period"), (0x60C2, 2, index, "interpolation period")]
+        if 0x1019 in self.od:  # (before 1006: CiA 301 allows 1019 only while 1006 is 0)
+            self._sdo_write(0x1006, 0, 0, "cycle period") if 0x1006 in self.od else None
+            writes.append((0x1019, 0, 240, "SYNC counter overflow"))
+            self._sync_counted = True
+        if 0x1006 in self.od:
+            writes.append((0x1006, 0, round(self.dt * 1e6), "communication cycle period (us)"))
+        consumer = (cfg.bench_node_id << 16) | round(cfg.heartbeat_timeout * 1000.0)
+        writes.append((0x1016, 1, consumer, "consumer heartbeat"))
+        for index, sub, value, what in writes:
+            if index in self.od:
+                self._sdo_write(index, sub, value, what)
+            elif not any(note.startswith(f"{index:04X}") for note in self.notes):
+                self.notes.append(f"{index:04X} ({what}) is not in the EDS: not written")
+        if 0x1005 in self.od:
+            sync_id = self._sdo_read(0x1005, 0, "SYNC COB-ID") & 0x7FF
+            assert self._network is not None
+            self._network.sync.cob_id = sync_id
+
+    def _wait_heartbeat_state(self, state: int, name: str) -> None:
+        deadline = time.monotonic() + max(self.config.state_timeout, 2 * self.config.heartbeat_timeout)
+        while self._heartbeat_state != state:
+            if time.monotonic() > deadline:
+                raise StartupError(
+                    f"start-up, NMT: node {self.node_id} did not report {name} by heartbeat "
+                    f"(1017 = {round(self.config.heartbeat_period * 1000)} ms)"
+                )
+            time.sleep(0.002)
+
+    def _exchange_state(self) -> str:
+        """One SYNC with the last command; the state the statusword reports."""
+        self._cycle(0x00 if not self._enabled else 0x0F, 0)
+        return _state_of(self._statusword())
+
+    def _statusword(self) -> int:
+        status = self._status
+        return self._tpdo_unpack.unpack_from(status[2])[0] if status is not None else 0
+
+    def _walk(self, controlword: int, targets: tuple[str, ...], step: str) -> None:
+        """Send ``controlword`` each SYNC until the statusword shows one of ``targets``."""
+        deadline = time.monotonic() + self.config.state_timeout
+        while True:
+            got = self._cycle(controlword, 0)
+            state = _state_of(self._statusword())
+            if got and state in targets:
+                return
+            if time.monotonic() > deadline:
+                raise StartupError(
+                    f"start-up, {step}: controlword {controlword:#06x} did not bring {targets[0]} within "
+                    f"{self.config.state_timeout:g} s (statusword {self._statusword():#06x}: {state})"
+                )
+            time.sleep(self.dt)
+
+    def _cycle(self, controlword: int, torque: int) -> bool:
+        """RPDO1, SYNC, and the wait for TPDO1 (up to ``state_timeout``)."""
+        self._send_rpdo(controlword, torque)
+        self._sync()
+        return self._tpdo.wait(self.config.state_timeout)
+
+    # Each period ------------------------------------------------------------------------
+    def _sync(self) -> None:
+        assert self._network is not None
+        self._tpdo.clear()
+        if self._sync_counted:
+            self._sync_counter = self._sync_counter % 240 + 1
+            data = bytes((self._sync_counter,))
+        else:
+            data = b""
+        self._sync_sent = time.monotonic()
+        self._sync_wall = time.time()  # (frames carry wall-clock stamps)
+        try:
+            self._network.send_message(self._network.sync.cob_id, data)
+        except can.CanError as exc:
+            self.bus_errors.append(str(exc))
+            raise DriveConnectionError(f"bus error sending SYNC: {exc}") from None
+        self.syncs_sent += 1
+
+    def _send_rpdo(self, controlword: int, torque: int) -> None:
+        assert self._network is not None
+        try:
+            self._network.send_message(self._rpdo_id, self._rpdo_pack.pack(controlword, torque))
+        except can.CanError as exc:
+            self.bus_errors.append(str(exc))
+            raise DriveConnectionError(f"bus error sending RPDO1: {exc}") from None
+
+    def read(self) -> Measurement:
+        if not self._ready:
+            raise self._not_ready("read")
+        self._sync()
+        now = time.monotonic()
+        fresh = self._tpdo.wait(self._deadline)
+        status = self._status
+        if fresh and status is not None:
+            t_rx, received, data = status
+            self.latencies.append(received - self._sync_sent)  # until the bench has it
+            statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
+            self._last_fresh = t_rx
+            age = max(0.0, time.monotonic() - t_rx)
+            self._latest = Measurement(
+                self._now() - age,
+                counts * self._scale_position,
+                permille * self._scale_current,
+                self._faults(statusword),
+                age,
+            )
+        else:
+            self.tpdo_missed += 1
+        self._supervise(now)
+        if self._latest is None:
+            raise DriveTimeoutError(f"no TPDO1 from node {self.node_id}")
+        latest = self._latest
+        age = time.monotonic() - self._last_fresh
+        return latest._replace(age=age, t=self._now() - age, faults=latest.faults | self._emcy_fault())
+
+    def _supervise(self, now: float) -> None:
+        """Stale status and the drive's heartbeat; raises to stop the run."""
+        stale = now - self._last_fresh
+        if stale > self.can_config.status_timeout:
+            raise DriveTimeoutError(
+                f"TPDO timeout: no TPDO1 from node {self.node_id} for {stale * 1e3:.1f} ms "
+                f"({self.tpdo_missed} missed SYNCs)"
+            )
+        beat = self._heartbeat_at
+        if beat is not None and now - beat > self.config.heartbeat_timeout:
+            raise DriveTimeoutError(
+                f"heartbeat lost: none from node {self.node_id} for {(now - beat) * 1e3:.0f} ms "
+                f"(timeout {self.config.heartbeat_timeout * 1e3:g} ms)"
+            )
+        if self._heartbeat_state not in (5, -1):
+            raise DriveError(
+                f"node {self.node_id} left OPERATIONAL (heartbeat state {self._heartbeat_state})"
+            )
+
+    def _faults(self, statusword: int) -> Fault:
+        state = _state_of(statusword)
+        if state in (state402.FAULT, state402.FAULT_REACTION):
+            return Fault.DRIVE_FAULT
+        if self._enabled and state != state402.OPERATION_ENABLED:
+            return Fault.DRIVE_FAULT  # the drive left operation by itself (quick stop, 6007)
+        return Fault.NONE
+
+    def _emcy_fault(self) -> Fault:
+        return Fault(self._emcy_bits) if self._emcy_bits else Fault.NONE
+
+    def command(self, current: float) -> None:
+        if not self._ready:
+            raise self._not_ready("command")
+        permille = round(current / self._scale_current) if math.isfinite(current) else 0
+        limit = self._limit_permille
+        permille = min(max(permille, -limit), limit) if self._enabled else 0
+        self._send_rpdo(0x0F if self._enabled else 0x07, permille)
+
+    def _enable(self) -> None:
+        self._walk(0x0F, (state402.OPERATION_ENABLED,), "enable operation")
+        self._enabled = True
+
+    def _disable(self) -> None:
+        self._enabled = False
+        with contextlib.suppress(DriveError):  # a drive already out of operation stays so
+            self._walk(
+                0x07, (state402.SWITCHED_ON, state402.SWITCH_ON_DISABLED, state402.FAULT), "disable operation"
+            )
+
+    def _close(self) -> None:
+        network, node = self._network, self._node
+        if network is not None and node is not None and network.bus is not None:
+            with contextlib.suppress(Exception):
+                if self._status is not None:
+                    self._walk(0x00, (state402.SWITCH_ON_DISABLED, state402.FAULT), "disable voltage")
+            with contextlib.suppress(Exception):
+                if self._emcy_bits and 0x603F in self.od:
+                    code = int(node.sdo[0x603F].raw)
+                    self.events.append((self._now(), f"603F error code {code:#06x} at stop"))
+            with contextlib.suppress(Exception):
+                node.nmt.state = "PRE-OPERATIONAL"
+            with contextlib.suppress(Exception):
+                if 0x1016 in self.od and self._heartbeat_at is not None:
+                    node.sdo[0x1016][1].raw = 0  # the bench's heartbeat stops now: not a loss
+        self._heartbeat_stop.set()
+        if self._heartbeat_thread is not None:
+            self._heartbeat_thread.join(2.0)
+            self._heartbeat_thread = None
+        if network is not None:
+            with contextlib.suppress(Exception):
+                network.disconnect()
+            self._network = None
+        if self._writer is not None:
+            with self._log_lock:
+                self._writer.stop()
+            self._writer = None
+
+    # The bench's heartbeat --------------------------------------------------------------
+    def _start_heartbeat(self) -> None:
+        self._heartbeat_stop.clear()
+        thread = threading.Thread(target=self._heartbeat_producer, name="cia402-heartbeat", daemon=True)
+        self._heartbeat_thread = thread
+        thread.start()
+
+    def _heartbeat_producer(self) -> None:
+        period = self.config.heartbeat_period
+        cob = 0x700 + self.config.bench_node_id
+        while not self._heartbeat_stop.wait(period):
+            network = self._network
+            if network is None or network.bus is None:
+                return
+            try:
+                network.send_message(cob, b"\x05")  # the master is OPERATIONAL
+            except Exception as exc:  # a thread's exception would vanish: keep it
+                self.bus_errors.append(f"heartbeat: {exc}")
+
+    # Notifier thread --------------------------------------------------------------------
+    def _on_status(self, pdo: Any) -> None:
+        stamp = pdo.timestamp or 0.0
+        self._status = (arrival(stamp), time.monotonic(), bytes(pdo.data))
+        self.tpdo_received += 1
+        # The answer to the last SYNC was put on the bus after it; one stamped before answers
+        # an earlier SYNC, late (a sender without stamps cannot be told apart: taken).
+        if not stamp or stamp >= self._sync_wall:
+            self._tpdo.set()
+        else:
+            self.tpdo_late += 1
+
+    def _on_extra(self, pdo: Any) -> None:
+        self._extra = bytes(pdo.data)
+
+    def _on_heartbeat(self, state: int) -> None:
+        assert self._node is not None
+        self._heartbeat_at = arrival(self._node.nmt.timestamp or 0.0)
+        self._heartbeat_state = 127 if state == 0 else state
+        if state == 0:
+            self._bootup.set()
+
+    def _on_emcy(self, error: Any) -> None:
+        code, register = int(error.code), int(error.register)
+        self._emcy.append((self._now(), code, register))
+        if code == 0:
+            self._emcy_bits = 0
+            self.events.append((self._now(), "EMCY 0x0000: error reset"))
+            return
+        bits = EMCY_CLASSES.get(code >> 12, Fault.DRIVE_FAULT) | Fault.DRIVE_FAULT
+        self._emcy_bits |= bits.value
+        self.events.append(
+            (
+                self._now(),
+                f"EMCY {code:#06x} ({error.get_desc() or 'no description'}), register {register:#04x}",
+            )
+        )
+
+    def _log(self, msg: can.Message, rx: bool) -> None:
+        writer = self._writer
+        if writer is not None:
+            with self._log_lock:
+                writer.on_message_received(
+                    can.Message(
+                        timestamp=self._log_epoch + time.monotonic(),
+                        arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_rx=rx,
+                        dlc=msg.dlc,
+                        data=msg.data,
+                    )
+                )
+
+    # Figures ----------------------------------------------------------------------------
+    def can_metrics(self) -> dict[str, Any]:
+        lat = np.asarray(self.latencies) * 1e6
+        pct = np.percentile(lat, [50, 99]).tolist() if lat.size else [None, None]
+        return {
+            "bus": self.can_config.bus,
+            "protocol": "CANopen CiA 402 (CST)",
+            "node_id": self.node_id,
+            "syncs_sent": self.syncs_sent,
+            "tpdo_missed": self.tpdo_missed,
+            "tpdo_late": self.tpdo_late,
+            # SYNCs never answered (the last one's answer may still have been under way)
+            "tpdo_lost": max(0, self.syncs_sent - self.tpdo_received - 1),
+            "sync_to_tpdo_us": {"p50": pct[0], "p99": pct[1], "max": float(lat.max()) if lat.size else None},
+            "emcy": [{"t_s": t, "code": code, "register": reg} for t, code, reg in self._emcy],
+            "events": [{"t_s": t, "text": text} for t, text in self.events],
+            "notes": self.notes,
+            "bus_errors": self.bus_errors[:10],
+            "bus_load": cia402_bus_load(self.can_config, 1.0 / self.dt, len(self._extra_objects) > 0),
+        }
+
+
+class _RxLog(can.Listener):
+    def __init__(self, log: Callable[[can.Message, bool], None]) -> None:
+        self._write = log
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._write(msg, True)
+
+
+def cia402_bus_load(config: CanConfig, rate_hz: float, tpdo2: bool) -> dict[str, float]:
+    """Bus load (%) of SYNC (1 byte), RPDO1 (4), TPDO1 (8) and TPDO2 (7) at the loop's rate."""
+    sizes = [1, 4, 8] + ([7] if tpdo2 else [])
+    best = sum(frame_bits(n)[0] for n in sizes) * rate_hz
+    worst = sum(frame_bits(n)[1] for n in sizes) * rate_hz
+    return {
+        "frames_per_s": len(sizes) * rate_hz,
+        "load_percent_min": 100.0 * best / config.bitrate,
+        "load_percent_worst": 100.0 * worst / config.bitrate,
+    }
+
+
+@contextmanager
+def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
+    """The CiA 402 drive on ``setup.can.bus``; on a ``virtual`` bus the emulator runs in a
+    thread of this process and its simulated plant is the handle's plant."""
+    from drivers.cia402_emulator import Cia402Emulator
+
+    config = setup.cia402 or Cia402Config()
+    drive_config = setup.drive or DriveConfig()
+    path = eds_path(config.eds)
+    interface, _ = parse_bus_spec(setup.can.bus)
+    stop = threading.Event()
+    thread = None
+    plant = None
+    log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
+    drive = Cia402Drive(setup.can, config, drive_config, setup.dt, setup.now, path, log, setup.spin_s)
+    if interface == "virtual":
+        emulator = Cia402Emulator(
+            setup.params, setup.limits, setup.sensor, setup.can, config, drive_config, path,
+            setup.dt, setup.x0, setup.substeps,
+        )  # fmt: skip
+        plant = emulator.drive
+        ready = threading.Event()
+        thread = threading.Thread(
+            target=emulator.serve, args=(stop, None, ready.set), name="cia402-emulator", daemon=True
+        )
+        thread.start()
+        ready.wait(5.0)
+    try:
+        yield DriveHandle(drive, plant)
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(5.0)
+
+
+DRIVES.register(
+    "cia402", "a CANopen CiA 402 servo drive in cyclic synchronous torque mode (canopen), in real time"
+)(DriveKind(_start, realtime=True, uses_bus=True))
