@@ -12,6 +12,7 @@ import sys
 def run() -> None:
     """Start the CLI; an interrupt before a command took over is one line and status 130."""
     try:
+        _import_cli()
         from hil.cli import main
 
         main()
@@ -23,6 +24,27 @@ def run() -> None:
         if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
             _interrupted()
         raise
+
+
+def _import_cli() -> None:
+    """Import the CLI with SIGINT held back: a ``KeyboardInterrupt`` raised inside a library's
+    import can come out as an ``ImportError`` that the library takes for a missing optional
+    dependency, and the Ctrl-C is lost (seen: a run that went on to the end). Held, it is
+    acted on once the imports are done."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        import hil.cli
+
+        return
+    held: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        import hil.cli  # noqa: F401
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if held:
+        raise KeyboardInterrupt
 
 
 def _interrupted() -> None:

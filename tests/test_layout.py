@@ -79,7 +79,7 @@ def test_no_module_imports_a_layer_above_it() -> None:
 def test_every_registry_is_populated_from_its_package() -> None:
     assert set(CONTROLLERS.names()) == {"fast-sdre", "lqr", "sdre", "pid", "friction-lqr"}
     assert set(ESTIMATORS.names()) == {"kf", "ukf", "none"}
-    assert set(DRIVES.names()) == {"sim", "can"}
+    assert set(DRIVES.names()) == {"sim", "can", "cia402"}
     assert set(SCENARIO_KINDS.names()) == {"moves", "passing_car", "open_loop"}
     assert {".csv", ".mat", ".rrd", ".asc", ".blf", "folder"} <= set(READERS.names())
     assert len(FAULT_KINDS.names()) == 19
