@@ -42,6 +42,7 @@ from drivers.can_protocol import (
     send_frame,
     signal_map_of,
 )
+from drivers.current_loop import DriveConfig
 from drivers.emulator import DriveEmulator
 
 _FIRST_STATUS_WAIT = 2.0  # s to wait for the drive's first status on open
@@ -61,7 +62,6 @@ class CanDrive(DriveBase):
     """
 
     name = "can"
-    interface = CommandInterface.VOLTAGE
 
     def __init__(self, config: CanConfig, now: TimeSource, log_path: Path | None = None) -> None:
         super().__init__()
@@ -74,6 +74,9 @@ class CanDrive(DriveBase):
         self._log_lock = threading.Lock()
         self._log_epoch = time.time() - time.monotonic()  # log stamp = this + monotonic time
         self._map = signal_map_of(config)
+        # A map's set-point is a voltage, or a current to a drive with its own current loop.
+        current = self._map.setpoint == "current"
+        self.interface = CommandInterface.CURRENT if current else CommandInterface.VOLTAGE
         self._command_id = config.command_id
         command = self._map.command
         self._modulus = command.counter_modulus if command.counter is not None else 256
@@ -131,16 +134,16 @@ class CanDrive(DriveBase):
         self._enabled = False
         self._send(0.0)
 
-    def command(self, voltage: float) -> None:
+    def command(self, value: float) -> None:
         if not self._ready:
             raise self._not_ready("command")
-        self._send(voltage)
+        self._send(value)
 
-    def _send(self, voltage: float) -> None:
+    def _send(self, value: float) -> None:
         assert self._bus is not None
         self._counter = (self._counter + 1) % self._modulus
         msg = self._map.encode_command(
-            voltage if self._enabled else 0.0,
+            value if self._enabled else 0.0,
             self._enabled,
             self._clear_faults,
             self._counter,
@@ -235,15 +238,18 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
     config = setup.can
     lim = setup.limits
     # Before the bus opens: a signal too narrow for the bench's limits (MapError).
+    drive = setup.drive or DriveConfig()
     signal_map_of(config).check_ranges(
-        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current
+        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, drive.max_current
     )
     interface, _ = parse_bus_spec(config.bus)
     stop = threading.Event()
     thread = None
     plant = None
     if interface == "virtual":
-        emulator = DriveEmulator(setup.params, setup.limits, setup.sensor, config, setup.x0, setup.substeps)
+        emulator = DriveEmulator(
+            setup.params, setup.limits, setup.sensor, config, setup.x0, setup.substeps, drive
+        )
         plant = emulator.drive
         ready = threading.Event()
         thread = threading.Thread(

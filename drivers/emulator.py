@@ -14,6 +14,7 @@ real drive does:
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ import can
 
 from drivers.base import Fault
 from drivers.can_protocol import COMMAND, CanConfig, Receiver, arrival, open_bus, send_frame, signal_map_of
+from drivers.current_loop import DriveConfig
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig, SimulatedDrive
 
@@ -49,6 +51,8 @@ class DriveEmulator:
         Initial true state ``(x, v, i)`` (m, m/s, A).
     substeps : int
         Plant sub-steps around events.
+    drive : DriveConfig, optional
+        The current loop and limit, for a map whose set-point is a current.
 
     Raises
     ------
@@ -64,15 +68,23 @@ class DriveEmulator:
         config: CanConfig,
         x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
         substeps: int = 20,
+        drive: DriveConfig | None = None,
     ) -> None:
         self.config = config
         self._t0 = time.monotonic()
-        self.drive = SimulatedDrive(params, limits, sensor, config.status_period, self._clock, x0, substeps)
-        self.drive.open()  # configured from the start: a command may arrive before serve() runs
         self.map = signal_map_of(config)
+        # A map with a current set-point is a drive that closes its own current loop.
+        drive = dataclasses.replace(drive or DriveConfig(), interface=self.map.setpoint)
+        self.drive = SimulatedDrive(
+            params, limits, sensor, config.status_period, self._clock, x0, substeps, drive, False
+        )
+        self.drive.open()  # configured from the start: a command may arrive before serve() runs
         # A map too narrow for the actuator it serves (MapError), before the bus opens.
         self.map.check_ranges(
-            (limits.stroke_min, limits.stroke_max), limits.supply_voltage, limits.clutch_current
+            (limits.stroke_min, limits.stroke_max),
+            limits.supply_voltage,
+            limits.clutch_current,
+            drive.max_current,
         )
         self._status_id = config.status_id
         self.receiver = Receiver(COMMAND, config.command_id, self.map)
@@ -95,7 +107,7 @@ class DriveEmulator:
             if sum(self.receiver.rejected.values()) != rejected_before:
                 self._rejected_since_status = True
             return
-        voltage, enable, clear_faults = self.map.command_of(values)
+        setpoint, enable, clear_faults = self.map.command_of(values)
         counter = self.map.command.counter
         with self._lock:
             # The watchdog counts from when the command was on the bus, as a drive's would, not
@@ -110,7 +122,7 @@ class DriveEmulator:
                 self.drive.disable()
             elif rising or self.drive.enabled:
                 self.drive.enable()
-                self.drive.command(voltage)
+                self.drive.command(setpoint)
                 self.stats.commands_applied += 1
 
     def serve(

@@ -10,8 +10,8 @@ carry each quantity::
     bench_address = 0xF9                # our source address; the drive's is [can] node_id
     [command]
     message = "ACT_CMD"
-    voltage = "ACT_VoltReq"             # the set-point (V)
-    enable = "ACT_Enable"
+    voltage = "ACT_VoltReq"             # the set-point (V), or: current = "..." (A or mA) to a
+    enable = "ACT_Enable"               #   drive that closes its own current loop
     clear_faults = "ACT_ClrFlt"
     counter = "ACT_AliveCnt"            # a rolling counter, modulo 2**(its bit length)
     checksum = {signal = "ACT_Crc", algorithm = "crc8-sae-j1850"}
@@ -199,6 +199,11 @@ class SignalMap:
     fault_code: FaultCodes | None = None
     fault_bits: dict[str, Fault] = field(default_factory=dict)
 
+    @property
+    def setpoint(self) -> Literal["voltage", "current"]:
+        """What the command sets: a voltage (V), or a current (A) to a drive's own current loop."""
+        return "current" if "current" in self.command.signals else "voltage"
+
     # Identifiers ------------------------------------------------------------------------------
     def frame_id(self, which: Literal["command", "status"], node_id: int, base_id: int) -> int:
         """The ID of the command or status frame on the bus, for the drive at ``node_id``."""
@@ -267,20 +272,20 @@ class SignalMap:
         return {q: float(values[s]) * part.factors[q] for q, s in part.signals.items()}
 
     def encode_command(
-        self, voltage: float, enable: bool, clear_faults: bool, counter: int, frame_id: int
+        self, value: float, enable: bool, clear_faults: bool, counter: int, frame_id: int
     ) -> can.Message:
-        """A command frame."""
+        """A command frame: the set-point ``value`` (V, or A: :attr:`setpoint`)."""
         raw: dict[str, float] = {self.command.signals["enable"]: int(enable)}
         if "clear_faults" in self.command.signals:
             raw[self.command.signals["clear_faults"]] = int(clear_faults)
-        return self.encode(self.command, {"voltage": voltage}, raw, counter, frame_id)
+        return self.encode(self.command, {self.setpoint: value}, raw, counter, frame_id)
 
     def command_of(self, values: dict[str, float]) -> tuple[float, bool, bool]:
-        """``(voltage V, enable, clear_faults)`` of a decoded command frame."""
+        """``(set-point V or A, enable, clear_faults)`` of a decoded command frame."""
         signals = self.command.signals
         clear = bool(values[signals["clear_faults"]]) if "clear_faults" in signals else False
-        voltage = float(values[signals["voltage"]]) * self.command.factors["voltage"]
-        return voltage, bool(values[signals["enable"]]), clear
+        value = float(values[signals[self.setpoint]]) * self.command.factors[self.setpoint]
+        return value, bool(values[signals["enable"]]), clear
 
     def encode_status(
         self,
@@ -337,17 +342,25 @@ class SignalMap:
         echo = signals.get("command_counter")
         return position, current, faults, enabled, None if echo is None else int(values[echo])
 
-    def check_ranges(self, stroke: tuple[float, float], supply: float, clutch: float) -> None:
-        """Refuse signals too narrow for the bench's limits: the set-point for the supply, the
-        position for the stroke, the current for the clutch.
+    def check_ranges(
+        self, stroke: tuple[float, float], supply: float, clutch: float, max_current: float = math.inf
+    ) -> None:
+        """Refuse signals too narrow for the bench's limits: a voltage set-point for the supply,
+        a current set-point for ``[drive] max_current``, the position for the stroke, the
+        current for the clutch.
 
         Raises
         ------
         MapError
             One line naming the signal.
         """
+        command = (
+            (self.command, "current", (-max_current, max_current), "[drive] max_current")
+            if self.setpoint == "current"
+            else (self.command, "voltage", (-supply, supply), "the supply")
+        )
         needs = [
-            (self.command, "voltage", (-supply, supply), "the supply"),
+            command,
             (self.status, "position", stroke, "the stroke"),
         ]
         if "current" in self.status.signals:
@@ -428,7 +441,7 @@ def resolve_map(name_or_path: str, beside: Path | None = None) -> Path | str:
     return path
 
 
-COMMAND_KEYS = ("message", "voltage", "enable", "clear_faults", "counter", "checksum", "constants")
+COMMAND_KEYS = ("message", "voltage", "current", "enable", "clear_faults", "counter", "checksum", "constants")
 STATUS_KEYS = (
     "message", "position", "current", "enabled", "state", "fault_code", "faults", "counter",
     "command_counter", "checksum",
@@ -516,9 +529,12 @@ def parse_signal_map(doc: dict[str, Any], where: str, beside: Path, name: str) -
     status_doc = _table(doc, "status", where)
     _known(command_doc, COMMAND_KEYS, where, "command.")
     _known(status_doc, STATUS_KEYS, where, "status.")
-    if "current" in command_doc:
-        raise MapError(f"{where}: command.current: a current set-point needs a current-commanded drive")
-    command = _message_map(db, command_doc, "command", ("voltage", "enable"), ("clear_faults",), units, where)
+    if ("current" in command_doc) == ("voltage" in command_doc):
+        raise MapError(
+            f"{where}: command: map one set-point, voltage (V) or current (A, a drive with a current loop)"
+        )
+    setpoint = "current" if "current" in command_doc else "voltage"
+    command = _message_map(db, command_doc, "command", (setpoint, "enable"), ("clear_faults",), units, where)
     status = _message_map(
         db, status_doc, "status", ("position",), ("current", "command_counter"), units, where
     )

@@ -38,3 +38,20 @@ def remote_bus():
         yield spec
     finally:
         stop_process(proc)
+
+
+#: Test modules that run the loop in real time or talk over a bus, every test of them.
+REALTIME_MODULES = {"test_can", "test_cia402", "test_drive_contract", "test_stalls", "test_signal_map"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Real-time and CAN tests run one after another in one worker (``xdist_group``): beside
+    each other they would be each other's CPU hogs. The rest spread over the other workers."""
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        if (
+            module in REALTIME_MODULES
+            or "remote_bus" in getattr(item, "fixturenames", ())
+            or item.get_closest_marker("realtime") is not None
+        ):
+            item.add_marker(pytest.mark.xdist_group("realtime"))

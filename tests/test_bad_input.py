@@ -138,6 +138,7 @@ def test_random_scenario_text_never_raises(tmp_path, text):
         assert str(exc).startswith(str(path))
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     """Kill a real-time run mid-move: the drive ends at 0 V and the files are complete."""
@@ -208,6 +209,7 @@ def test_a_signal_landing_inside_a_writer_stops_the_run_and_loses_no_row(tmp_pat
     assert outcome.metrics["recorder_errors"] == []
 
 
+@pytest.mark.realtime
 def test_ctrl_c_stops_the_whole_suite(tmp_path):
     """SIGINT during a suite's first (real-time, CAN) case: the suite stops there, reports it,
     and writes its JUnit file for what ran."""

@@ -367,6 +367,7 @@ def test_plot_and_compare_refuse_what_is_not_a_run(tmp_path):
     one_line_exit_2(hil("compare", str(tmp_path), cwd=tmp_path), "two run folders or more")
 
 
+@pytest.mark.realtime
 def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     """cantools, from the run folder's can.dbc only (node IDs included); monotonic time stamps;
     and the log read back as an experiment."""

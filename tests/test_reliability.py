@@ -132,6 +132,7 @@ def test_an_injected_stall_is_bounded_by_the_run(tmp_path):
     assert tr["u"][-1] == 0.0
 
 
+@pytest.mark.realtime
 def test_a_signal_ends_a_real_time_stall_at_once(tmp_path):
     """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short."""
     path = tmp_path / "stall.toml"

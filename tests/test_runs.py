@@ -200,6 +200,7 @@ def test_cost_matches_an_independent_quadrature(tmp_path):
     assert m["cost_j"] == pytest.approx(0.5 * terminal + 0.5 * running.sum() * 1e-3, rel=1e-9)
 
 
+@pytest.mark.realtime
 def test_realtime_run_counts_jitter(tmp_path):
     scenario = tmp_path / "short.toml"
     scenario.write_text(

@@ -158,6 +158,7 @@ def test_plant_faults_over_remote_can_are_refused_clearly(tmp_path, remote_bus):
     assert result.exit_code == 2 and "plant faults need the simulated plant" in result.output
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize(
     ("name", "kind", "dropout_time"),
     [

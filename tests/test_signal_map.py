@@ -251,3 +251,68 @@ def test_a_checksum_in_a_big_endian_byte_is_found_and_checked(tmp_path, algorith
     assert msg.data[7] == expected(bytes(msg.data[:7]))
     rx = Receiver("command", ECU.command_id, smap)
     assert rx.accept(msg) is not None
+
+
+def current_setpoint_map(folder: Path) -> Path:
+    """The J1939 example with a current set-point: ACT_CurrReq in mA (offset -32 A) where the
+    voltage was, ACT_Mode = CURRENT."""
+    dbc = (MAPS / "spreader-ecu.dbc").read_text()
+    dbc = dbc.replace(
+        'SG_ ACT_VoltReq : 0|16@1+ (0.01,-320) [-320|335.35] "V" ACT',
+        'SG_ ACT_CurrReq : 0|16@1+ (1,-32000) [-32000|33535] "mA" ACT',
+    )
+    dbc = dbc.replace("ACT_VoltReq", "ACT_CurrReq").replace('5 "VOLTAGE"', '5 "VOLTAGE" 6 "CURRENT"')
+    (folder / "ecu-current.dbc").write_text(dbc)
+    doc = tomllib.loads((MAPS / "spreader-ecu.toml").read_text())
+    doc["dbc"] = "ecu-current.dbc"
+    del doc["command"]["voltage"]
+    doc["command"]["current"] = "ACT_CurrReq"
+    doc["command"]["constants"] = {"ACT_Mode": "CURRENT"}
+    path = folder / "ecu-current.toml"
+    path.write_text(tomli_w.dumps(doc))
+    return path
+
+
+def test_a_current_set_point_map_commands_a_current_drive(tmp_path):
+    """A mapped drive that closes its own current loop: the command is a current (mA on the
+    wire, decoded by cantools alone), the drive is current-commanded, and a run reaches."""
+    path = current_setpoint_map(tmp_path)
+    smap = load_signal_map(path)
+    assert smap.setpoint == "current"
+    config = CanConfig(map=str(path), node_id=0x80)
+    msg = smap.encode_command(-2.5, True, False, 1, config.command_id)
+    values = cantools.database.load_file(tmp_path / "ecu-current.dbc").decode_message(
+        msg.arbitration_id, msg.data
+    )
+    assert values["ACT_CurrReq"] == -2500 and values["ACT_Mode"] == "CURRENT"
+    assert CanDrive(config, time.monotonic).interface.value == "current"
+    bench = bench_with(tmp_path / "bench.toml", map=path.name, node_id=0x80)
+    out = tmp_path / "run"
+    args = [
+        "run",
+        "paper-tf3",
+        "--drive",
+        "can",
+        "--bench",
+        str(bench),
+        "--bus",
+        "virtual:cur",
+        "--out",
+        str(out),
+    ]
+    r = subprocess.run([*HIL, *args], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "max |i*|" in r.stdout and "final position error" in r.stdout
+
+
+def test_a_map_with_both_or_no_set_point_is_refused(tmp_path):
+    path = current_setpoint_map(tmp_path)
+    doc = tomllib.loads(path.read_text())
+    doc["command"]["voltage"] = "ACT_CurrReq"
+    path.write_text(tomli_w.dumps(doc))
+    with pytest.raises(MapError, match="map one set-point, voltage"):
+        load_signal_map(path)
+    del doc["command"]["voltage"], doc["command"]["current"]
+    path.write_text(tomli_w.dumps(doc))
+    with pytest.raises(MapError, match="map one set-point, voltage"):
+        load_signal_map(path)

@@ -222,46 +222,82 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
         click.echo(f"  {key:<38} {with_rr[key]:11.2f} {without[key]:11.2f}")
 
 
-def can_benchmark(seconds: float) -> dict[str, object]:
+#: The protocols ``hil perf --can`` runs side by side: a map of the ``can`` drive (its node)
+#: or ``cia402``.
+CAN_PROTOCOLS = {"actuator": 1, "spreader-ecu": 0x80, "cia402": 1}
+
+
+def can_benchmark(seconds: float, protocol: str = "actuator") -> dict[str, object]:
     """A 1 kHz cyclic exchange over ``remote`` between two OS processes.
 
     Starts python-can-remote (a virtual bus on 127.0.0.1) and ``hil emulate`` as separate
-    processes, drives the emulator from this one with a :class:`CanDrive` for ``seconds``,
-    then stops both.
+    processes, drives the emulator from this one for ``seconds`` (the ``can`` drive on the
+    signal map ``protocol``, or a CiA 402 drive: SYNC, TPDO, RPDO each period), then stops
+    both. A stall of the shared machine is measured (gaps, missed TPDOs), not a reason to stop.
     """
+    import tempfile
+
     from drivers.can_drive import CanDrive
     from drivers.can_protocol import bus_load
+    from drivers.cia402 import Cia402Drive, eds_path
     from hil.bench.clock import RealTimeClock
     from hil.bench.rig import start_emulator, start_remote_bus, stop_process
 
     server, spec = start_remote_bus("perf")
     emulator = None
+    node = CAN_PROTOCOLS[protocol]
     try:
-        emulator = start_emulator(spec)
-        bench = load_bench()
-        # A stall of the shared machine is measured (status_gap_max_ms), not a reason to stop.
-        config = dataclasses.replace(bench.can.with_bus(spec), status_timeout=1.0)
-        clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
-        drive = CanDrive(config, clock.now)
-        drive.open()
-        drive.enable()
-        clock.start()
-        overruns = 0
-        try:
-            for k in range(round(seconds / bench.loop.dt)):
-                if clock.wait_tick(k) > bench.loop.dt:
-                    overruns += 1
-                drive.read()
-                drive.command(6.0 if (k // 2000) % 2 == 0 else -6.0)  # back and forth
-        finally:
-            drive.disable()
-            drive.close()
-        return {
-            **drive.can_metrics(),
-            "bench_overruns": overruns,
-            "bus_load": bus_load(config, bench.loop.rate_hz),
-        }
+        with tempfile.TemporaryDirectory() as folder:
+            bench_file = Path(folder) / "bench.toml"
+            cia402 = protocol == "cia402"
+            table = "" if cia402 else f'map = "{protocol}"\n'
+            bench_file.write_text(f"[can]\n{table}node_id = {node}\nwatchdog_timeout = 1.0\n")
+            emulator = start_emulator(spec, bench=bench_file, drive="cia402" if cia402 else "can")
+            bench = load_bench(bench_file)
+            config = dataclasses.replace(bench.can.with_bus(spec), status_timeout=1.0)
+            clock = RealTimeClock(bench.loop.dt, bench.loop.spin_s)
+            drive: CanDrive | Cia402Drive
+            if cia402:
+                slack = dataclasses.replace(bench.cia402, heartbeat_timeout=2.0)
+                drive = Cia402Drive(config, slack, bench.drive, bench.loop.dt, clock.now,
+                                    eds_path(bench.cia402.eds), None, bench.loop.spin_s)  # fmt: skip
+            else:
+                drive = CanDrive(config, clock.now)
+            push = 2.0 if cia402 else 6.0  # A, or V: back and forth
+            drive.open()
+            drive.enable()
+            clock.start()
+            overruns = 0
+            try:
+                for k in range(round(seconds / bench.loop.dt)):
+                    if clock.wait_tick(k) > bench.loop.dt:
+                        overruns += 1
+                    drive.read()
+                    drive.command(push if (k // 2000) % 2 == 0 else -push)
+            finally:
+                drive.disable()
+                drive.close()
+            figures = {**drive.can_metrics(), "bench_overruns": overruns}
+            if not cia402:
+                figures["bus_load"] = bus_load(config, bench.loop.rate_hz)
+            return figures
     finally:
         for proc in (emulator, server):
             if proc is not None:
                 stop_process(proc)
+
+
+def can_summary(figures: dict[str, Any]) -> dict[str, Any]:
+    """The figures of :func:`can_benchmark` that compare across protocols: frames lost, the
+    exchange's latency (command -> status, or SYNC -> TPDO) p50/p99 (us), overruns, bus load."""
+    latency = figures.get("sync_to_tpdo_us") or figures.get("latency_us") or {}
+    lost = figures.get("tpdo_lost", figures.get("frames_lost"))
+    late = figures.get("tpdo_missed", figures.get("late_status"))
+    return {
+        "frames lost": lost,
+        "late (missed deadline)": late,
+        "latency p50 us": latency.get("p50"),
+        "latency p99 us": latency.get("p99"),
+        "bench overruns": figures.get("bench_overruns"),
+        "bus load % (worst)": figures.get("bus_load", {}).get("load_percent_worst"),
+    }

@@ -41,6 +41,8 @@ def list_things(kind: str) -> None:
         rows = [(p.stem, str(load_toml(p).get("description", ""))) for p in paths]
     elif kind == "maps":
         rows = [(n, str(load_toml(maps_dir() / f"{n}.toml").get("description", ""))) for n in map_names()]
+    elif kind in ("controllers", "estimators"):  # and the drives' command interfaces each works on
+        rows = [(e.name, f"{e.summary}  [{', '.join(e.interfaces)}]") for e in REGISTRIES[kind].entries()]
     else:
         rows = [(e.name, e.summary) for e in REGISTRIES[kind].entries()]
     width = max(len(name) for name, _ in rows)

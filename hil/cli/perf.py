@@ -34,6 +34,13 @@ from hil.config import ConfigError
     help="Instead: a CAN exchange over remote for this long.",
 )
 @click.option(
+    "--protocols",
+    "protocol_list",
+    default="actuator,spreader-ecu,cia402",
+    show_default=True,
+    help="With --can: the protocols, side by side (signal maps of the can drive, and cia402).",
+)
+@click.option(
     "--batch",
     "batch_sizes",
     default=None,
@@ -45,10 +52,16 @@ from hil.config import ConfigError
 )
 @bad_input_exits_2
 def perf(
-    seconds: float, repeats: int, runs: int, can_seconds: float | None, batch_sizes: str | None, rounds: int
+    seconds: float,
+    repeats: int,
+    runs: int,
+    can_seconds: float | None,
+    protocol_list: str,
+    batch_sizes: str | None,
+    rounds: int,
 ) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
-    from hil.bench.perf import batch_benchmark, can_benchmark, run_benchmarks
+    from hil.bench.perf import CAN_PROTOCOLS, batch_benchmark, can_benchmark, can_summary, run_benchmarks
 
     if batch_sizes is not None:
         try:
@@ -64,14 +77,38 @@ def perf(
     if can_seconds is None:
         run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs)
         return
-    click.echo(f"1 kHz cyclic exchange over remote (python-can-remote), two processes, {can_seconds:g} s:")
-    try:
-        figures = can_benchmark(can_seconds)
-    except (DriveError, TimeoutError) as exc:
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(1)
-    for key, value in figures.items():
-        click.echo(f"  {key:<20} {value}")
+    protocols = [p.strip() for p in protocol_list.split(",") if p.strip()]
+    unknown = [p for p in protocols if p not in CAN_PROTOCOLS]
+    if unknown or not protocols:
+        raise ConfigError(
+            f"--protocols: {', '.join(unknown) or 'none'}: not one of {', '.join(CAN_PROTOCOLS)}"
+        )
+    click.echo(
+        f"1 kHz cyclic exchange over remote (python-can-remote), bench and drive in two processes, "
+        f"{can_seconds:g} s each, one after the other:"
+    )
+    summaries: dict[str, dict[str, Any]] = {}
+    for protocol in protocols:
+        try:
+            figures = can_benchmark(can_seconds, protocol)
+        except (DriveError, TimeoutError) as exc:
+            click.echo(f"error: {protocol}: {exc}", err=True)
+            sys.exit(1)
+        click.echo(f"{protocol}:")
+        for key, value in figures.items():
+            click.echo(f"  {key:<20} {value}")
+        summaries[protocol] = can_summary(figures)
+    click.echo("side by side (latency: command -> status for a map, SYNC -> TPDO1 for cia402):")
+    click.echo(f"  {'':<24}" + "".join(f"{p:>14}" for p in summaries))
+    for key in next(iter(summaries.values())):
+        cells = "".join(f"{_cell(s[key]):>14}" for s in summaries.values())
+        click.echo(f"  {key:<24}{cells}")
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _print_batch(rows: list[dict[str, Any]], rounds: int) -> None:

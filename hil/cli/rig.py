@@ -97,7 +97,9 @@ def _emulator(kind: str, bench: Bench, config: CanConfig, x0: tuple[float, float
         )  # fmt: skip
     from drivers.emulator import DriveEmulator
 
-    return DriveEmulator(bench.simulated_plant, bench.limits, bench.sensor, config, x0, bench.substeps)
+    return DriveEmulator(
+        bench.simulated_plant, bench.limits, bench.sensor, config, x0, bench.substeps, bench.drive
+    )
 
 
 @main.command()
