@@ -24,6 +24,7 @@ from drivers.base import (
     CommandInterface,
     DriveBase,
     DriveConnectionError,
+    DriveError,
     DriveHandle,
     DriveKind,
     DriveSetup,
@@ -44,8 +45,11 @@ from drivers.can_protocol import (
 )
 from drivers.current_loop import DriveConfig
 from drivers.emulator import DriveEmulator
+from drivers.signal_map import LATCHED
 
 _FIRST_STATUS_WAIT = 2.0  # s to wait for the drive's first status on open
+#: Faults a drive latches and clears on clear_faults (a mapped drive's fault state among them).
+CLEARABLE = LATCHED | Fault.DRIVE_FAULT
 
 
 class CanDrive(DriveBase):
@@ -109,11 +113,25 @@ class CanDrive(DriveBase):
         while self._latest is None and time.monotonic() < deadline:
             self._send(0.0)  # disabled commands keep the drive's watchdog fed while we wait
             time.sleep(self.config.status_period)
+        # A fault a previous run latched: clear_faults until the drive reports it gone.
+        while self._latched() and time.monotonic() < deadline:
+            self._clear_faults = True
+            self._send(0.0)
+            time.sleep(self.config.status_period)
+        if self._latched():
+            faults = self._latched()
+            self._close()
+            raise DriveError(f"the drive reports {faults.describe()} and does not clear it on clear_faults")
         if self._latest is None:
             self._close()
             raise DriveTimeoutError(
                 f"no status from the drive on {self.config.bus} within {_FIRST_STATUS_WAIT:g} s"
             )
+
+    def _latched(self) -> Fault:
+        """The latest status's faults that clear_faults clears (none before a status)."""
+        latest = self._latest
+        return latest[1][2] & CLEARABLE if latest is not None else Fault.NONE
 
     def _close(self) -> None:
         if self._notifier is not None:

@@ -551,7 +551,21 @@ class Cia402Drive(DriveBase):
         """RPDO1, SYNC, and the wait for TPDO1 (up to ``state_timeout``)."""
         self._send_rpdo(controlword, torque)
         self._sync()
-        return self._tpdo.wait(self.config.state_timeout)
+        got = self._tpdo.wait(self.config.state_timeout)
+        if got and self._status is not None:
+            self._take(self._status)  # (a first read that misses its deadline has this one)
+        return got
+
+    def _take(self, status: tuple[float, float, bytes]) -> None:
+        """A fresh TPDO1 as the latest measurement."""
+        sent, _received, data = status
+        statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
+        self._last_fresh = sent
+        age = max(0.0, time.monotonic() - sent)
+        self._latest = Measurement(
+            self._now() - age, counts * self._scale_position, permille * self._scale_current,
+            self._faults(statusword), age,
+        )  # fmt: skip
 
     # Each period ------------------------------------------------------------------------
     def _sync(self) -> None:
@@ -587,18 +601,8 @@ class Cia402Drive(DriveBase):
         fresh = self._tpdo.wait(self._deadline)
         status = self._status
         if fresh and status is not None:
-            t_rx, received, data = status
-            self.latencies.append(received - self._sync_sent)  # until the bench has it
-            statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
-            self._last_fresh = t_rx
-            age = max(0.0, time.monotonic() - t_rx)
-            self._latest = Measurement(
-                self._now() - age,
-                counts * self._scale_position,
-                permille * self._scale_current,
-                self._faults(statusword),
-                age,
-            )
+            self.latencies.append(status[1] - self._sync_sent)  # until the bench has it
+            self._take(status)
         else:
             self.tpdo_missed += 1
         self._supervise(now)

@@ -12,7 +12,9 @@ this module does what it leaves to the application:
   (SDO abort 0x06040041, 0x06040042), as is a mode of operation 6502 does not list;
 - received RPDO data goes into the object dictionary at the next SYNC (synchronous RPDOs);
 - each SYNC applies it, runs the state machine on the controlword (:mod:`drivers.state402`),
-  steps the plant one period and sends the TPDOs due;
+  steps the plant one period (or the whole periods since the last SYNC, by the SYNCs' stamps:
+  a master that skipped SYNCs held its torque, and the actuator moved on in real time) and
+  sends the TPDOs due;
 - the heartbeat is produced from the emulator's own thread (NmtSlave's periodic task needs
   ``modify_data``, which python-can-remote breaks) and the master's is consumed (1016): on its
   loss EMCY 0x8130 and the 6007 action;
@@ -50,6 +52,8 @@ from drivers.simulated import SensorConfig, SimulatedDrive
 #: EMCY codes the emulator sends (CiA 301 / 402).
 EMCY_OVERCURRENT = 0x2310
 EMCY_HEARTBEAT = 0x8130
+#: Periods one SYNC may step the plant (a gap longer than this: the master stopped).
+MAX_PERIODS_PER_SYNC = 100
 #: NMT states (as in heartbeats).
 INITIALISING, STOPPED, OPERATIONAL, PRE_OPERATIONAL = 0, 4, 5, 127
 
@@ -310,7 +314,9 @@ class Cia402Emulator:
             pending, self._pending = self._pending, []
             self._store(pending)
             self._apply_torque()
-            self._k += 1
+            # The actuator moves in real time: the periods since the last SYNC (one, from a
+            # master in step; more after SYNCs it skipped, under the torque it held).
+            self._k += self._periods_since_sync(timestamp)
             m = self.drive.read()
             self._position, self._current = m.position, m.current or 0.0
             if m.faults & Fault.OVERCURRENT and self.state != state402.FAULT:
@@ -326,6 +332,16 @@ class Cia402Emulator:
                 self.network.send_message(cob_id, frame)
                 self.stats.tpdos_sent += 1
         self.sync_handling.append(time.perf_counter() - started)
+
+    def _periods_since_sync(self, stamp: float) -> int:
+        """Whole periods between the last SYNC's stamp and this one's: at least 1, at most
+        :data:`MAX_PERIODS_PER_SYNC` (a master that paused: the plant does not race ahead)."""
+        last, self._last_sync = self._last_sync, stamp
+        if not last or not stamp:
+            return 1
+        return min(max(1, round((stamp - last) / self.dt)), MAX_PERIODS_PER_SYNC)
+
+    _last_sync = 0.0
 
     # The drive ------------------------------------------------------------------------
     def _controlword(self, controlword: int) -> None:
@@ -433,6 +449,7 @@ class Cia402Emulator:
         """The PDO maps as the master wrote them (``read(from_od=False)`` reads the store)."""
         assert self.node is not None
         self._stop_pdos()
+        self._last_sync = 0.0
         rpdo, tpdo = self.node.rpdo, self.node.tpdo
         rpdo.read(from_od=False)
         tpdo.read(from_od=False)

@@ -283,9 +283,10 @@ class SignalMap:
     def command_of(self, values: dict[str, float]) -> tuple[float, bool, bool]:
         """``(set-point V or A, enable, clear_faults)`` of a decoded command frame."""
         signals = self.command.signals
-        clear = bool(values[signals["clear_faults"]]) if "clear_faults" in signals else False
+        # On is 1: a J1939 two-bit state's 2 (error) and 3 (not available) are not.
+        clear = int(values[signals["clear_faults"]]) == 1 if "clear_faults" in signals else False
         value = float(values[signals[self.setpoint]]) * self.command.factors[self.setpoint]
-        return value, bool(values[signals["enable"]]), clear
+        return value, int(values[signals["enable"]]) == 1, clear
 
     def encode_status(
         self,
@@ -338,7 +339,7 @@ class SignalMap:
             if state in self.state.fault:
                 faults |= Fault.DRIVE_FAULT
         else:
-            enabled = bool(values[signals["enabled"]])
+            enabled = int(values[signals["enabled"]]) == 1
         echo = signals.get("command_counter")
         return position, current, faults, enabled, None if echo is None else int(values[echo])
 

@@ -315,3 +315,41 @@ def test_bad_bus_spec_is_exit_2(tmp_path):
     proc = hil_process("run", "paper-tf2", "--drive", "can", "--bus", "vcan0", cwd=tmp_path)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "INTERFACE:CHANNEL" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+class _FaultyForever(DriveEmulator):
+    """A drive whose watchdog fault does not clear (clear_faults is ignored)."""
+
+    def on_message(self, msg: can.Message) -> None:
+        super().on_message(msg)
+        self.faults |= Fault.WATCHDOG
+
+
+@pytest.mark.parametrize("clears", [True, False])
+def test_a_fault_latched_before_the_run_is_cleared_at_open_or_refused(clears):
+    """A drive that a previous run left with its watchdog fault latched: the bench's open sends
+    clear_faults until the status says it is gone (the run does not trip on its first read), or
+    names the fault that stays."""
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(bus=f"virtual:latched-{time.monotonic_ns()}", watchdog_timeout=0.1, status_timeout=0.1)
+    kind = DriveEmulator if clears else _FaultyForever
+    emulator = kind(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+    emulator.faults = Fault.WATCHDOG
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
+    thread.start()
+    ready.wait(5)
+    drive = CanDrive(config, time.monotonic)
+    try:
+        if clears:
+            drive.open()
+            assert not drive.read().faults & Fault.WATCHDOG
+        else:
+            with pytest.raises(DriveError, match="reports watchdog and does not clear it"):
+                drive.open()
+    finally:
+        drive.close()
+        stop.set()
+        thread.join(5)

@@ -316,3 +316,15 @@ def test_a_map_with_both_or_no_set_point_is_refused(tmp_path):
     path.write_text(tomli_w.dumps(doc))
     with pytest.raises(MapError, match="map one set-point, voltage"):
         load_signal_map(path)
+
+
+@pytest.mark.parametrize(("raw", "on"), [(0, False), (1, True), (2, False), (3, False)])
+def test_a_j1939_two_bit_enable_is_on_only_at_1(raw, on):
+    """J1939 two-bit states: 0 off, 1 on, 2 error, 3 not available. Only 1 enables."""
+    smap = signal_map_of(ECU)
+    msg = smap.encode_command(1.0, True, False, 1, ECU.command_id)
+    values = ECU_DBC.get_message_by_name("ACT_CMD").decode(msg.data, decode_choices=False)
+    values["ACT_Enable"] = raw
+    values["ACT_ClrFlt"] = raw
+    _setpoint, enable, clear = smap.command_of(values)
+    assert enable is on and clear is on
