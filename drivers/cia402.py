@@ -306,6 +306,7 @@ class Cia402Drive(DriveBase):
         self._bootup = threading.Event()
         self._heartbeat_at: float | None = None
         self._heartbeat_state = -1
+        self._heartbeat_supervised = True
         self._heartbeat_stop = threading.Event()
         self._heartbeat_thread: threading.Thread | None = None
         self._emcy: list[tuple[float, int, int]] = []  # (t, code, register); code 0 = reset
@@ -374,7 +375,12 @@ class Cia402Drive(DriveBase):
         self._map_pdos(node)
         self._configure()
         node.nmt.state = "OPERATIONAL"
-        self._wait_heartbeat_state(5, "OPERATIONAL")
+        if 0x1017 in self.od:
+            self._wait_heartbeat_state(5, "OPERATIONAL")
+        else:  # no heartbeat to watch: its TPDOs are the drive's sign of life
+            self._heartbeat_at = None
+            self._heartbeat_state = -1
+            self._heartbeat_supervised = False
         state = self._exchange_state()
         if state in (state402.FAULT, state402.FAULT_REACTION):
             code = self._sdo_read(0x603F, 0, "error code") if 0x603F in self.od else None
@@ -423,7 +429,7 @@ class Cia402Drive(DriveBase):
             (2, "product code", info.product_number),
         ):
             actual = self._sdo_read(0x1018, sub, "identity")
-            if expected is not None and actual != expected:
+            if expected and actual != expected:  # (0 or absent: the EDS does not say)
                 raise StartupError(
                     f"start-up, identity: 1018.{sub} {name} is {actual:#010x}, the EDS says "
                     f"{expected:#010x}: another device, or the wrong EDS"
@@ -446,9 +452,12 @@ class Cia402Drive(DriveBase):
         plan = [(node.rpdo[1], RPDO_OBJECTS, "RPDO1"), (node.tpdo[1], TPDO_OBJECTS, "TPDO1")]
         if extra:
             plan.append((node.tpdo[2], extra, "TPDO2"))
-        for pdo, objects, label in plan:
+        for (pdo, objects, label), predefined in zip(plan, (0x200, 0x180, 0x280), strict=False):
             try:
-                pdo.read(from_od=True)  # COB-ID and layout from the EDS, then ours
+                with contextlib.suppress(TypeError, KeyError):  # (an EDS without its defaults)
+                    pdo.read(from_od=True)  # COB-ID and layout from the EDS, then ours
+                if pdo.cob_id is None:  # the predefined connection set
+                    pdo.cob_id = predefined + self.node_id
                 pdo.clear()
                 for index in objects:
                     pdo.add_variable(index)
@@ -468,13 +477,18 @@ class Cia402Drive(DriveBase):
                 if index in self.od and index not in used:
                     cob = variable(self.od, index, 1)
                     if cob.default is not None and not cob.default & 0x80000000:
-                        self._sdo_write(index, 1, (cob.default | 0x80000000) & 0xFFFFFFFF, "PDO mapping")
+                        # Off: they would load the bus; a drive that refuses keeps them.
+                        self._try_write(index, 1, (cob.default | 0x80000000) & 0xFFFFFFFF, "unused PDO")
         self._rpdo_id = node.rpdo[1].cob_id
         node.tpdo[1].add_callback(self._on_status)
         if extra:
             node.tpdo[2].add_callback(self._on_extra)
 
     def _configure(self) -> None:
+        """Step 4. Mode, limits and heartbeats are required where the EDS has them (a refusal
+        stops the start-up); the rated current, torque, period, SYNC counter and abort action are
+        best effort (a refusal is noted, the drive keeps its own; currents are scaled by the
+        6075 it reads back)."""
         cfg, drive = self.config, self.drive_config
         self._sdo_write(0x6060, 0, CST, "mode")
         deadline = time.monotonic() + cfg.state_timeout
@@ -485,33 +499,59 @@ class Cia402Drive(DriveBase):
                     "(cyclic synchronous torque): the drive does not take it"
                 )
             time.sleep(0.01)
-        writes = [
-            (0x6075, 0, round(drive.rated_current * 1000.0), "rated current (mA)"),
-            (0x6076, 0, round(drive.rated_torque * 1000.0), "rated torque (mN m)"),
+        if 0x6075 in self.od:
+            # The unit of 6071/6073/6078 is the drive's 6075, whatever it took: read it back.
+            self._try_write(0x6075, 0, round(drive.rated_current * 1000.0), "rated current (mA)")
+            rated = self._sdo_read(0x6075, 0, "rated current (mA)") / 1000.0
+            if rated <= 0:
+                raise StartupError(f"start-up, rated current: 6075 reads {rated * 1e3:g} mA")
+            if abs(rated - drive.rated_current) > 1e-3 * drive.rated_current:
+                self.notes.append(f"6075 reads {rated:g} A, not [drive] rated_current: scaled by the drive's")
+            self._scale_current = rated / 1000.0
+            self._limit_permille = round(1000.0 * drive.max_current / rated)
+        else:
+            self.notes.append("6075 (rated current) is not in the EDS: [drive] rated_current assumed")
+        if self._limit_permille > 0xFFFF:
+            raise StartupError(f"start-up, max current: {drive.max_current:g} A is beyond 6073's range")
+        consumer = (cfg.bench_node_id << 16) | round(cfg.heartbeat_timeout * 1000.0)
+        required = [
             (0x6073, 0, self._limit_permille, "max current"),
             (0x6072, 0, self._limit_permille, "max torque"),
             (0x1017, 0, round(cfg.heartbeat_period * 1000.0), "producer heartbeat"),
-            (0x6007, 0, ABORT_ACTIONS[cfg.abort_action], "abort connection option"),
+            (0x1016, 1, consumer, "consumer heartbeat"),
         ]
-        value, index = time_period_code(self.dt)
-        writes += [(0x60C2, 1, value, "interpolation period"), (0x60C2, 2, index, "interpolation period")]
-        if 0x1019 in self.od:  # (before 1006: CiA 301 allows 1019 only while 1006 is 0)
-            self._sdo_write(0x1006, 0, 0, "cycle period") if 0x1006 in self.od else None
-            writes.append((0x1019, 0, 240, "SYNC counter overflow"))
-            self._sync_counted = True
-        if 0x1006 in self.od:
-            writes.append((0x1006, 0, round(self.dt * 1e6), "communication cycle period (us)"))
-        consumer = (cfg.bench_node_id << 16) | round(cfg.heartbeat_timeout * 1000.0)
-        writes.append((0x1016, 1, consumer, "consumer heartbeat"))
-        for index, sub, value, what in writes:
+        for index, sub, value, what in required:
             if index in self.od:
                 self._sdo_write(index, sub, value, what)
-            elif not any(note.startswith(f"{index:04X}") for note in self.notes):
+            else:
                 self.notes.append(f"{index:04X} ({what}) is not in the EDS: not written")
+        value, exponent = time_period_code(self.dt)
+        period_us = round(self.dt * 1e6)
+        self._try_write(0x6076, 0, round(drive.rated_torque * 1000.0), "rated torque (mN m)")
+        self._try_write(0x6007, 0, ABORT_ACTIONS[cfg.abort_action], "abort connection option")
+        self._try_write(0x60C2, 1, value, "interpolation period")
+        self._try_write(0x60C2, 2, exponent, "interpolation period")
+        # 1019 may change only while 1006 is 0 (CiA 301): the counter first, then the period.
+        self._try_write(0x1006, 0, 0, "communication cycle period (us)")
+        self._sync_counted = self._try_write(0x1019, 0, 240, "SYNC counter overflow")
+        self._try_write(0x1006, 0, period_us, "communication cycle period (us)")
         if 0x1005 in self.od:
             sync_id = self._sdo_read(0x1005, 0, "SYNC COB-ID") & 0x7FF
             assert self._network is not None
             self._network.sync.cob_id = sync_id
+
+    def _try_write(self, index: int, subindex: int, value: int, what: str) -> bool:
+        """A best-effort write: ``False``, and a note, if the EDS lacks it or the drive refuses."""
+        if index not in self.od:
+            if not any(note.startswith(f"{index:04X}") for note in self.notes):
+                self.notes.append(f"{index:04X} ({what}) is not in the EDS: not written")
+            return False
+        try:
+            self._sdo_write(index, subindex, value, what)
+        except StartupError as exc:
+            self.notes.append(f"{index:04X}.{subindex} ({what}) left as the drive has it: {exc}")
+            return False
+        return True
 
     def _wait_heartbeat_state(self, state: int, name: str) -> None:
         deadline = time.monotonic() + max(self.config.state_timeout, 2 * self.config.heartbeat_timeout)
@@ -621,12 +661,12 @@ class Cia402Drive(DriveBase):
                 f"({self.tpdo_missed} missed SYNCs)"
             )
         beat = self._heartbeat_at
-        if beat is not None and now - beat > self.config.heartbeat_timeout:
+        if self._heartbeat_supervised and beat is not None and now - beat > self.config.heartbeat_timeout:
             raise DriveTimeoutError(
                 f"heartbeat lost: none from node {self.node_id} for {(now - beat) * 1e3:.0f} ms "
                 f"(timeout {self.config.heartbeat_timeout * 1e3:g} ms)"
             )
-        if self._heartbeat_state not in (5, -1):
+        if self._heartbeat_supervised and self._heartbeat_state not in (5, -1):
             raise DriveError(
                 f"node {self.node_id} left OPERATIONAL (heartbeat state {self._heartbeat_state})"
             )

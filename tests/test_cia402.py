@@ -537,3 +537,56 @@ def test_the_current_interface_config_is_checked() -> None:
         DriveConfig(current_bandwidth=8e3, current_loop_rate=10e3)
     with pytest.raises(ValueError, match="longer than heartbeat_period"):
         Cia402Config(heartbeat_period=0.5, heartbeat_timeout=0.2)
+
+
+def test_a_drive_that_keeps_its_own_period_torque_and_counter_still_starts(tmp_path: Path) -> None:
+    """6076, 1019, 1006 and 60C2 read-only: best effort, noted; SYNC goes without a counter."""
+    edits = {key: {"AccessType": "ro"} for key in ("6076", "1019", "1006", "60C2sub1", "60C2sub2")}
+    stubborn = eds_variant(tmp_path, "stubborn", edits)
+    with rig(drive_eds=stubborn, bench_eds=stubborn) as (drive, emulator):
+        assert emulator is not None
+        drive.open()
+        drive.enable()
+        periods(drive, 1.0, 0.05)
+        for index in ("6076", "1019", "1006", "60C2"):
+            assert any(n.startswith(index) and "left as the drive has it" in n for n in drive.notes), index
+        assert not drive._sync_counted
+
+
+def test_the_current_is_scaled_by_the_rated_current_the_drive_keeps(tmp_path: Path) -> None:
+    """6075 read-only at 2 A (the bench says 5 A): per mille of the drive's 2 A, both ways."""
+    fixed = eds_variant(tmp_path, "fixed-6075", {"6075": {"AccessType": "ro", "DefaultValue": "2000"}})
+    with rig(drive_eds=fixed, bench_eds=fixed) as (drive, emulator):
+        assert emulator is not None
+        drive.open()
+        drive.enable()
+        periods(drive, 1.5, 0.2)
+        assert any(n.startswith("6075 reads 2 A") for n in drive.notes)
+        assert emulator._raw(0x6071) == 750  # 1.5 A of 2 A
+        assert emulator._raw(0x6073) == 5000  # [drive] max_current 10 A of 2 A
+        assert abs(drive.read().current - emulator.drive.true_state()[2]) < 0.05
+
+
+def test_a_drive_without_a_heartbeat_is_watched_by_its_tpdos(tmp_path: Path) -> None:
+    parser = configparser.RawConfigParser()
+    parser.optionxform = str  # type: ignore[assignment,method-assign]
+    parser.read(PACKAGED)
+    parser.remove_section("1017")
+    listed = [v for k, v in parser["OptionalObjects"].items() if k != "SupportedObjects" and v != "0x1017"]
+    parser.remove_section("OptionalObjects")
+    parser["OptionalObjects"] = {
+        "SupportedObjects": str(len(listed)),
+        **{str(n): v for n, v in enumerate(listed, 1)},
+    }
+    silent = tmp_path / "no-heartbeat.eds"
+    with silent.open("w") as f:
+        parser.write(f)
+    with rig(drive_eds=silent, bench_eds=silent) as (drive, emulator):
+        assert emulator is not None
+        drive.open()
+        drive.enable()
+        periods(drive, 0.5, 0.5)  # longer than the heartbeat timeout: no heartbeat, no stop
+        assert any(n.startswith("1017") for n in drive.notes)
+        emulator._tpdo_frames = []
+        with pytest.raises(DriveTimeoutError, match="TPDO timeout"):
+            periods(drive, 0.0, 5.0)
