@@ -9,7 +9,7 @@ received is logged to an ``.asc`` file, decodable with ``actuator.dbc``.
 
 from __future__ import annotations
 
-import threading
+import contextlib
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -36,11 +36,14 @@ from drivers.base import (
 from drivers.can_protocol import (
     STATUS,
     CanConfig,
+    CanLog,
     Receiver,
+    latency_figures,
     node_database,
     open_bus,
     parse_bus_spec,
     send_frame,
+    serving,
     signal_map_of,
 )
 from drivers.current_loop import DriveConfig
@@ -74,9 +77,7 @@ class CanDrive(DriveBase):
         self._log_path = log_path
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
-        self._writer: can.Listener | None = None
-        self._log_lock = threading.Lock()
-        self._log_epoch = time.time() - time.monotonic()  # log stamp = this + monotonic time
+        self._log: CanLog | None = None
         self._map = signal_map_of(config)
         # A map's set-point is a voltage, or a current to a drive with its own current loop.
         current = self._map.setpoint == "current"
@@ -107,7 +108,7 @@ class CanDrive(DriveBase):
             raise DriveConnectionError(str(exc)) from None
         listeners: list[Any] = [self._on_message]
         if self._log_path is not None:
-            self._writer = can.Logger(str(self._log_path))
+            self._log = CanLog(self._log_path)
         self._notifier = can.Notifier(self._bus, listeners, timeout=0.005)
         deadline = time.monotonic() + _FIRST_STATUS_WAIT
         while self._latest is None and time.monotonic() < deadline:
@@ -140,10 +141,9 @@ class CanDrive(DriveBase):
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-        if self._writer is not None:
-            with self._log_lock:
-                self._writer.stop()
-            self._writer = None
+        if self._log is not None:
+            self._log.stop()
+            self._log = None
 
     def _enable(self) -> None:
         self._enabled = True
@@ -175,7 +175,7 @@ class CanDrive(DriveBase):
             raise DriveConnectionError(f"bus error sending a command: {exc}") from None
         self._sent_at[self._counter] = time.monotonic()
         self.frames_sent += 1
-        self._log(msg, rx=False)
+        self._write_log(msg, rx=False)
 
     def read(self) -> Measurement:
         if not self._ready:
@@ -192,7 +192,7 @@ class CanDrive(DriveBase):
     # Notifier thread ---------------------------------------------------------------------
     def _on_message(self, msg: can.Message) -> None:
         t_rx = time.monotonic()
-        self._log(msg, rx=True)
+        self._write_log(msg, rx=True)
         if msg.is_error_frame:
             self.bus_errors.append("error frame")
             return
@@ -215,27 +215,13 @@ class CanDrive(DriveBase):
                 self._sent_at[echo] = np.nan  # first status only
         self._latest = (t_rx, status)
 
-    def _log(self, msg: can.Message, rx: bool) -> None:
-        writer = self._writer
-        if writer is not None:
-            with self._log_lock:
-                # Stamped under the lock, on the monotonic clock (from the epoch at start): two
-                # threads log, and a time.time() taken before the lock could go backwards.
-                stamp = self._log_epoch + time.monotonic()
-                stamped = can.Message(
-                    timestamp=stamp,
-                    arbitration_id=msg.arbitration_id,
-                    is_extended_id=msg.is_extended_id,
-                    is_rx=rx,
-                    dlc=msg.dlc,
-                    data=msg.data,
-                )
-                writer.on_message_received(stamped)
+    def _write_log(self, msg: can.Message, rx: bool) -> None:
+        log = self._log
+        if log is not None:
+            log.write(msg, rx)
 
     # Figures ------------------------------------------------------------------------------
     def can_metrics(self) -> dict[str, Any]:
-        lat = np.asarray(self._latencies) * 1e6
-        pct = np.percentile(lat, [50, 99]).tolist() if lat.size else [None, None]
         return {
             "bus": self.config.bus,
             "frames_sent": self.frames_sent,
@@ -244,7 +230,7 @@ class CanDrive(DriveBase):
             "rejected": dict(self._receiver.rejected),
             "late_status": self.late_status,
             "status_gap_max_ms": self.status_gap_max * 1e3,
-            "latency_us": {"p50": pct[0], "p99": pct[1], "max": float(lat.max()) if lat.size else None},
+            "latency_us": latency_figures(self._latencies),
             "bus_errors": self.bus_errors[:10],
         }
 
@@ -261,29 +247,18 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
         (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, drive.max_current
     )
     interface, _ = parse_bus_spec(config.bus)
-    stop = threading.Event()
-    thread = None
-    plant = None
-    if interface == "virtual":
-        emulator = DriveEmulator(
-            setup.params, setup.limits, setup.sensor, config, setup.x0, setup.substeps, drive
-        )
-        plant = emulator.drive
-        ready = threading.Event()
-        thread = threading.Thread(
-            target=emulator.serve, args=(stop, None, ready.set), name="drive-emulator", daemon=True
-        )
-        thread.start()
-        ready.wait(5.0)
-    log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
-    if setup.log_dir is not None:  # the log's DBC beside it: IDs as on the bus, node included
-        (setup.log_dir / "can.dbc").write_text(node_database(config).as_dbc_string())
-    try:
+    with contextlib.ExitStack() as stack:
+        plant = None
+        if interface == "virtual":
+            emulator = DriveEmulator(
+                setup.params, setup.limits, setup.sensor, config, setup.x0, setup.substeps, drive
+            )
+            plant = emulator.drive
+            stack.enter_context(serving(emulator, "drive-emulator"))
+        log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
+        if setup.log_dir is not None:  # the log's DBC beside it: IDs as on the bus, node included
+            (setup.log_dir / "can.dbc").write_text(node_database(config).as_dbc_string())
         yield DriveHandle(CanDrive(config, setup.now, log), plant)
-    finally:
-        stop.set()
-        if thread is not None:
-            thread.join(5.0)
 
 
 DRIVES.register(

@@ -22,17 +22,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import socket
+import threading
 import time
 from collections import Counter
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, cast
+from typing import Annotated, Any, ClassVar, Protocol, cast
 
 import can
 import cantools
 import cantools.database
+import numpy as np
 from pydantic import BeforeValidator, Field
 
 from drivers.base import Fault
@@ -221,6 +225,76 @@ def arrival(stamp: float) -> float:
     now = time.monotonic()
     delay = time.time() - stamp
     return now - delay if 0.0 <= delay < _STAMP_PLAUSIBLE else now
+
+
+class CanLog(can.Listener):
+    """Every frame a drive sends and receives, to a python-can log file (``.asc``, ``.blf``),
+    stamped on the monotonic clock from the epoch at start: two threads write (the loop's sends,
+    the notifier's receptions), and a ``time.time()`` taken before the lock could go backwards.
+
+    Parameters
+    ----------
+    path : Path
+        The log file.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._writer = can.Logger(str(path))
+        self._lock = threading.Lock()
+        self._epoch = time.time() - time.monotonic()
+
+    def write(self, msg: can.Message, rx: bool) -> None:
+        """Log ``msg`` as received (``rx``) or sent."""
+        with self._lock:
+            stamped = can.Message(
+                timestamp=self._epoch + time.monotonic(),
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_rx=rx,
+                dlc=msg.dlc,
+                data=msg.data,
+            )
+            self._writer.on_message_received(stamped)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """As a bus listener: what it hears is received."""
+        self.write(msg, rx=True)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._writer.stop()
+
+
+def latency_figures(seconds: list[float]) -> dict[str, float | None]:
+    """``p50``, ``p99`` and ``max`` of latencies given in s, in us (``None`` without any)."""
+    lat = np.asarray(seconds) * 1e6
+    if not lat.size:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(lat, [50, 99]).tolist()
+    return {"p50": p50, "p99": p99, "max": float(lat.max())}
+
+
+class Serving(Protocol):
+    """An emulator: serves a bus until ``stop`` is set, calling ``on_ready`` once it does."""
+
+    def serve(
+        self, stop: threading.Event, duration: float | None = None, on_ready: Callable[[], None] | None = None
+    ) -> None: ...
+
+
+@contextmanager
+def serving(emulator: Serving, name: str) -> Iterator[None]:
+    """``emulator`` serving in a thread of this process (a ``virtual`` bus is one process's)
+    for the block; stopped and joined on leaving it."""
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), name=name, daemon=True)
+    thread.start()
+    ready.wait(5.0)
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(5.0)
 
 
 def frame_bits(data_bytes: int, extended: bool = False) -> tuple[int, int]:

@@ -47,7 +47,6 @@ from typing import Annotated, Any, ClassVar, Literal
 
 import can
 import canopen
-import numpy as np
 from canopen.objectdictionary import ODVariable
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
@@ -68,7 +67,17 @@ from drivers.base import (
     Measurement,
     TimeSource,
 )
-from drivers.can_protocol import CanConfig, arrival, frame_bits, open_bus, parse_bus_spec, send_frame
+from drivers.can_protocol import (
+    CanConfig,
+    CanLog,
+    arrival,
+    frame_bits,
+    latency_figures,
+    open_bus,
+    parse_bus_spec,
+    send_frame,
+    serving,
+)
 from drivers.current_loop import DriveConfig
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
@@ -288,9 +297,7 @@ class Cia402Drive(DriveBase):
         self._deadline = max(dt - spin_s, 0.25 * dt)
         self._network: StampingNetwork | None = None
         self._node: canopen.RemoteNode | None = None
-        self._writer: can.Listener | None = None
-        self._log_lock = threading.Lock()
-        self._log_epoch = time.time() - time.monotonic()
+        self._can_log: CanLog | None = None
         self._tpdo = threading.Event()
         # TPDO1: (sent by the drive, received here: monotonic s; its data)
         self._status: tuple[float, float, bytes] | None = None
@@ -334,8 +341,8 @@ class Cia402Drive(DriveBase):
             raise DriveConnectionError(str(exc)) from None
         network = self._network = StampingNetwork(bus, self._log)
         if self._log_path is not None:
-            self._writer = can.Logger(str(self._log_path))
-            network.listeners.append(_RxLog(self._log))  # type: ignore[arg-type]
+            self._can_log = CanLog(self._log_path)
+            network.listeners.append(self._can_log)  # type: ignore[arg-type]
         node = self._node = canopen.RemoteNode(self.node_id, self.od)
         node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout
         node.sdo.MAX_RETRIES = 0
@@ -724,10 +731,9 @@ class Cia402Drive(DriveBase):
             with contextlib.suppress(Exception):
                 network.disconnect()
             self._network = None
-        if self._writer is not None:
-            with self._log_lock:
-                self._writer.stop()
-            self._writer = None
+        if self._can_log is not None:
+            self._can_log.stop()
+            self._can_log = None
 
     # The bench's heartbeat --------------------------------------------------------------
     def _start_heartbeat(self) -> None:
@@ -787,24 +793,12 @@ class Cia402Drive(DriveBase):
         )
 
     def _log(self, msg: can.Message, rx: bool) -> None:
-        writer = self._writer
-        if writer is not None:
-            with self._log_lock:
-                writer.on_message_received(
-                    can.Message(
-                        timestamp=self._log_epoch + time.monotonic(),
-                        arbitration_id=msg.arbitration_id,
-                        is_extended_id=msg.is_extended_id,
-                        is_rx=rx,
-                        dlc=msg.dlc,
-                        data=msg.data,
-                    )
-                )
+        log = self._can_log
+        if log is not None:
+            log.write(msg, rx)
 
     # Figures ----------------------------------------------------------------------------
     def can_metrics(self) -> dict[str, Any]:
-        lat = np.asarray(self.latencies) * 1e6
-        pct = np.percentile(lat, [50, 99]).tolist() if lat.size else [None, None]
         return {
             "bus": self.can_config.bus,
             "protocol": "CANopen CiA 402 (CST)",
@@ -814,21 +808,13 @@ class Cia402Drive(DriveBase):
             "tpdo_late": self.tpdo_late,
             # SYNCs never answered (the last one's answer may still have been under way)
             "tpdo_lost": max(0, self.syncs_sent - self.tpdo_received - 1),
-            "sync_to_tpdo_us": {"p50": pct[0], "p99": pct[1], "max": float(lat.max()) if lat.size else None},
+            "sync_to_tpdo_us": latency_figures(self.latencies),
             "emcy": [{"t_s": t, "code": code, "register": reg} for t, code, reg in self._emcy],
             "events": [{"t_s": t, "text": text} for t, text in self.events],
             "notes": self.notes,
             "bus_errors": self.bus_errors[:10],
             "bus_load": cia402_bus_load(self.can_config, 1.0 / self.dt, len(self._extra_objects) > 0),
         }
-
-
-class _RxLog(can.Listener):
-    def __init__(self, log: Callable[[can.Message, bool], None]) -> None:
-        self._write = log
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._write(msg, True)
 
 
 def cia402_bus_load(config: CanConfig, rate_hz: float, tpdo2: bool) -> dict[str, float]:
@@ -853,29 +839,18 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
     drive_config = setup.drive or DriveConfig()
     path = eds_path(config.eds)
     interface, _ = parse_bus_spec(setup.can.bus)
-    stop = threading.Event()
-    thread = None
-    plant = None
     log = setup.log_dir / "can.asc" if setup.log_dir is not None else None
     drive = Cia402Drive(setup.can, config, drive_config, setup.dt, setup.now, path, log, setup.spin_s)
-    if interface == "virtual":
-        emulator = Cia402Emulator(
-            setup.params, setup.limits, setup.sensor, setup.can, config, drive_config, path,
-            setup.dt, setup.x0, setup.substeps,
-        )  # fmt: skip
-        plant = emulator.drive
-        ready = threading.Event()
-        thread = threading.Thread(
-            target=emulator.serve, args=(stop, None, ready.set), name="cia402-emulator", daemon=True
-        )
-        thread.start()
-        ready.wait(5.0)
-    try:
+    with contextlib.ExitStack() as stack:
+        plant = None
+        if interface == "virtual":
+            emulator = Cia402Emulator(
+                setup.params, setup.limits, setup.sensor, setup.can, config, drive_config, path,
+                setup.dt, setup.x0, setup.substeps,
+            )  # fmt: skip
+            plant = emulator.drive
+            stack.enter_context(serving(emulator, "cia402-emulator"))
         yield DriveHandle(drive, plant)
-    finally:
-        stop.set()
-        if thread is not None:
-            thread.join(5.0)
 
 
 DRIVES.register(

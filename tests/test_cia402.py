@@ -43,14 +43,27 @@ PACKAGED = eds_path("hil-actuator")
 CI_CIA402 = load_bench(CI_BENCH).cia402
 
 
-def eds_variant(tmp_path: Path, name: str, edits: dict[str, dict[str, str]]) -> Path:
-    """The packaged EDS with some keys of some sections changed (a drive the bench did not write)."""
+def eds_variant(
+    tmp_path: Path, name: str, edits: dict[str, dict[str, str]], without: tuple[str, ...] = ()
+) -> Path:
+    """The packaged EDS with some keys of some sections changed and the objects ``without``
+    (``"6007"``) left out (a drive the bench did not write)."""
     parser = configparser.RawConfigParser()
     parser.optionxform = str  # type: ignore[assignment,method-assign]
     parser.read(PACKAGED)
     for section, keys in edits.items():
         for key, value in keys.items():
             parser[section][key] = value
+    if without:
+        for section in [s for s in parser.sections() if s.startswith(without)]:
+            parser.remove_section(section)
+        gone = {f"0x{index}" for index in without}
+        kept = [v for k, v in parser["OptionalObjects"].items() if k != "SupportedObjects" and v not in gone]
+        parser.remove_section("OptionalObjects")
+        parser["OptionalObjects"] = {
+            "SupportedObjects": str(len(kept)),
+            **{str(n): v for n, v in enumerate(kept, 1)},
+        }
     path = tmp_path / f"{name}.eds"
     with path.open("w") as f:
         parser.write(f)
@@ -157,14 +170,11 @@ class TestCia402OverRemoteBus(Cia402Contract):
 
     @pytest.fixture(autouse=True)
     def _rig(self, remote_bus: str) -> Iterator[None]:
-        from hil.bench.rig import start_emulator, stop_process
+        from hil.bench.rig import emulating
 
         self.spec = remote_bus
-        emulator = start_emulator(remote_bus, bench=CI_BENCH, drive="cia402")
-        try:
+        with emulating(remote_bus, bench=CI_BENCH, drive="cia402"):
             yield
-        finally:
-            stop_process(emulator)
 
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:
@@ -269,49 +279,29 @@ def test_a_drive_at_another_node_id_is_named() -> None:
         drive.open()
 
 
-def test_a_refused_sdo_write_names_the_object(tmp_path: Path) -> None:
-    read_only = eds_variant(tmp_path, "ro-6073", {"6073": {"AccessType": "ro"}})
-    with (
-        rig(drive_eds=read_only) as (drive, _),
-        pytest.raises(
-            StartupError, match=r"max current: the drive refused 6073\.0 = 2000: SDO abort.*0x06010002"
-        ),
-    ):
-        drive.open()
+#: Drives that refuse the start-up, each by one difference from the packaged EDS: (what, the
+#: drive's EDS edits, whether the bench has the same EDS, the one line it must give).
+REFUSALS = [
+    ("an SDO abort", {"6073": {"AccessType": "ro"}}, False,
+     r"max current: the drive refused 6073\.0 = 2000: SDO abort.*0x06010002"),
+    ("no CST", {"6502": {"DefaultValue": "0x00000080"}}, True,
+     r"6502 supported drive modes 0x00000080 lacks cyclic synchronous torque"),
+    ("a mapping refused", {"6078": {"PDOMapping": "0"}}, False,
+     r"PDO mapping: the drive refused TPDO1 = 6041, 6064, 6078: SDO abort.*0x06040041"),
+    ("another device", {"1018sub2": {"DefaultValue": "0x00000999"}}, False,
+     r"identity: 1018\.2 product code is 0x00000999, the EDS says 0x00000402"),
+]  # fmt: skip
 
 
-def test_a_drive_without_cst_is_refused(tmp_path: Path) -> None:
-    csp_only = eds_variant(tmp_path, "csp", {"6502": {"DefaultValue": "0x00000080"}})
-    with (
-        rig(drive_eds=csp_only, bench_eds=csp_only) as (drive, _),
-        pytest.raises(
-            StartupError, match=r"6502 supported drive modes 0x00000080 lacks cyclic synchronous torque"
-        ),
-    ):
-        drive.open()
-
-
-def test_a_mapping_the_drive_refuses_names_the_pdo(tmp_path: Path) -> None:
-    unmappable = eds_variant(tmp_path, "no-6078-in-pdo", {"6078": {"PDOMapping": "0"}})
-    with (
-        rig(drive_eds=unmappable) as (drive, _),
-        pytest.raises(
-            StartupError,
-            match=r"PDO mapping: the drive refused TPDO1 = 6041, 6064, 6078: SDO abort.*0x06040041",
-        ),
-    ):
-        drive.open()
-
-
-def test_another_device_than_the_eds_is_refused(tmp_path: Path) -> None:
-    other = eds_variant(tmp_path, "other-product", {"1018sub2": {"DefaultValue": "0x00000999"}})
-    with (
-        rig(drive_eds=other) as (drive, _),
-        pytest.raises(
-            StartupError, match=r"identity: 1018\.2 product code is 0x00000999, the EDS says 0x00000402"
-        ),
-    ):
-        drive.open()
+@pytest.mark.parametrize(("what", "edits", "same_eds", "message"), REFUSALS, ids=[r[0] for r in REFUSALS])
+def test_a_start_up_the_drive_refuses_names_the_step_and_the_object(
+    tmp_path: Path, what: str, edits: dict[str, dict[str, str]], same_eds: bool, message: str
+) -> None:
+    eds = eds_variant(tmp_path, what.replace(" ", "-"), edits)
+    with rig(drive_eds=eds, bench_eds=eds if same_eds else PACKAGED) as (drive, _):
+        with pytest.raises(StartupError, match=message):
+            drive.open()
+        assert drive.state.value == "unconfigured"
 
 
 class _StuckEmulator(Cia402Emulator):
@@ -507,23 +497,7 @@ def test_the_paper_move_across_processes(tmp_path: Path, remote_bus: str) -> Non
 
 def test_the_bench_configures_what_the_eds_has_and_notes_the_rest(tmp_path: Path) -> None:
     """A drive without 6007, 60C2 or 1016 still starts; what was not written is noted."""
-    parser = configparser.RawConfigParser()
-    parser.optionxform = str  # type: ignore[assignment,method-assign]
-    parser.read(PACKAGED)
-    for section in [s for s in parser.sections() if s.startswith(("6007", "60C2", "1016"))]:
-        parser.remove_section(section)
-    listed = parser["OptionalObjects"]
-    kept = [
-        v for k, v in listed.items() if k != "SupportedObjects" and v not in ("0x6007", "0x60C2", "0x1016")
-    ]
-    parser.remove_section("OptionalObjects")
-    parser.add_section("OptionalObjects")
-    parser["OptionalObjects"]["SupportedObjects"] = str(len(kept))
-    for n, v in enumerate(kept, 1):
-        parser["OptionalObjects"][str(n)] = v
-    lean = tmp_path / "lean.eds"
-    with lean.open("w") as f:
-        parser.write(f)
+    lean = eds_variant(tmp_path, "lean", {}, without=("6007", "60C2", "1016"))
     with rig(drive_eds=lean, bench_eds=lean) as (drive, _):
         drive.open()
         drive.enable()
@@ -568,19 +542,7 @@ def test_the_current_is_scaled_by_the_rated_current_the_drive_keeps(tmp_path: Pa
 
 
 def test_a_drive_without_a_heartbeat_is_watched_by_its_tpdos(tmp_path: Path) -> None:
-    parser = configparser.RawConfigParser()
-    parser.optionxform = str  # type: ignore[assignment,method-assign]
-    parser.read(PACKAGED)
-    parser.remove_section("1017")
-    listed = [v for k, v in parser["OptionalObjects"].items() if k != "SupportedObjects" and v != "0x1017"]
-    parser.remove_section("OptionalObjects")
-    parser["OptionalObjects"] = {
-        "SupportedObjects": str(len(listed)),
-        **{str(n): v for n, v in enumerate(listed, 1)},
-    }
-    silent = tmp_path / "no-heartbeat.eds"
-    with silent.open("w") as f:
-        parser.write(f)
+    silent = eds_variant(tmp_path, "no-heartbeat", {}, without=("1017",))
     with rig(drive_eds=silent, bench_eds=silent) as (drive, emulator):
         assert emulator is not None
         drive.open()

@@ -208,7 +208,7 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
 
     @pytest.fixture(autouse=True)
     def _rig(self, remote_bus: str, tmp_path) -> Iterator[None]:
-        from hil.bench.rig import start_emulator, stop_process
+        from hil.bench.rig import emulating
 
         self.spec = remote_bus
         bench = tmp_path / "bench.toml"  # the CI bench, on this class's map
@@ -216,11 +216,8 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
         bench.write_text(
             ci_bench.replace("[can]\n", f'[can]\nmap = "{self.can_map}"\nnode_id = {MAPS[self.can_map]}\n', 1)
         )
-        emulator = start_emulator(remote_bus, bench=bench)
-        try:
+        with emulating(remote_bus, bench=bench):
             yield
-        finally:
-            stop_process(emulator)
 
     @contextlib.contextmanager
     def drive(self) -> Iterator[Drive]:

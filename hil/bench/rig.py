@@ -10,8 +10,10 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from hil.net import free_port, wait_for_port
 
@@ -99,6 +101,16 @@ def start_emulator(
         raise TimeoutError(f"hil emulate did not come up on {bus} in {timeout:g} s: {''.join(seen)[-500:]}")
     watcher.join()
     return proc
+
+
+@contextmanager
+def emulating(bus: str, **kwargs: Any) -> Iterator[subprocess.Popen[str]]:
+    """:func:`start_emulator` for the block (``kwargs``: its options); stopped on leaving it."""
+    proc = start_emulator(bus, **kwargs)
+    try:
+        yield proc
+    finally:
+        stop_process(proc)
 
 
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
