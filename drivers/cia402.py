@@ -252,15 +252,15 @@ class Cia402Drive(DriveBase):
         Rated current and torque, and the current limit (``[drive]``).
     dt : float
         The control period (s): the SYNC period.
-    spin_s : float
-        The loop's busy-wait before each tick (s): the TPDO deadline is ``dt - spin_s``
-        after the SYNC, when the loop must be done with the period.
     now : TimeSource
         The loop's clock (s).
     eds : Path
         The drive's EDS or DCF.
     log_path : Path or None
         Where to write the CAN log (``.asc``).
+    spin_s : float
+        The loop's busy-wait before each tick (s): the TPDO deadline is ``dt - spin_s``
+        after the SYNC, when the loop must be done with the period.
     """
 
     name = "cia402"
@@ -301,8 +301,10 @@ class Cia402Drive(DriveBase):
         self._tpdo = threading.Event()
         # TPDO1: (sent by the drive, received here: monotonic s; its data)
         self._status: tuple[float, float, bytes] | None = None
-        self._extra: bytes | None = None  # TPDO2 data
+        self._mode_display: int | None = None  # 6061, where TPDO2 carries it
+        self._mode_at: int | None = None  # its place in TPDO2
         self._extra_objects: tuple[int, ...] = ()
+        self._extra_unpack = struct.Struct("<")
         self._rpdo_id = 0
         self._rpdo_pack = _packer(self.od, RPDO_OBJECTS)
         self._tpdo_unpack = _packer(self.od, TPDO_OBJECTS)
@@ -456,6 +458,8 @@ class Cia402Drive(DriveBase):
         if 0x1801 not in self.od or 0x1A01 not in self.od:
             extra = ()
         self._extra_objects = extra
+        self._extra_unpack = _packer(self.od, extra)
+        self._mode_at = extra.index(0x6061) if 0x6061 in extra else None
         plan = [(node.rpdo[1], RPDO_OBJECTS, "RPDO1"), (node.tpdo[1], TPDO_OBJECTS, "TPDO1")]
         if extra:
             plan.append((node.tpdo[2], extra, "TPDO2"))
@@ -684,6 +688,8 @@ class Cia402Drive(DriveBase):
             return Fault.DRIVE_FAULT
         if self._enabled and state != state402.OPERATION_ENABLED:
             return Fault.DRIVE_FAULT  # the drive left operation by itself (quick stop, 6007)
+        if self._mode_display not in (None, CST):
+            return Fault.DRIVE_FAULT  # the drive left cyclic synchronous torque (TPDO2's 6061)
         return Fault.NONE
 
     def _emcy_fault(self) -> Fault:
@@ -767,7 +773,8 @@ class Cia402Drive(DriveBase):
             self.tpdo_late += 1
 
     def _on_extra(self, pdo: Any) -> None:
-        self._extra = bytes(pdo.data)
+        if self._mode_at is not None:
+            self._mode_display = self._extra_unpack.unpack_from(bytes(pdo.data))[self._mode_at]
 
     def _on_heartbeat(self, state: int) -> None:
         assert self._node is not None

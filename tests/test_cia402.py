@@ -552,3 +552,18 @@ def test_a_drive_without_a_heartbeat_is_watched_by_its_tpdos(tmp_path: Path) -> 
         emulator._tpdo_frames = []
         with pytest.raises(DriveTimeoutError, match="TPDO timeout"):
             periods(drive, 0.0, 5.0)
+
+
+def test_a_drive_that_leaves_cst_is_a_drive_fault() -> None:
+    """Someone switches the drive to CSP at its own panel mid-run: TPDO2's 6061 says so."""
+    with rig() as (drive, emulator):
+        assert emulator is not None
+        drive.open()
+        drive.enable()
+        assert not periods(drive, 1.0, 0.05)[-1].faults
+        with emulator._lock:
+            emulator.node.data_store[0x6060] = {0: bytes([8])}
+            emulator._cache.clear()
+        seen = periods(drive, 1.0, 0.05)
+        assert seen[-1].faults & Fault.DRIVE_FAULT
+        assert not emulator.drive.enabled  # and the drive applies no torque outside CST
