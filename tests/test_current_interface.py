@@ -157,3 +157,17 @@ def test_model_bench_keeps_the_voltage_bench_as_it_is() -> None:
     current = model_bench(bench, CommandInterface.CURRENT)
     assert current.drive.interface == "current"
     assert current.controller.R[0, 0] == bench.plant.R  # i*^2 R: the copper loss it costs
+
+
+def test_identification_refuses_a_current_commanded_run(tmp_path) -> None:
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [*HIL, "run", "paper-tf3", "--bench", str(current_bench(tmp_path)), "--out", str(out)],
+        capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(
+        [*HIL, "identify", str(out)], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path
+    )
+    assert r.returncode == 2 and "a run of a current-commanded drive" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -46,6 +46,7 @@ def experiment_from_run(path: Path) -> Experiment:
         Not one of those, or too little usable data.
     """
     folder = path if path.is_dir() else path.parent
+    _check_voltage_commanded(folder)
     bench, bench_note = _bench_beside(folder)
     dt = bench.loop.dt
     notes = [bench_note]
@@ -79,6 +80,27 @@ def experiment_from_run(path: Path) -> Experiment:
         limits=bench.limits,
         substeps=bench.substeps,
     )
+
+
+def _check_voltage_commanded(folder: Path) -> None:
+    """Refuse a run whose command was a current set-point (``metrics.json``): the model is
+    identified from the terminal voltage, which a drive with its own current loop hides.
+
+    Raises
+    ------
+    ConfigError
+        One line.
+    """
+    metrics = folder / "metrics.json"
+    try:
+        interface = json.loads(metrics.read_text()).get("command_interface") if metrics.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        return  # (_before_faults names an unreadable metrics file)
+    if interface == "current":
+        raise ConfigError(
+            f"{folder}: a run of a current-commanded drive: its u is a current set-point, not the "
+            "terminal voltage the model is identified from"
+        )
 
 
 #: The least data a fit is made from (s): a few mechanical time constants (M / beta = 0.18 s).
