@@ -72,6 +72,8 @@ class RunOptions:
     force: bool = False
     #: Also write each move's optimal trajectory (``optimal.csv``, ``/optimal/*`` in run.rrd).
     optimum: bool = False
+    #: Also write ``trace.mf4`` (and a bus run's ``can.mf4``): :mod:`hil.data.mf4`.
+    mf4: bool = False
     #: The bench file, and how it was chosen (``--bench``, ``./bench.toml``, the packaged
     #: default); the scenario's bench may override some of its tables.
     bench_file: str = ""
@@ -79,7 +81,7 @@ class RunOptions:
 
     def details(self) -> dict[str, Any]:
         """The options that shape the run, for its provenance."""
-        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis", "optimum")
+        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis", "optimum", "mf4")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -400,6 +402,8 @@ def run_scenario(
             scenario = rig.model
             if options.optimum and rig.truth is not None:
                 write_optimum(out, scenario, trace, rec)
+            if options.mf4:
+                write_mf4(out, scenario, trace)
             if rec is not None:
                 try:
                     log_events(rec, run_events(trace, result, supervisor.events, injector.log))
@@ -575,6 +579,25 @@ def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Any) -
     if rec is not None and len(rows):
         log_series(rec, "/optimal/x", rows[:, 0], rows[:, 1])
         log_series(rec, "/optimal/u", rows[:, 0], rows[:, 4])
+
+
+def write_mf4(out: Path, scenario: Scenario, trace: TraceBuffer) -> None:
+    """``trace.mf4`` with the resolved inputs attached, and ``can.mf4`` from ``can.asc``; a file
+    that cannot be written is a trace error (the metrics are kept)."""
+    from hil.data.mf4 import can_log_to_mf4, write_trace_mf4
+
+    unit = "A" if scenario.bench.drive.interface == "current" else "V"
+    inputs = {
+        n: (out / n).read_text()
+        for n in ("bench.resolved.toml", "scenario.resolved.toml")
+        if (out / n).is_file()
+    }
+    try:
+        write_trace_mf4(out / "trace.mf4", trace.table(), unit, inputs)
+        if (out / "can.asc").is_file():
+            can_log_to_mf4(out / "can.asc", out / "can.mf4")
+    except OSError as exc:
+        trace.errors.append(f"MF4: {exc}")
 
 
 def command_noise(

@@ -74,6 +74,11 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     is_flag=True,
     help="Also the optimal trajectory of each move (J*): optimal.csv, /optimal/x and /optimal/u in run.rrd.",
 )
+@click.option(
+    "--mf4",
+    is_flag=True,
+    help="Also write trace.mf4 (MDF 4.10, units, the resolved inputs attached) and, over CAN, can.mf4.",
+)
 @out_option("Run folder")
 @bad_input_exits_2
 def run(
@@ -88,6 +93,7 @@ def run(
     connect: str | None,
     rrd: Path | None,
     optimum: bool,
+    mf4: bool,
     out: Path | None,
     force: bool,
 ) -> None:
@@ -117,6 +123,7 @@ def run(
         connect=connect,
         force=force,
         optimum=optimum,
+        mf4=mf4,
         bench_file=bench.source,
         bench_origin=bench_origin(bench_file),
     )

@@ -25,6 +25,7 @@ from hil.data.files import PROVENANCE
 from hil.data.readers import Table
 from hil.data.readers.can_log import decode_can_log
 from hil.data.readers.csv import read_csv
+from hil.data.readers.mf4 import is_bus_logging, read_mf4
 from hil.data.trace import TRACE_COLUMNS
 from hil.ident.experiment import MODEL_PARAMETERS, Experiment, IdentifySettings
 
@@ -38,7 +39,8 @@ RUN_PARAMETERS = ("M", "beta", "Fc", "Fm", "R", "ke")
 
 
 def experiment_from_run(path: Path) -> Experiment:
-    """An :class:`Experiment` of a run folder, a ``trace.csv`` of this toolkit, or a CAN log.
+    """An :class:`Experiment` of a run folder, a ``trace.csv`` or ``trace.mf4`` of this toolkit,
+    or a CAN log (``.asc``, ``.blf``, ``can.mf4``).
 
     Raises
     ------
@@ -54,10 +56,10 @@ def experiment_from_run(path: Path) -> Experiment:
         if not (path / "trace.csv").is_file():
             raise ConfigError(f"{path}: not a run folder (no trace.csv)")
         path = path / "trace.csv"
-    if path.suffix == ".csv":
-        t, u, x, i = _from_trace(path, notes)
+    if path.suffix == ".csv" or (path.suffix == ".mf4" and not is_bus_logging(path)):
+        t, u, x, i = _from_trace(path, notes)  # trace.csv, or its trace.mf4
     else:
-        t, u, x, i = _from_can_log(path, bench, notes)
+        t, u, x, i = _from_can_log(path, bench, notes)  # can.asc, .blf, or can.mf4
     t, u, x, i = _before_faults(path, folder, t, u, x, i, notes)
     t, u, x, i = _on_grid(path, t, u, x, i, dt, notes)
     model = {n: float(getattr(bench.plant, n)) for n in MODEL_PARAMETERS if hasattr(bench.plant, n)}
@@ -159,11 +161,11 @@ def _bench_beside(folder: Path) -> tuple[Bench, str]:
 
 
 def _from_trace(path: Path, notes: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    table: Table = read_csv(path)
+    table: Table = read_csv(path) if path.suffix == ".csv" else read_mf4(path)
     missing = [c for c in ("t", "u", "x_meas") if c not in table]
     if missing:
         raise ConfigError(
-            f"{path}: not a trace.csv of this toolkit (no {', '.join(missing)}; its columns are "
+            f"{path}: not a trace{path.suffix} of this toolkit (no {', '.join(missing)}; its columns are "
             f"{', '.join(TRACE_COLUMNS)}); describe other CSV files in an experiment .toml"
         )
     t, u, x = table["t"], table["u"], table["x_meas"].copy()

@@ -1,0 +1,90 @@
+"""MF4 files (ASAM MDF 4): ``hil run --mf4`` writes ``trace.mf4`` with asammdf and a bus run's
+``can.mf4`` with python-can's MF4 writer. Both are read back here by the other library too
+(asammdf for the bus log, python-can's MF4 reader for its frames), against the run's own
+``trace.csv`` and ``can.asc``; identification reads both."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from asammdf import MDF
+from helpers import BENCH_FILE, HIL, HIL_ENV
+
+from hil.config import ConfigError
+from hil.data.readers import read_data
+from hil.data.trace import COLUMNS
+
+CI_BENCH = BENCH_FILE.parent / "tests" / "ci_bench.toml"
+
+
+def hil_run(tmp_path: Path, *args: str) -> Path:
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [*HIL, "run", "paper-tf2", "--mf4", "--out", str(out), *args],
+        capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return hil_run(tmp_path_factory.mktemp("sim"))
+
+
+def test_the_trace_mf4_is_the_trace_with_units_and_its_inputs(sim_run: Path) -> None:
+    csv = np.genfromtxt(sim_run / "trace.csv", delimiter=",", names=True)
+    with MDF(str(sim_run / "trace.mf4")) as mdf:
+        assert mdf.version == "4.10"
+        for name in COLUMNS:
+            if name == "t" or name not in csv.dtype.names:
+                continue
+            signal = mdf.get(name)
+            assert signal.comment, name
+            np.testing.assert_array_equal(signal.timestamps, csv["t"])
+            np.testing.assert_array_equal(signal.samples, csv[name])  # NaN where csv has none
+        units = {name: mdf.get(name).unit for name in ("x_meas", "v_hat", "u", "i_meas", "wall_time")}
+        assert units == {"x_meas": "m", "v_hat": "m/s", "u": "V", "i_meas": "A", "wall_time": "s"}
+        attached = {}
+        for index in range(len(mdf.attachments)):
+            data, name, _md5 = mdf.extract_attachment(index)
+            attached[Path(name).name] = bytes(data).decode()
+    for name in ("bench.resolved.toml", "scenario.resolved.toml"):
+        assert attached[name] == (sim_run / name).read_text()
+
+
+def test_a_can_run_logs_its_frames_as_asam_bus_logging(tmp_path: Path) -> None:
+    out = hil_run(tmp_path, "--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4")
+    asc = list(can.LogReader(str(out / "can.asc")))
+    mf4 = list(can.io.MF4Reader(str(out / "can.mf4")))  # python-can's own reader
+    assert len(asc) == len(mf4) > 1000
+    for a, b in zip(asc, mf4, strict=True):
+        assert (a.arbitration_id, bytes(a.data), a.is_rx) == (b.arbitration_id, bytes(b.data), b.is_rx)
+        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-5)
+    with MDF(str(out / "can.mf4")) as mdf:  # and asammdf: the ASAM bus logging channels
+        ids = mdf.get("CAN_DataFrame.ID").samples
+        assert len(ids) == len(asc) and set(ids.tolist()) == {m.arbitration_id for m in asc}
+    # The readers of hil validate and identify: the bus log decodes as the .asc does.
+    from_mf4 = read_data(out / "can.mf4", {}, out)
+    from_asc = read_data(out / "can.asc", {}, out)
+    np.testing.assert_allclose(from_mf4["position"], from_asc["position"])
+
+
+def test_identification_reads_the_trace_mf4_as_it_reads_the_csv(sim_run: Path) -> None:
+    from hil.ident.run_data import experiment_from_run
+
+    a, b = experiment_from_run(sim_run / "trace.mf4"), experiment_from_run(sim_run / "trace.csv")
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(a.u, b.u)
+
+
+def test_a_file_that_is_not_mf4_is_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mf4"
+    bad.write_bytes(b"not an MDF file at all")
+    with pytest.raises(ConfigError, match="not an MF4 file asammdf reads") as info:
+        read_data(bad, {}, tmp_path)
+    assert "\n" not in str(info.value)
