@@ -123,7 +123,9 @@ def test_each_declared_controller_moves_a_current_drive(controller: str, tmp_pat
         assert metrics["cost_ratio"] == pytest.approx(1.0, abs=0.05)  # J/J*
 
 
-def test_the_run_says_what_it_commands(tmp_path) -> None:
+def test_the_run_says_what_it_commands_and_identification_refuses_it(tmp_path) -> None:
+    """The summary shows the current set-point and its limit; the run is no voltage data for
+    ``hil identify`` (one line, exit 2)."""
     out = tmp_path / "run"
     r = subprocess.run(
         [*HIL, "run", "paper-tf3", "--bench", str(current_bench(tmp_path)), "--out", str(out)],
@@ -131,6 +133,11 @@ def test_the_run_says_what_it_commands(tmp_path) -> None:
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "max |i*|" in r.stdout and "(current limit 10 A)" in r.stdout
+    r = subprocess.run(
+        [*HIL, "identify", str(out)], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path
+    )
+    assert r.returncode == 2 and "a run of a current-commanded drive" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_a_controller_that_does_not_declare_current_is_refused(tmp_path) -> None:
@@ -157,17 +164,3 @@ def test_model_bench_keeps_the_voltage_bench_as_it_is() -> None:
     current = model_bench(bench, CommandInterface.CURRENT)
     assert current.drive.interface == "current"
     assert current.controller.R[0, 0] == bench.plant.R  # i*^2 R: the copper loss it costs
-
-
-def test_identification_refuses_a_current_commanded_run(tmp_path) -> None:
-    out = tmp_path / "run"
-    r = subprocess.run(
-        [*HIL, "run", "paper-tf3", "--bench", str(current_bench(tmp_path)), "--out", str(out)],
-        capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    r = subprocess.run(
-        [*HIL, "identify", str(out)], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path
-    )
-    assert r.returncode == 2 and "a run of a current-commanded drive" in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
