@@ -153,16 +153,14 @@ class SimulatedDrive(DriveBase):
         v_max = self.command_limit
         self._u = min(max(voltage, -v_max), v_max) if self._enabled else 0.0
 
-    @property
-    def command_limit(self) -> float:
-        """What ``command`` saturates to: the supply (V), or the current limit (A)."""
-        if self.interface is CommandInterface.CURRENT:
-            return self.drive_config.max_current
-        return self.limits.supply_voltage
-
     def _stepper(self) -> PlantIntegrator | CurrentLoop:
-        """The plant's integrator, behind the drive's current loop where it closes one."""
-        if self.interface is CommandInterface.CURRENT:
+        """The plant's integrator, behind the drive's current loop where it closes one; sets
+        ``command_limit``, what ``command`` saturates to: the supply (V) or the current limit
+        (A). (Kept, not a property: ``command`` runs every period, ``_stepper`` when the plant
+        changes.)"""
+        current = self.interface is CommandInterface.CURRENT
+        self.command_limit = self.drive_config.max_current if current else self.limits.supply_voltage
+        if current:
             return CurrentLoop(
                 self.params, self.limits, self.dt, self.drive_config, self._substeps, self.ledger
             )
