@@ -259,32 +259,18 @@ class EnergyLedger:
         end: tuple[float, float, float],
         load: float,
     ) -> None:
-        """A step of length ``h`` from ``z = (x, v, i, u, a)`` to the state ``end``.
+        """A step of length ``h`` from ``z = (x, v, i, u, a)`` to the state ``end``, exact.
 
-        Exact for the step lengths the ledger was made for (the period and the sub-step); a
-        fractional step at an event (a breakaway, a stop at zero: tens of microseconds, a few
-        per move) by the trapezoid rule, not worth a matrix exponential in the loop.
+        The weights of the period and the sub-step are made beforehand; a fractional step at an
+        event (a breakaway, a stop at zero: a few per move) gets its own matrix exponential
+        (~70 us). The trapezoid rule there left residuals of 1e-5 J a move (the current's time
+        constant, L/R = 0.25 ms, is shorter than such a step can be).
         """
         W = self._weights.get(h)
-        if W is not None:
-            zz = np.asarray(z)
-            values = (W @ zz) @ zz
-        else:
-            (_, v0, i0, u, a), (_, v1, i1) = z, end
-            p = self.p
-            values = (
-                0.5
-                * h
-                * np.array(
-                    [
-                        u * (i0 + i1),
-                        p.R * (i0 * i0 + i1 * i1),
-                        (p.ke - p.kf) * (v0 * i0 + v1 * i1),
-                        p.beta * (v0 * v0 + v1 * v1),
-                        -p.M * a * (v0 + v1),
-                    ]
-                )
-            )
+        if W is None:
+            W = energy_weights(self.p, h)
+        zz = np.asarray(z)
+        values = (W @ zz) @ zz
         for name, value in zip(ENERGY_TERMS, values, strict=True):
             self.totals[name] += float(value)
         self.totals["load"] += load * (end[0] - z[0])

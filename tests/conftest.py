@@ -10,6 +10,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from helpers import BENCH_FILE
 
+#: pytest's own fixture for testing a plugin in a pytest of its own (hil's, tests/test_pytest_plugin.py).
+pytest_plugins = ["pytester"]
+
 
 @pytest.fixture
 def bench():

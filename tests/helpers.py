@@ -20,6 +20,20 @@ HIL = [sys.executable, "-P", "-m", "hil"]
 HIL_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
 
+def run_hil(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    """``hil ...`` run to its end in its own OS process, its output captured."""
+    return subprocess.run(
+        [*HIL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=HIL_ENV
+    )
+
+
+def one_line_exit_2(r: subprocess.CompletedProcess[str], message: str) -> None:
+    """Bad input: exit status 2 and one line saying ``message``, no traceback."""
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert message in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
 def hil_process(*args: str, env: dict[str, str] | None = None, **kwargs: Any) -> subprocess.Popen[str]:
     """``hil ...`` in its own OS process, as a user would start it."""
     return subprocess.Popen(

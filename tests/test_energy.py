@@ -55,3 +55,45 @@ def test_the_energy_balance_closes_on_every_packaged_scenario(tmp_path, name):
     e = m["energy"]
     losses = e["copper_j"] + e["screw_loss_j"] + e["friction_j"] + e["load_work_j"] + e["impact_j"]
     assert e["delivered_j"] == pytest.approx(losses + e["stored_change_j"], rel=1e-3, abs=1e-9)
+    # Exact integrals over every step, fractional ones at events included: 1e-12 J here.
+    assert abs(e["residual_j"]) < 1e-10 * max(1.0, e["delivered_j"]), e
+
+
+@pytest.mark.parametrize("lag", [1, 2, 3])
+def test_energy_from_sampled_current_finds_the_samples_lag(lag):
+    """A current that is the quasi-static (u - ke v) / R of each period's command, sampled
+    ``lag`` periods late: the lag is found and the energies are the periods' exact sums."""
+    from hil.data.metrics import measured_energy
+
+    R, ke, dt = 9.75, 0.75, 1e-3
+    k = np.arange(3000)
+    u = 20.0 * np.sin(2 * np.pi * k / 1000.0) + 5.0
+    v = 0.01 * np.cos(2 * np.pi * k / 700.0)
+    during = (u - ke * v) / R  # the current during period k
+    sampled = np.concatenate((np.full(lag, np.nan), during[:-lag]))  # read `lag` periods later
+    delivered, copper, found = measured_energy(u, sampled, v, R, ke, dt)
+    assert found == lag
+    n = len(k) - lag  # (the last periods' samples were never read)
+    assert delivered == pytest.approx(np.sum(u[:n] * during[:n]) * dt, rel=1e-12)
+    assert copper == pytest.approx(np.sum(R * during[:n] ** 2) * dt, rel=1e-12)
+
+
+@pytest.mark.realtime
+def test_a_can_runs_energy_from_the_measured_current_agrees_with_the_exact_ledger(tmp_path):
+    """Over CAN there is no ledger: the figures come from the measured current. On the paper
+    move they agree with the simulated drive's exact integrals to 1 %, and the copper loss stays
+    below the energy delivered (it was above it: 337.9 J of 337.5 J)."""
+    from helpers import ROOT
+
+    bench = load_bench(ROOT / "tests" / "ci_bench.toml")
+    scenario = load_scenario("paper-tf3", bench)
+    options = {"record": False, "analysis": False}
+    can = run_scenario(
+        scenario, RunOptions(out=tmp_path / "can", drive="can", bus="virtual:energy", **options)
+    )
+    sim = run_scenario(scenario, RunOptions(out=tmp_path / "sim", **options))
+    c, s = can.metrics, sim.metrics
+    assert c["energy"] is None and s["energy"] is not None
+    assert c["copper_loss_j"] < c["energy_delivered_j"] and c["current_lag_periods"] >= 1
+    assert c["energy_delivered_j"] == pytest.approx(s["energy_delivered_j"], rel=0.01)
+    assert c["copper_loss_j"] == pytest.approx(s["copper_loss_j"], rel=0.01)

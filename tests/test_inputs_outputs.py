@@ -355,11 +355,19 @@ def test_compare_reports_the_runs_own_metrics(two_runs, tmp_path):
     assert table["max_abs_current_a"]["run2-run1"] == pytest.approx(
         b["max_abs_current_a"] - a["max_abs_current_a"]
     )
-    assert table["final_position_error_m"]["run2"] == pytest.approx(b["final_position_error_m"] * 1e3)
+    # CSV and JSON hold each metric in its own SI unit (the key says m: metres, not mm).
+    assert table["final_position_error_m"]["run2"] == b["final_position_error_m"]
+    assert table["final_position_error_m"]["unit"] == "m"
     assert table["end_reason"]["run2"] == b["end_reason"]
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
     csv = hil("compare", *map(str, two_runs), "--format", "csv", cwd=tmp_path).stdout.splitlines()
     assert csv[0] == "metric,figure,unit,run1,run2,run2-run1"
+    row = next(line.split(",") for line in csv if line.startswith("final_position_error_m,"))
+    assert row[2] == "m" and float(row[4]) == pytest.approx(b["final_position_error_m"], rel=1e-12)
+    # The table is for people: millimetres, said so.
+    text = hil("compare", *map(str, two_runs), cwd=tmp_path).stdout
+    shown = next(line for line in text.splitlines() if line.startswith("final position error"))
+    assert " mm " in shown and f"{b['final_position_error_m'] * 1e3:.5g}" in shown
 
 
 def test_plot_and_compare_refuse_what_is_not_a_run(tmp_path):

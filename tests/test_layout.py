@@ -19,8 +19,10 @@ import hil
 from drivers.base import DRIVES
 from estimators.base import ESTIMATORS
 from hil.config import FAULT_KINDS, SCENARIO_KINDS
+from hil.config.assessments import ASSESSMENT_KINDS
 from hil.control import CONTROLLERS
 from hil.data.readers import READERS
+from hil.data.reports import REPORTS
 
 #: Layers from the bottom. A module may import its own layer and the ones below, never above.
 #: (Registries find their plug-ins by package name at first use, as python-can finds its
@@ -32,7 +34,7 @@ LAYERS = [
     ("hil.control",),
     ("hil.data",),
     ("hil.bench", "hil.ident"),
-    ("hil.cli", "hil.__main__"),
+    ("hil.cli", "hil.__main__", "hil.pytest_plugin"),
 ]
 
 
@@ -83,6 +85,8 @@ def test_every_registry_is_populated_from_its_package() -> None:
     assert set(SCENARIO_KINDS.names()) == {"moves", "passing_car", "open_loop"}
     assert {".csv", ".mat", ".rrd", ".asc", ".blf", "folder"} <= set(READERS.names())
     assert len(FAULT_KINDS.names()) == 19
+    assert set(ASSESSMENT_KINDS.names()) == {"bounds", "trigger_response", "baseline", "settle"}
+    assert set(REPORTS.names()) == {"run", "suite", "sweep"}
     for kind in FAULT_KINDS.entries():
         assert kind.factory.category in ("sensor", "timing", "plant", "software"), kind.name
         assert kind.summary

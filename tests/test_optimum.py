@@ -17,6 +17,7 @@ from reference import TABLE1, shooting_optimum
 
 from hil.bench.runner import RunOptions, simulate_run
 from hil.config import ConfigError, load_bench, load_scenario, scenario_names
+from hil.control import plans_minimum_time
 from hil.control.bound import minimum_time
 from hil.control.optimum import GridProblem, grid_cost, optimal_move
 from hil.data.metrics import move_cost
@@ -123,6 +124,8 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
             continue  # (an indefinite S: no optimum, see the test above)
         if controller == "sdre" and scenario.duration > 10:
             continue  # (an ARE a period: the 60 s profiles alone would take a minute)
+        if any(m.minimum_time for m in scenario.moves) and not plans_minimum_time(controller):
+            continue  # (tf = "min" is refused to a controller that cannot plan it)
         _metrics, trace = simulate_run(
             scenario, RunOptions(controller=controller, estimator="kf", analysis=False, record=False)
         )
@@ -136,7 +139,8 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
             J = move_cost(t, x, table[:, INDEX["u"]], m, w.Q, w.R, w.S, scenario.bench.loop.dt)
             assert best.cost * (1 - 1e-9) <= J, (name, m, J, best.cost)
             checked += 1
-    assert checked >= (7 if controller == "sdre" else 19)  # moves checked (sdre: the short scenarios)
+    # Moves checked (sdre: the short scenarios; all but friction-lqr: not paper-min-time's).
+    assert checked >= {"sdre": 6, "friction-lqr": 19}.get(controller, 18)
 
 
 @pytest.mark.parametrize("name", PAPER)
@@ -179,7 +183,7 @@ def test_friction_lqr_is_no_worse_than_fast_sdre_elsewhere():
         for controller in ("fast-sdre", "friction-lqr"):
             m, _ = simulate_run(scenario, RunOptions(controller=controller, analysis=False, record=False))
             cost[controller] = m["cost_j"]
-            assert m["passed"], (name, controller, m["criteria"])
+            assert m["passed"], (name, controller, m["measurements"])
         assert cost["friction-lqr"] <= cost["fast-sdre"], (name, cost)
 
 
@@ -205,7 +209,7 @@ def test_minimum_time_moves_arrive_within_2_percent_of_the_bound_and_stay(tmp_pa
         m, trace = simulate_run(scenario, options)
         assert m["final_position_error_m"] <= tol
         assert abs(trace.table()[-1, INDEX["x"]] - move.target) <= tol  # and it stays
-        assert m["passed"], m["criteria"]
+        assert m["passed"], m["measurements"]
 
 
 @pytest.mark.parametrize(

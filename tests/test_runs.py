@@ -90,7 +90,7 @@ def test_classic_sdre_stops_in_its_friction_deadband(tmp_path):
 
     # It fails the scenario's 0.5 mm criterion (exit status 1), and that is the finding.
     m, tr, _ = run(tmp_path, "paper-tf3", "--controller", "sdre", expect=1)
-    assert [c["criterion"] for c in m["criteria"] if not c["passed"]] == ["final error at t_f (m)"]
+    assert [c["name"] for c in m["measurements"] if not c["passed"]] == ["final error at t_f"]
     p = PlantParams()
     A, B = linear_matrices(p)
     A[1, 1] -= p.Fm / (p.M * 1e-3)  # the SDC friction entry at rest (sdc_v_min = 1 mm/s)

@@ -33,7 +33,7 @@ def run(tmp_path, name: str, **options):
 @pytest.mark.parametrize("name", FAULT_SCENARIOS)
 def test_fault_scenario_meets_its_criteria(tmp_path, name):
     scenario, m, tr = run(tmp_path, name)
-    failed = [c for c in m["criteria"] if not c["passed"]]
+    failed = [c for c in m["measurements"] if not c["passed"]]
     assert not failed, failed
     assert m["safety"]["injected"], "the fault was never injected"
     events = m["safety"]["events"]
@@ -180,10 +180,10 @@ def test_fault_scenario_on_the_can_drive(tmp_path, name, kind, dropout_time):
     tr = read_trace_csv(tmp_path / "trace.csv")
     assert m["drive"] == "can"
     assert m["safety"]["events"][0]["kind"] == kind, m["safety"]["events"]
-    by_name = {c["criterion"]: c for c in m["criteria"]}
+    by_name = {c["name"]: c for c in m["measurements"]}
     for criterion in by_name.values():
-        if criterion["criterion"] == "detection time (s)":
-            assert criterion["value"] <= criterion["limit"] + 0.01, criterion
+        if criterion["name"] == "detection time":
+            assert criterion["value"] <= criterion["high"] + 0.01, criterion
         else:
             assert criterion["passed"], criterion
     assert tr["u"][-1] == 0.0

@@ -50,7 +50,7 @@ def test_a_stall_below_the_limit_is_skipped_counted_and_harmless(tmp_path):
     m, tr = stall_run(tmp_path, stall=0.030)
     loop = m["loop"]
     assert m["end_reason"] == "completed" and m["safety"]["events"] == []
-    assert m["passed"], m["criteria"]
+    assert m["passed"], m["measurements"]
     # The read at 1 s blocks 30 ms: the next tick comes 29 ms late, and 29 periods are skipped.
     assert loop["overruns"] == 1 and loop["skipped_periods"] == 29
     assert loop["longest_stall_ms"] == pytest.approx(29.0)
@@ -141,6 +141,6 @@ def test_explicit_criteria_do_not_excuse_an_unexpected_fault(tmp_path):
     m = run_scenario(
         load_scenario(str(path), load_bench()), RunOptions(out=tmp_path / "r", record=False)
     ).metrics
-    failed = {c["criterion"] for c in m["criteria"] if not c["passed"]}
+    failed = {c["name"] for c in m["measurements"] if not c["passed"]}
     assert failed == {"run reaches its end", "unexpected faults"}
     assert not m["passed"]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from helpers import HIL, HIL_ENV, hil_process
+from helpers import HIL, HIL_ENV, ROOT, hil_process
 
 from hil.bench.sweep import CHUNKS, execute
 from hil.config import ConfigError
@@ -153,24 +153,41 @@ def test_resume_refuses_another_sweep(tmp_path):
 
 
 def test_feasibility_map_runs_and_its_summary_is_its_results(tmp_path):
+    """The packaged map on fewer cells (its file, its grid thinned): every row has the
+    analysis, and each cell's verdict is the run's own, arrival *and* staying there."""
+    text = (ROOT / "scenarios" / "sweeps" / "feasibility-map.toml").read_text()
+    text = text.replace("{start = 0.5, stop = 6.0, num = 12}", "[1.0, 2.0, 3.0, 5.0]")
+    text = text.replace("[12.0, 24.0, 48.0, 72.0, 100.0]", "[24.0, 100.0]")
+    path = tmp_path / "feasibility-map.toml"
+    path.write_text(text)
     out = tmp_path / "map"
-    r = hil("sweep", "feasibility-map", "--out", str(out), "--workers", "2", cwd=tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
+    r = hil("sweep", str(path), "--out", str(out), "--workers", "2", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr  # (a sweep reports its failed cells)
     table = pq.read_table(out / "results.parquet")
-    assert table.num_rows == 60
+    assert table.num_rows == 8
     summary = json.loads((out / "summary.json").read_text())
     passed = table.column("passed").to_pylist()
-    assert summary["pass_rate"] == pytest.approx(sum(passed) / 60)
+    assert summary["pass_rate"] == pytest.approx(sum(passed) / 8)
     errors = np.array(table.column("final_position_error_m").to_pylist())
     assert summary["percentiles"]["final_position_error_m"]["max"] == pytest.approx(errors.max())
-    # Slow moves at a high supply arrive; a move faster than the physical bound cannot.
     rows = table.to_pylist()
+    for key in ("tf_feasible", "min_time_bound_s", "tf_ratio_to_bound", "optimal_cost_j", "cost_ratio"):
+        assert all(r[key] is not None for r in rows), key  # (null in 60 of 60 rows, before)
+    assert all(r["feasibility_of"] == "fast-sdre + kf" for r in rows)
+    # Slow moves at a high supply arrive; a move faster than the physical bound cannot.
     assert all(
         r["passed"] for r in rows if r["param.limits.supply_voltage"] == 100.0 and r["param.moves.tf"] >= 2
     )
     assert not any(
         r["passed"] for r in rows if r["param.limits.supply_voltage"] == 24.0 and r["param.moves.tf"] < 3.7
     )
+    # 24 V x 5 s arrives within 0.5 mm at t_f, then drifts out of it: it fails, as its own
+    # analysis says (it looked like a pass on the map before).
+    cell = next(r for r in rows if r["param.limits.supply_voltage"] == 24.0 and r["param.moves.tf"] == 5.0)
+    assert cell["final_position_error_m"] < 0.5e-3 < cell["arrival_error_m"]
+    assert cell["passed"] is False and cell["tf_feasible"] is False
+    # Where the analysis says feasible, the run passes, and the other way round.
+    assert all(r["passed"] == r["tf_feasible"] for r in rows)
     for png in ("feasibility-map.png", "histograms.png", "final-error-vs-moves.tf.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG", png
 

@@ -165,6 +165,9 @@ def test_validate_a_run_folder_and_its_recording(tmp_path):
         signals = json.loads((out / "validation.json").read_text())["signals"]
         # Sensor noise (10 um) and the final 0 V row are all that differ.
         assert signals["position"]["fit_percent"] > 99.0
+        # The speed of both sides through one filter: the plant's own model scores a few per
+        # cent on it (a bare finite difference of the noisy position scored 39.5 %).
+        assert signals["velocity"]["relative_error_percent"] < 5.0, signals["velocity"]
 
 
 @pytest.mark.parametrize("node_id", [1, 5])

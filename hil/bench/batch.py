@@ -42,7 +42,8 @@ from hil.bench.runner import (
 )
 from hil.bench.safety import BatchSupervisor, estimate_cause
 from hil.config import Move, Scenario
-from hil.control import BATCH_CONTROLLERS, Controller, FastSDRE
+from hil.control import BATCH_CONTROLLERS, Controller
+from hil.control.feasibility import NominalLoop
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, INDEX, TraceBuffer
 
@@ -175,20 +176,22 @@ def simulate_batch(
 
 
 #: Controllers and feasibility designs built so far in this process, by their design inputs.
-_DESIGNS: dict[bytes, tuple[Controller, FastSDRE | None]] = {}
+_DESIGNS: dict[bytes, tuple[Controller, NominalLoop | None]] = {}
 
 
-def _design(scenario: Scenario, name: str) -> tuple[Controller, FastSDRE | None]:
+def _design(scenario: Scenario, name: str, estimator: str) -> tuple[Controller, NominalLoop | None]:
     """The run's controller and feasibility design, shared by the runs with the same inputs
     (plant, settings, period, horizon, limits): one backward Riccati solve per design."""
     b = scenario.bench
-    key = pickle.dumps((name, b.plant, b.controller, b.loop.dt, horizon_for(scenario), b.limits))
+    key = pickle.dumps(
+        (name, estimator, b.plant, b.controller, b.loop.dt, horizon_for(scenario), b.limits, b.estimator)
+    )
     found = _DESIGNS.get(key)
     if found is None:
         if len(_DESIGNS) >= 256:
             _DESIGNS.clear()
         controller = build_controller(scenario, name)
-        found = _DESIGNS[key] = (controller, feasibility_design(scenario, controller))
+        found = _DESIGNS[key] = (controller, feasibility_design(scenario, controller, name, estimator))
     return found
 
 
@@ -212,7 +215,7 @@ def _run_group(
     z0, i0, _, _ = drives.read()  # the first measurement, that the estimator starts from
     setups = [estimator_setup(b, None, float(z0[r]), float(i0[r])) for r, b in enumerate(benches)]
     estimator = BATCH_ESTIMATORS.get(options[0].estimator)(setups, drives)
-    designs = [_design(s, o.controller) for s, o in zip(scenarios, options, strict=True)]
+    designs = [_design(s, o.controller, o.estimator) for s, o in zip(scenarios, options, strict=True)]
     controller = BATCH_CONTROLLERS.get(options[0].controller)([d[0] for d in designs])
     supervisor = BatchSupervisor(
         [b.safety for b in benches], [b.plant for b in benches], [b.limits for b in benches], dt

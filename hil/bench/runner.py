@@ -40,13 +40,24 @@ from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
 from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario, model_bench
-from hil.control import CONTROLLERS, Controller, FastSDRE, OpenLoop, actuator_sdc, make_controller
+from hil.control import (
+    CONTROLLERS,
+    Controller,
+    FastSDRE,
+    OpenLoop,
+    make_controller,
+    plans_minimum_time,
+)
+from hil.control.controllers.friction_lqr import FrictionLQR
+from hil.control.feasibility import NominalLoop
 from hil.control.optimum import optimal_move
+from hil.data.assessments import RunView, evaluate_assessments
 from hil.data.criteria import evaluate_criteria
 from hil.data.files import check_free_space, claim_file, write_json, write_text
+from hil.data.measurements import FAIL, verdict
 from hil.data.metrics import compute_metrics
 from hil.data.outcome import LoopResult, SafetyEvent
-from hil.data.provenance import start_folder, write_resolved
+from hil.data.provenance import records, start_folder, write_resolved
 from hil.data.recording import RerunSink, check_viewer_url, log_events, log_series, open_recording
 from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 
@@ -55,7 +66,8 @@ from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 class RunOptions:
     """What ``hil run`` was asked for."""
 
-    controller: str = "fast-sdre"
+    #: ``""``: the scenario's ``default_controller``, else fast-sdre (:func:`with_controller`).
+    controller: str = ""
     estimator: str = "kf"
     realtime: bool = False
     out: Path | None = None
@@ -78,6 +90,8 @@ class RunOptions:
     #: default); the scenario's bench may override some of its tables.
     bench_file: str = ""
     bench_origin: str = "given"
+    #: Who runs the test (``--operator``; ``None``: ``$HIL_OPERATOR`` or the login name).
+    operator: str | None = None
 
     def details(self) -> dict[str, Any]:
         """The options that shape the run, for its provenance."""
@@ -199,8 +213,8 @@ class Assembly:
         The scenario's faults.
     clock : Clock
         Virtual or real time.
-    design : FastSDRE or None
-        The fast-SDRE design that feasibility is judged on (none in open loop).
+    design : NominalLoop or None
+        The run's loop as feasibility simulates it (none in open loop).
     model : Scenario
         The scenario as the controller sees the drive (:func:`~hil.config.model_bench`): the
         one the loop runs and the analysis judges.
@@ -214,7 +228,7 @@ class Assembly:
     supervisor: Supervisor
     injector: FaultInjector
     clock: Clock
-    design: FastSDRE | None
+    design: NominalLoop | None
     model: Scenario
 
     def run(self, trace: TraceBuffer, **kwargs: Any) -> LoopResult:
@@ -246,6 +260,34 @@ def drive_kind(name: str) -> DriveKind:
         raise ConfigError(str(exc)) from None
 
 
+DEFAULT_CONTROLLER = "fast-sdre"
+
+
+def with_controller(options: RunOptions, scenario: Scenario) -> RunOptions:
+    """``options`` with the controller resolved: the one asked for, else the scenario's own,
+    else :data:`DEFAULT_CONTROLLER`; checked against the scenario.
+
+    Raises
+    ------
+    ConfigError
+        An unknown controller, or ``tf = "min"`` for one that does not plan it.
+    """
+    name = options.controller or scenario.default_controller or DEFAULT_CONTROLLER
+    if not scenario.is_open_loop:
+        try:
+            plans = plans_minimum_time(name)
+        except UnknownNameError as exc:
+            where = "--controller" if options.controller else f"{scenario.source}: default_controller"
+            raise ConfigError(f"{where}: {exc}") from None
+        if not plans and any(m.minimum_time for m in scenario.moves):
+            able = ", ".join(n for n in CONTROLLERS.names() if plans_minimum_time(n))
+            raise ConfigError(
+                f'{scenario.name}: tf = "min" needs a controller that plans a minimum-time move ({able}); '
+                f"{name} tracks a fixed-t_f design and would miss it"
+            )
+    return options if name == options.controller else dataclasses.replace(options, controller=name)
+
+
 def check_interface(options: RunOptions, scenario: Scenario, interface: CommandInterface) -> None:
     """The controller and estimator work on a drive of ``interface`` (their registrations say).
 
@@ -274,6 +316,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
     ConfigError
         An option or a fault the bench cannot serve.
     """
+    options = with_controller(options, scenario)
     bench = scenario.bench
     dt = bench.loop.dt
     kind = drive_kind(options.drive)
@@ -313,7 +356,7 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
         scenario = dataclasses.replace(scenario, bench=model_bench(bench, backend.interface))
         bench = scenario.bench
         controller = build_controller(scenario, options.controller)
-        design = feasibility_design(scenario, controller)
+        design = feasibility_design(scenario, controller, options.controller, options.estimator)
         try:
             injector = FaultInjector(
                 scenario.faults, plant, seed=bench.sensor.seed + 1, end=scenario.duration
@@ -354,6 +397,7 @@ def run_scenario(
         A signal before the loop began.
     """
     bench = scenario.bench
+    options = with_controller(options, scenario)
     if options.connect is not None:
         check_viewer_url(options.connect)
     if options.rrd is not None:
@@ -363,6 +407,7 @@ def run_scenario(
     rows = round(scenario.duration * bench.loop.rate_hz) + 1
     files = ["trace.csv", *(["run.rrd"] if options.record and options.rrd is None else [])]
     claimed = loop_ran = False
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     try:
         with stop_on_signals() as signals:
             start_folder(
@@ -371,6 +416,7 @@ def run_scenario(
                 scenario,
                 options.bench_origin,
                 options.bench_file,
+                operator=options.operator,
                 options=options.details(),
             )
             claimed = True
@@ -424,13 +470,18 @@ def run_scenario(
                 if not result.reason.startswith("interrupted"):
                     metrics["end_reason"] = result.reason = f"{result.reason}; analysis interrupted by {exc}"
             signals.defer()
-            metrics["passed"] = metrics["passed"] and not trace.errors and "interrupted" not in result.reason
+            if trace.errors or "interrupted" in result.reason:
+                metrics["passed"], metrics["verdict"] = False, FAIL
             metrics["loop"]["scheduling"] = scheduling
             metrics["notes"] = list(scenario.notes)
             metrics["recording"] = str(rrd) if rrd is not None else None
             metrics["provenance"] = {
                 "bench": options.bench_file or bench.source,
                 "bench_chosen_by": options.bench_origin,
+                "scenario_file": scenario.source,
+                "description": scenario.description,
+                "started_utc": started,
+                **records(bench, options.operator),
             }
             write_json(out / "metrics.json", metrics)
     except BaseException:
@@ -450,8 +501,8 @@ class RunParts:
     ----------
     controller_name, drive_name : str
         As in ``metrics.json``.
-    design : FastSDRE or None
-        The design feasibility is judged on.
+    design : NominalLoop or None
+        The loop feasibility is judged on.
     energy : dict or None
         The simulated drive's energy balance (J).
     events : list of SafetyEvent
@@ -468,7 +519,7 @@ class RunParts:
 
     controller_name: str
     drive_name: str
-    design: FastSDRE | None
+    design: NominalLoop | None
     energy: dict[str, float] | None
     events: list[SafetyEvent]
     counts: dict[str, int]
@@ -531,10 +582,13 @@ def run_metrics(
         until = parts.events[0].t if parts.events else math.inf
         noise, peak = command_noise(scenario, options.controller, trace, until)
         metrics["command_noise_v"], metrics["max_abs_command_true_state_v"] = noise, peak
-    metrics["criteria"] = evaluate_criteria(
-        scenario, trace, result, parts.events, parts.injected, parts.has_truth
-    )
-    metrics["passed"] = all(c["passed"] for c in metrics["criteria"])
+    measured = evaluate_criteria(scenario, trace, result, parts.events, parts.injected, parts.has_truth)
+    if scenario.assessments:
+        view = RunView.of(trace.columns(), "A" if scenario.bench.drive.interface == "current" else "V")
+        measured += evaluate_assessments(scenario.assessments, view)
+    metrics["measurements"] = [m.as_dict() for m in measured]
+    metrics["verdict"] = verdict(metrics["measurements"])
+    metrics["passed"] = metrics["verdict"] != FAIL
     if parts.can is not None:
         metrics["can"] = parts.can
     return metrics
@@ -634,6 +688,7 @@ def simulate_run(scenario: Scenario, options: RunOptions) -> tuple[dict[str, Any
     ConfigError
         An option the bench cannot serve.
     """
+    options = with_controller(options, scenario)
     with threadpool_limits(limits=1), assemble(scenario, options, None) as rig:
         trace = TraceBuffer(chunk_rows=1000)
         result = rig.run(trace)
@@ -665,14 +720,25 @@ def run_events(
     return sorted(events)
 
 
-def feasibility_design(scenario: Scenario, controller: Controller) -> FastSDRE | None:
-    """The fast-SDRE design used for feasibility (shares tables with the run's, if it is one)."""
+def feasibility_design(
+    scenario: Scenario, controller: Controller, controller_name: str, estimator_name: str
+) -> NominalLoop | None:
+    """The run's own loop as feasibility simulates it (:class:`~hil.control.feasibility.NominalLoop`):
+    a copy of its controller and a builder of its estimator (none in open loop)."""
     if scenario.is_open_loop:
         return None
     bench = scenario.bench
-    if isinstance(controller, FastSDRE):
+    if isinstance(controller, FastSDRE | FrictionLQR):
         # A shallow copy: the design's matrices and gain tables are shared (one backward solve
         # serves both); plan() reassigns the per-move state, so the two plan independently.
-        return copy.copy(controller)
-    sdc = actuator_sdc(bench.plant, bench.controller.sdc_v_min)
-    return FastSDRE(sdc, bench.controller.weights, bench.loop.dt, horizon_for(scenario))
+        twin: Controller = copy.copy(controller)
+    else:
+        twin = build_controller(scenario, controller_name)
+    estimator: Callable[[np.ndarray], Estimator] | None = None
+    if estimator_name != "none":  # (none: the controller sees the true state)
+        setup = estimator_setup(bench, None, 0.0)
+
+        def estimator(x0: np.ndarray) -> Estimator:
+            return ESTIMATORS.get(estimator_name)(dataclasses.replace(setup, x0=x0))
+
+    return NominalLoop(twin, bench.loop.dt, estimator, f"{controller_name} + {estimator_name}")

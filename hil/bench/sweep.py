@@ -160,7 +160,10 @@ def _row(
         csv.close()
         write_json(folder / "metrics.json", {"point": point.values, **metrics})
     params = {f"param.{k}": v for k, v in point.values.items()}
-    return {"index": point.index, **params, "run_s": run_s, "error": None, **flatten(metrics)}
+    # The run's own arrival measurement (the implicit one, or final_error_max), for the plots.
+    arrival = next((x for x in metrics.get("measurements", []) if x.get("signal") == "error"), None)
+    judged = {"arrival_error_m": arrival["value"], "arrival_limit_m": arrival["high"]} if arrival else {}
+    return {"index": point.index, **params, "run_s": run_s, "error": None, **flatten(metrics), **judged}
 
 
 def run_point(point: Point, analysis: bool, keep: Path | None = None) -> dict[str, Any]:

@@ -23,6 +23,8 @@ from hil.cli.options import (
     main,
     out_dir,
     out_option,
+    record_options,
+    with_dut,
 )
 from hil.config import Bench, ConfigError, Scenario, bench_origin, load_bench, load_scenario, scenario_names
 from hil.config.bench import LOCAL_BENCH
@@ -79,6 +81,7 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     is_flag=True,
     help="Also write trace.mf4 (MDF 4.10, units, the resolved inputs attached) and, over CAN, can.mf4.",
 )
+@record_options
 @out_option("Run folder")
 @bad_input_exits_2
 def run(
@@ -94,6 +97,9 @@ def run(
     rrd: Path | None,
     optimum: bool,
     mf4: bool,
+    dut_serial: str | None,
+    dut_firmware: str | None,
+    operator: str | None,
     out: Path | None,
     force: bool,
 ) -> None:
@@ -106,7 +112,11 @@ def run(
         raise ConfigError(
             f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
         )
+    from hil.bench.runner import with_controller
+
     bench, (scen,), warnings = load_checked(bench_file, [scenario])
+    scen = with_dut(scen, dut_serial, dut_firmware)
+    controller = with_controller(RunOptions(controller=controller), scen).controller
     for note in scen.notes:
         click.echo(f"note: {note}")
     for warning in warnings:
@@ -126,6 +136,7 @@ def run(
         mf4=mf4,
         bench_file=bench.source,
         bench_origin=bench_origin(bench_file),
+        operator=operator,
     )
     kind = drive_kind(drive)
     realtime = realtime or kind.realtime
@@ -165,6 +176,7 @@ def _interruptible(start: Callable[[], T]) -> T:
 @bus_option
 @controller_option
 @estimator_option
+@record_options
 @out_option("Suite folder")
 @bad_input_exits_2
 def suite(
@@ -174,20 +186,38 @@ def suite(
     bus: str | None,
     controller: str,
     estimator: str,
+    dut_serial: str | None,
+    dut_firmware: str | None,
+    operator: str | None,
     out: Path | None,
     force: bool,
 ) -> None:
     """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
-    from hil.bench.runner import RunOptions, drive_kind
+    from hil.bench.runner import RunOptions, drive_kind, with_controller
     from hil.bench.suite import junit_xml, run_case
 
     # bad input stops here, before any run
     bench, parsed, _ = load_checked(bench_file, list(scenarios) or scenario_names())
+    parsed = [with_dut(s, dut_serial, dut_firmware) for s in parsed]
+    for scen in parsed:
+        with_controller(RunOptions(controller=controller), scen)  # refused before any run
     if drive_kind(drive).uses_bus:
         check_bus(bus or bench.can.bus)
     origin = bench_origin(bench_file)
+    from hil.data.provenance import records
+
+    dut_and_station = {
+        k: v for k, v in records(parsed[0].bench if parsed else bench).items() if k != "operator"
+    }
     folder = out_dir(
-        out, "suite", force, bench_origin=origin, bench_file=bench.source, scenarios=[s.name for s in parsed]
+        out,
+        "suite",
+        force,
+        bench_origin=origin,
+        bench_file=bench.source,
+        scenarios=[s.name for s in parsed],
+        operator=operator,
+        **dut_and_station,
     )
     results = []
     interrupted = False
@@ -208,6 +238,7 @@ def suite(
                     out=folder / scen.name,
                     bench_file=bench.source,
                     bench_origin=origin,
+                    operator=operator,
                 )
                 results.append(run_case(scen, options))
                 if results[-1].interrupted:
@@ -218,12 +249,18 @@ def suite(
     if not results:
         click.echo("interrupted before the first run started", err=True)
         sys.exit(1)
-    junit_xml(results, folder / "junit.xml", classname=f"hil.{controller}.{estimator}.{drive}")
+    junit_xml(results, folder / "junit.xml")
+    try:
+        from hil.data.files import write_atomic
+        from hil.data.reports import render
+
+        write_atomic(folder / "report.html", render(folder))
+    except ConfigError as exc:  # the JUnit file and the run folders stand without it
+        click.echo(f"report: {exc}", err=True)
     width = max(len(r.scenario) for r in results)
     for r in results:
-        verdict = "pass" if r.passed else ("ERROR" if r.error else "FAIL")
         detail = r.error or "; ".join(r.failed)
-        click.echo(f"  {r.scenario:<{width}}  {verdict:<5} {r.wall_s:6.2f} s  {detail}")
+        click.echo(f"  {r.scenario:<{width}}  {r.verdict:<8} {r.wall_s:6.2f} s  {detail}")
     failed = sum(not r.passed for r in results)
     click.echo(f"{len(results) - failed} passed, {failed} failed")
     if len(results) < len(parsed):
@@ -231,6 +268,8 @@ def suite(
     elif interrupted:
         click.echo("interrupted (every scenario had run)", err=True)
     click.echo(f"  junit {folder / 'junit.xml'}")
+    if (folder / "report.html").is_file():
+        click.echo(f"  report {folder / 'report.html'}")
     if failed or interrupted:
         sys.exit(1)
 

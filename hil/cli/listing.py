@@ -12,8 +12,10 @@ from drivers.signal_map import CHECKSUMS, map_names, maps_dir
 from estimators.base import ESTIMATORS
 from hil.cli.options import bad_input_exits_2, main
 from hil.config import FAULT_KINDS, SCENARIO_KINDS, load_toml, resolve_scenario, scenario_names
+from hil.config.assessments import ASSESSMENT_KINDS
 from hil.control import CONTROLLERS
 from hil.data.readers import READERS
+from hil.data.reports import REPORTS
 
 #: What ``hil list KIND`` shows: every pluggable kind's registry.
 REGISTRIES: dict[str, Registry[Any]] = {
@@ -24,6 +26,8 @@ REGISTRIES: dict[str, Registry[Any]] = {
     "scenario-kinds": SCENARIO_KINDS,
     "data-formats": READERS,
     "checksums": CHECKSUMS,
+    "assessments": ASSESSMENT_KINDS,
+    "reports": REPORTS,
 }
 
 

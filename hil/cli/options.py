@@ -78,7 +78,7 @@ class RegistryChoice(click.ParamType):
         return "[" + "|".join(self.registry.names()) + "]"
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
-        if value in self.registry:
+        if value == "" or value in self.registry:  # ("": not given, a default decided later)
             return str(value)
         known = ", ".join(repr(n) for n in self.registry.names())
         self.fail(f"{value!r} is not one of {known}.", param, ctx)
@@ -164,13 +164,39 @@ def drive_option(func: F) -> F:
 def controller_option(func: F) -> F:
     """``--controller`` from the controller registry."""
     return click.option(
-        "--controller", type=RegistryChoice(CONTROLLERS), default="fast-sdre", show_default=True
+        "--controller",
+        type=RegistryChoice(CONTROLLERS),
+        default="",
+        help="The controller (default: the scenario's own, else fast-sdre).",
     )(func)
 
 
 def estimator_option(func: F) -> F:
     """``--estimator`` from the estimator registry."""
     return click.option("--estimator", type=RegistryChoice(ESTIMATORS), default="kf", show_default=True)(func)
+
+
+def record_options(func: F) -> F:
+    """``--dut-serial``, ``--dut-firmware`` and ``--operator``: the records of who tested what."""
+    func = click.option(
+        "--operator",
+        default=None,
+        metavar="NAME",
+        help="Who runs the test (default: $HIL_OPERATOR, else the login name).",
+    )(func)
+    func = click.option("--dut-firmware", default=None, metavar="VERSION", help="Over [dut] firmware.")(func)
+    return click.option("--dut-serial", default=None, metavar="SERIAL", help="Over [dut] serial.")(func)
+
+
+def with_dut(scenario: Scenario, serial: str | None, firmware: str | None) -> Scenario:
+    """``scenario`` with ``--dut-serial`` and ``--dut-firmware`` over its bench's ``[dut]``."""
+    import dataclasses
+
+    changes = {k: v for k, v in (("serial", serial), ("firmware", firmware)) if v is not None}
+    if not changes:
+        return scenario
+    bench = scenario.bench
+    return dataclasses.replace(scenario, bench=bench.replace(dut=dataclasses.replace(bench.dut, **changes)))
 
 
 def check_bus(spec: str) -> None:

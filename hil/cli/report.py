@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from hil.cli.options import bad_input_exits_2, force_option, main
+from hil.config import ConfigError
 
 
 @main.command()
@@ -31,6 +32,31 @@ def plot(run: Path, out: Path | None, force: bool) -> None:
 
 
 @main.command()
+@click.argument("folder", type=click.Path(path_type=Path))
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="The HTML file (default: report.html in the folder).",
+)
+@force_option
+@bad_input_exits_2
+def report(folder: Path, out: Path | None, force: bool) -> None:
+    """Report FOLDER (a run, suite or sweep folder) as one self-contained, printable HTML file:
+    the verdict, the measurement table, the plots, the DUT and station records, provenance."""
+    from hil.data.files import check_writable, claim_file, write_atomic
+    from hil.data.reports import kind_of, render
+
+    kind_of(folder)  # a folder it can report on, before anything else
+    target = claim_file(out or folder / "report.html", force, "--out")
+    if target.suffix.lower() not in (".html", ".htm"):
+        raise ConfigError(f"--out {target}: a report is an .html file")
+    check_writable(target, "--out")
+    write_atomic(target, render(folder))
+    click.echo(f"  report {target}")
+
+
+@main.command()
 @click.argument("runs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option(
     "--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table", show_default=True
@@ -42,7 +68,6 @@ def plot(run: Path, out: Path | None, force: bool) -> None:
 @bad_input_exits_2
 def compare(runs: tuple[Path, ...], fmt: str, figure: Path | None, force: bool) -> None:
     """Compare RUNS: their metrics side by side (differences to the first) and, with --plot, traces."""
-    from hil.config import ConfigError
     from hil.data.files import claim_file
     from hil.data.report import comparison, format_comparison, plot_comparison, read_run
 

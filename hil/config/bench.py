@@ -21,10 +21,12 @@ from hil.config.schema import (
     BENCH_TABLES,
     Bench,
     ControllerConfig,
+    DutConfig,
     EstimatorConfig,
     LoopConfig,
     SafetyConfig,
     SimulationConfig,
+    StationConfig,
     paper_controller,
 )
 from hil.config.toml import ConfigError, load_toml, validate
@@ -188,6 +190,8 @@ def parse_bench(document: dict[str, Any], file: Path | str, base: Bench | None =
         true_plant=true_plant,
         drive=validate(DriveConfig, merged["drive"], file, "drive"),
         cia402=_with_eds(validate(Cia402Config, merged["cia402"], file, "cia402"), document, can, file),
+        dut=validate(DutConfig, merged["dut"], file, "dut"),
+        station=validate(StationConfig, merged["station"], file, "station"),
     )
 
 

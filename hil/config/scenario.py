@@ -1,6 +1,7 @@
 """Scenario files: what a run does, on which bench, and what it must achieve.
 
 A scenario has ``description``, ``duration`` (s), ``initial_state`` ``[x, v, i]``, ``notes``,
+``default_controller`` (the one it runs with when ``--controller`` gives none),
 one table of a registered scenario kind (:data:`SCENARIO_KINDS`: ``[[moves]]``,
 ``[passing_car]``, ``[open_loop]``), ``[[faults]]``, ``[criteria]``, and overrides of any bench
 table (``[limits]``, ``[controller]``, ...).
@@ -20,6 +21,7 @@ from pydantic import Field
 from drivers.plant import Limits, PlantParams
 from drivers.registry import Registry
 from drivers.units import FORBID_EXTRA, quantity
+from hil.config.assessments import RunShape, parse_assessments, reporting_document, split_criteria
 from hil.config.bench import check_tables, parse_bench
 from hil.config.faults import parse_faults
 from hil.config.schema import BENCH_TABLES, Bench, Criteria, FaultEvent, Move, Real, Scenario
@@ -62,6 +64,7 @@ class _Header:
     duration: Annotated[float, quantity("s", gt=0)]
     description: Annotated[str, Field(strict=True)] = ""
     initial_state: tuple[Real, Real, Real] = (0.0, 0.0, 0.0)
+    default_controller: Annotated[str, Field(strict=True, min_length=1)] | None = None
 
 
 def check_target(file: Path | str, key: str, target: float, lim: Limits) -> None:
@@ -102,7 +105,8 @@ def load_scenario(name_or_path: str, bench: Bench) -> Scenario:
 #: written out (about 100 bytes a period). Longer operation is what ``hil soak`` is for.
 MAX_PERIODS = 2_000_000
 
-HEADER_KEYS = ("description", "duration", "initial_state", "notes", "faults", "criteria")
+_HEADER = ("description", "duration", "initial_state", "default_controller")
+HEADER_KEYS = (*_HEADER, "notes", "faults", "criteria", "assessments")
 
 
 def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str | None = None) -> Scenario:
@@ -112,7 +116,9 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
     overrides = {k: document[k] for k in BENCH_TABLES if k in document}
     scenario_bench = parse_bench(overrides, file, bench) if overrides else bench
     header = validate(
-        _Header, {k: document[k] for k in ("description", "duration", "initial_state") if k in document}, file
+        _Header,
+        {k: document[k] for k in _HEADER if k in document},
+        file,
     )
     lim = scenario_bench.limits
     _check_initial_state(file, header.initial_state, scenario_bench)
@@ -139,7 +145,8 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
     plan.moves = resolve_minimum_times(plan.moves, header.initial_state, scenario_bench, file)
     faults = parse_faults(document.get("faults", []), file)
     _check_timing(file, header.duration, scenario_bench.loop.rate_hz, plan, faults)
-    criteria = validate(Criteria, document.get("criteria", {}), file, "criteria")
+    plain_criteria, reporting = split_criteria(document.get("criteria", {}), file)
+    criteria = validate(Criteria, plain_criteria, file, "criteria")
     for n, check in enumerate(criteria.positions):
         if check.t > header.duration:
             raise ConfigError(
@@ -147,6 +154,9 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
                 f"(duration = {header.duration:g} s)"
             )
         check_target(file, f"criteria.positions[{n}].target", check.target, lim)
+    assessments = parse_assessments(
+        document.get("assessments", []), RunShape(file, header.duration, scenario_bench.loop.dt)
+    )
     return Scenario(
         name=name or file.stem,
         description=header.description,
@@ -159,6 +169,9 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
         faults=faults,
         criteria=criteria,
         source=str(file),
+        reporting=reporting,
+        assessments=assessments,
+        default_controller=header.default_controller,
     )
 
 
@@ -298,6 +311,7 @@ def scenario_document(scenario: Scenario) -> dict[str, Any]:
         "duration": scenario.duration,
         "initial_state": list(scenario.initial_state),
         "notes": list(scenario.notes),
+        **({"default_controller": scenario.default_controller} if scenario.default_controller else {}),
     }
     if scenario.open_loop:
         doc["open_loop"] = {"steps": [list(step) for step in scenario.open_loop]}
@@ -321,5 +335,13 @@ def scenario_document(scenario: Scenario) -> dict[str, Any]:
         for k, v in dataclasses.asdict(scenario.criteria).items()
         if v is not None and v != () and v != []
     }
+    if "positions" in criteria:
+        criteria["positions"] = [
+            {k: list(v) if isinstance(v, tuple) else v for k, v in p.items() if v not in (None, "", ())}
+            for p in criteria["positions"]
+        ]
+    for key, report in scenario.reporting.items():
+        criteria[key] = {"limit": criteria.get(key, False), **reporting_document(report)}
     doc["criteria"] = criteria
+    doc["assessments"] = [a.document() for a in scenario.assessments]
     return doc

@@ -24,6 +24,7 @@ from drivers.plant import Limits, PlantParams
 from drivers.signal_map import inline_map_table
 from drivers.simulated import SensorConfig
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
+from hil.config.assessments import Assessment, Reporting, RequirementId
 
 Real = Annotated[float, quantity("")]
 Triple = tuple[Real, Real, Real]
@@ -285,6 +286,55 @@ class SafetyConfig:
             raise FieldError("retreat_position", 'is required with on_sensor_loss = "retreat"')
 
 
+Text = Annotated[str, Field(strict=True, max_length=200)]
+
+
+@dataclass(frozen=True, slots=True)
+class DutConfig:
+    """``[dut]``: the device under test, as every report and the JUnit properties name it.
+
+    Attributes
+    ----------
+    name : str
+        What it is (``"spreading-width actuator"``).
+    serial : str
+        Its serial number.
+    part_number, hardware_revision, firmware : str
+        Its part number, hardware revision and firmware version.
+    """
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    name: Text = ""
+    serial: Text = ""
+    part_number: Text = ""
+    hardware_revision: Text = ""
+    firmware: Text = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Instrument:
+    """One instrument of the station: what it is, its serial, when its calibration is due."""
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    name: Annotated[str, Field(strict=True, min_length=1, max_length=200)]
+    model: Text = ""
+    serial: Text = ""
+    calibration_due: Text = ""
+
+
+@dataclass(frozen=True, slots=True)
+class StationConfig:
+    """``[station]``: the test station and its instruments (``[[station.instruments]]``)."""
+
+    __pydantic_config__: ClassVar = FORBID_EXTRA
+
+    name: Text = ""
+    location: Text = ""
+    instruments: tuple[Instrument, ...] = ()
+
+
 @dataclass(frozen=True, slots=True)
 class Bench:
     """The whole bench: plant, limits, sensor, loop, estimator, controller, CAN and safety.
@@ -302,6 +352,8 @@ class Bench:
         ``[drive]``: the command interface of the simulated drive, the current loop and limit.
     cia402 : Cia402Config
         ``[cia402]``: a CiA 402 drive's EDS, scaling, heartbeats and timeouts.
+    dut, station : DutConfig, StationConfig
+        ``[dut]`` and ``[station]``: what is tested, and where (into provenance and reports).
     """
 
     source: str
@@ -317,6 +369,8 @@ class Bench:
     true_plant: PlantParams | None = None
     drive: DriveConfig = field(default_factory=DriveConfig)
     cia402: Cia402Config = field(default_factory=Cia402Config)
+    dut: DutConfig = field(default_factory=DutConfig)
+    station: StationConfig = field(default_factory=StationConfig)
 
     @property
     def simulated_plant(self) -> PlantParams:
@@ -349,6 +403,8 @@ class Bench:
             "safety": _table(self.safety),
             "drive": _table(self.drive),
             "cia402": _table(self.cia402),
+            "dut": _table(self.dut),
+            "station": _table(self.station),
         }
 
 
@@ -362,7 +418,7 @@ def _table(obj: Any) -> dict[str, Any]:
         if isinstance(value, np.ndarray):
             value = value.tolist()
         elif isinstance(value, tuple):
-            value = list(value)
+            value = [_table(v) if dataclasses.is_dataclass(v) else v for v in value]
         out[f.name] = value
     return out
 
@@ -370,7 +426,7 @@ def _table(obj: Any) -> dict[str, Any]:
 #: The tables of a bench file; a scenario may override any of them.
 BENCH_TABLES = (
     "plant", "limits", "sensor", "loop", "estimator", "controller", "simulation", "can", "safety", "drive",
-    "cia402",
+    "cia402", "dut", "station",
 )  # fmt: skip
 
 
@@ -396,13 +452,24 @@ class Move:
 
 @dataclass(frozen=True, slots=True)
 class PositionCheck:
-    """The stroke must be within ``tolerance`` (m) of ``target`` (m) at ``t`` (s)."""
+    """The stroke must be within ``tolerance`` (m) of ``target`` (m) at ``t`` (s); within
+    ``marginal_tolerance`` (m) it passes clearly, between the two it is MARGINAL."""
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     t: Annotated[float, quantity("s", ge=0)]
     target: Annotated[float, quantity("m", ge=-10.0, le=10.0)]
     tolerance: Annotated[float, quantity("m", gt=0, le=1.0)]
+    marginal_tolerance: Annotated[float, quantity("m", gt=0, le=1.0)] | None = None
+    description: Annotated[str, Field(strict=True, max_length=2000)] = ""
+    requirements: tuple[RequirementId, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.marginal_tolerance is not None and self.marginal_tolerance > self.tolerance:
+            raise FieldError(
+                "marginal_tolerance",
+                f"{self.marginal_tolerance:g} m is outside the limits (tolerance = {self.tolerance:g} m)",
+            )
 
 
 #: The kinds of fault the supervisor detects (:mod:`hil.bench.safety`), which
@@ -427,11 +494,11 @@ class Criteria:
     Attributes
     ----------
     final_error_max : float or None
-        |position - target| at each move's t_f, for moves ending before any detected fault (m).
+        ``|position - target|`` at each move's t_f, for moves ending before any detected fault (m).
     peak_current_max : float or None
-        Max |i| (A).
+        Max ``|i|`` (A).
     peak_voltage_max : float or None
-        Max |u| applied (V).
+        Max ``|u|`` applied (V).
     no_overrun : bool
         No late real-time tick.
     fault_detected : str or None
@@ -529,6 +596,12 @@ class Scenario:
         Pass/fail criteria.
     source : str
         The scenario file.
+    reporting : dict of str to Reporting
+        The requirement IDs, descriptions and marginal bands of criteria given as tables.
+    assessments : tuple of Assessment
+        Signal assessments over the trace (``[[assessments]]``).
+    default_controller : str or None
+        The controller the scenario runs with when the command names none.
     """
 
     name: str
@@ -542,6 +615,9 @@ class Scenario:
     faults: tuple[FaultEvent, ...] = field(default=())
     criteria: Criteria = field(default_factory=Criteria)
     source: str = ""
+    reporting: dict[str, Reporting] = field(default_factory=dict)
+    assessments: tuple[Assessment, ...] = field(default=())
+    default_controller: str | None = None
 
     @property
     def is_open_loop(self) -> bool:

@@ -14,6 +14,7 @@ from hil.control.base import (
     check_design,
     linear_sdc,
     make_controller,
+    plans_minimum_time,
 )
 from hil.control.controllers.fast_sdre import FastSDRE, FiniteHorizonLQR
 from hil.control.controllers.pid import PID
@@ -38,4 +39,5 @@ __all__ = [
     "check_design",
     "linear_sdc",
     "make_controller",
+    "plans_minimum_time",
 ]

@@ -121,6 +121,12 @@ BATCH_CONTROLLERS: Registry[BatchControllerFactory] = Registry(
 )
 
 
+def plans_minimum_time(name: str) -> bool:
+    """Whether controller ``name`` plans a ``tf = "min"`` move (its factory says
+    ``plans_minimum_time = True``); the others track a fixed-t_f design and miss it."""
+    return bool(getattr(CONTROLLERS.get(name), "plans_minimum_time", False))
+
+
 def make_controller(
     name: str, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> Controller:

@@ -1,9 +1,13 @@
-"""Pass/fail: a scenario's ``[criteria]`` checked against its run.
+"""Pass/fail: a scenario's ``[criteria]`` checked against its run, as measurements.
 
 A scenario that states no criteria is held to the implicit ones: the run reaches its end and
 no fault is detected. Every run must reach its end (an interrupted run fails); a safe stop
 counts as an end only when the scenario expects a fault (``fault_detected``), and a detected
-fault of another kind fails the run whatever the other criteria say.
+fault of another kind fails the run whatever the other criteria say. A scenario with moves
+that states no ``final_error_max`` is held to the bench's ``arrival_tolerance``: each move
+within it at t_f *and* for :data:`~hil.control.feasibility.SETTLE_S` after (until the next
+move), as feasibility is judged; a move with a position check at its t_f is judged by that,
+and a scenario that expects a fault is about the fault.
 """
 
 from __future__ import annotations
@@ -14,12 +18,20 @@ from typing import Any
 import numpy as np
 
 from hil.config import Criteria, Scenario
+from hil.config.assessments import Reporting
+from hil.control.feasibility import SETTLE_S
+from hil.data.measurements import Measurement
 from hil.data.outcome import LoopResult, SafetyEvent
 from hil.data.trace import COLUMNS, TraceBuffer
 
 
-def _check(name: str, value: Any, limit: Any, passed: bool) -> dict[str, Any]:
-    return {"criterion": name, "value": value, "limit": limit, "passed": bool(passed)}
+def _check(
+    name: str, value: Any, expected: str, passed: bool, reporting: Reporting | None = None
+) -> Measurement:
+    """A measurement that is not a number: its outcome is ``passed``."""
+    return Measurement(
+        name, value, expected=expected, verdict=bool(passed), reporting=reporting or Reporting()
+    )
 
 
 def evaluate_criteria(
@@ -29,13 +41,13 @@ def evaluate_criteria(
     events: list[SafetyEvent],
     injected: list[tuple[float, str, str]],
     has_truth: bool,
-) -> list[dict[str, Any]]:
-    """Each criterion of ``scenario`` checked against the run's ``trace`` and ``result``.
+) -> list[Measurement]:
+    """Each criterion of ``scenario`` as a measurement of the run's ``trace`` and ``result``.
 
     Parameters
     ----------
     scenario : Scenario
-        The scenario and its ``[criteria]``.
+        The scenario, its ``[criteria]`` and their reporting (requirement IDs, marginal bands).
     trace : TraceBuffer
         The run's rows.
     result : LoopResult
@@ -48,21 +60,25 @@ def evaluate_criteria(
         The trace holds the true state (judge it, not the measurement).
     """
     c = scenario.criteria
-    if c == Criteria():
+    stated = c != Criteria()
+    if not stated:
         c = Criteria(no_fault=True)
+    rep = scenario.reporting
     data = trace.table()
     col = {name: data[:, n] for n, name in enumerate(COLUMNS)}
     t, u = col["t"], col["u"]
     pos = col["x"] if has_truth else col["x_meas"]
     cur = col["i"] if has_truth else col["i_meas"]
+    command_unit = "A" if scenario.bench.drive.interface == "current" else "V"
     first_fault = events[0].t if events else math.inf
     expects_fault = c.fault_detected is not None
+    ended = result.reason == "completed" or (expects_fault and result.reason.startswith("safe stop"))
     checks = [
         _check(
             "run reaches its end",
             result.reason,
             "completed" + (" or safe stop" if expects_fault else ""),
-            result.reason == "completed" or (expects_fault and result.reason.startswith("safe stop")),
+            ended,
         )
     ]
     if not c.no_fault:
@@ -72,80 +88,187 @@ def evaluate_criteria(
             for e in events
             if not (c.fault_detected in ("any", e.kind) or (expects_fault and e.kind == "retreat-done"))
         ] + result.faults[len(events) :]
-        checks.append(_check("unexpected faults", unexpected, [], not unexpected))
+        checks.append(_check("unexpected faults", unexpected, "none", not unexpected))
 
     def at(time: float) -> int:
         return int(np.argmin(np.abs(t - time)))
 
+    judged = [
+        (n, m)
+        for n, m in enumerate(scenario.moves)
+        if m.t_end < first_fault
+        and m.t_end <= t[-1]
+        # a move superseded by a re-plan before its end is judged by the re-plan
+        and not any(o.t_start > m.t_start and o.t_start < m.t_end for o in scenario.moves)
+    ]
     if c.final_error_max is not None:
-        errors = [
-            abs(float(pos[at(m.t_end)]) - m.target)
-            for m in scenario.moves
-            if m.t_end < first_fault
-            and m.t_end <= t[-1]
-            # a move superseded by a re-plan before its end is judged by the re-plan
-            and not any(n.t_start > m.t_start and n.t_start < m.t_end for n in scenario.moves)
-        ]
-        worst = max(errors, default=math.nan)
+        errors = [(abs(float(pos[at(m.t_end)]) - m.target), m.t_end) for _, m in judged]
+        worst, when = max(errors, default=(math.nan, None))
         checks.append(
-            _check(
-                "final error at t_f (m)",
+            Measurement(
+                "final error at t_f",
                 worst,
-                c.final_error_max,
-                bool(errors) and worst <= c.final_error_max,
+                "m",
+                high=c.final_error_max,
+                reporting=rep.get("final_error_max", Reporting()),
+                source="criteria.final_error_max",
+                signal="error",
+                at_s=when,
+                detail="" if errors else "no move ended before the run or its first fault",
             )
         )
+    elif not expects_fault:
+        # (A scenario that expects a fault is about the fault.) A move whose t_f has a position
+        # check of its own is judged by it.
+        half = scenario.bench.loop.dt / 2
+        own = [(n, m) for n, m in judged if not any(abs(p.t - m.t_end) <= half for p in c.positions)]
+        if own:
+            checks.append(_arrival(scenario, own, t, pos))
     if c.peak_current_max is not None:
-        peak = float(np.nanmax(np.abs(cur)))
-        checks.append(_check("peak current (A)", peak, c.peak_current_max, peak <= c.peak_current_max))
-    if c.peak_voltage_max is not None:
-        peak = float(np.nanmax(np.abs(u)))
-        checks.append(_check("peak voltage (V)", peak, c.peak_voltage_max, peak <= c.peak_voltage_max))
-    if c.no_overrun:
-        checks.append(_check("real-time overruns", result.overruns, 0, result.overruns == 0))
-    if c.no_fault:
+        k = int(np.nanargmax(np.abs(cur))) if np.isfinite(cur).any() else 0
         checks.append(
-            _check(
-                "faults detected",
-                [e.kind for e in events] + result.faults[len(events) :],
-                [],
-                not result.faults,
+            Measurement(
+                "peak current",
+                float(np.nanmax(np.abs(cur))) if np.isfinite(cur).any() else math.nan,
+                "A",
+                high=c.peak_current_max,
+                reporting=rep.get("peak_current_max", Reporting()),
+                source="criteria.peak_current_max",
+                signal="current",
+                at_s=float(t[k]),
             )
+        )
+    if c.peak_voltage_max is not None:
+        k = int(np.nanargmax(np.abs(u)))
+        checks.append(
+            Measurement(
+                "peak voltage" if command_unit == "V" else "peak current set-point",
+                float(np.abs(u[k])),
+                command_unit,
+                high=c.peak_voltage_max,
+                reporting=rep.get("peak_voltage_max", Reporting()),
+                source="criteria.peak_voltage_max",
+                signal="u",
+                at_s=float(t[k]),
+            )
+        )
+    if c.no_overrun:
+        checks.append(
+            Measurement(
+                "real-time overruns",
+                result.overruns,
+                "",
+                high=0,
+                reporting=rep.get("no_overrun", Reporting()),
+                source="criteria.no_overrun",
+            )
+        )
+    if c.no_fault:
+        kinds = [e.kind for e in events] + result.faults[len(events) :]
+        checks.append(
+            _check("faults detected", kinds, "none", not result.faults, rep.get("no_fault"))
+            if stated
+            else _check("faults detected", kinds, "none (implicit: no [criteria])", not result.faults)
         )
     if c.fault_detected is not None:
         kinds = [e.kind for e in events]
         ok = bool(kinds) if c.fault_detected == "any" else c.fault_detected in kinds
-        checks.append(_check("fault detected", kinds, c.fault_detected, ok))
+        checks.append(_check("fault detected", kinds, c.fault_detected, ok, rep.get("fault_detected")))
     if c.fault_detected_within is not None:
         starts = [entry[0] for entry in injected if entry[2] == "start"]
         latency = first_fault - min(starts) if starts and events else math.inf
         checks.append(
-            _check("detection time (s)", latency, c.fault_detected_within, latency <= c.fault_detected_within)
+            Measurement(
+                "detection time",
+                latency,
+                "s",
+                high=c.fault_detected_within,
+                reporting=rep.get("fault_detected_within", Reporting()),
+                source="criteria.fault_detected_within",
+                at_s=first_fault if events else None,
+                detail="" if events else "no fault was detected",
+            )
         )
     if c.safe_state:
         braked = [e.t for e in events if e.reaction == "brake"]
+        safe = rep.get("safe_state", Reporting())
         if braked:
-            after = u[t >= braked[0] - 1e-12]
-            ok = bool(np.all(after == 0.0))
-            checks.append(_check("0 V from the brake on", float(np.max(np.abs(after))), 0.0, ok))
+            after = np.abs(u[t >= braked[0] - 1e-12])
+            checks.append(
+                Measurement(
+                    f"0 {command_unit} from the brake on",
+                    float(np.max(after)),
+                    command_unit,
+                    low=0.0,
+                    high=0.0,
+                    reporting=safe,
+                    source="criteria.safe_state",
+                    signal="u",
+                    at_s=braked[0],
+                )
+            )
         else:
-            checks.append(_check("0 V from the brake on", "no brake", "brake", False))
-        checks.append(_check("last command 0 V", float(u[-1]), 0.0, u[-1] == 0.0))
-    for p in c.positions:
-        value = float(pos[at(p.t)])
+            checks.append(_check(f"0 {command_unit} from the brake on", "no brake", "brake", False, safe))
         checks.append(
-            _check(
-                f"position at {p.t:g} s (m)",
-                value,
-                f"{p.target:g} +- {p.tolerance:g}",
-                abs(value - p.target) <= p.tolerance,
+            Measurement(
+                f"last command 0 {command_unit}",
+                float(u[-1]),
+                command_unit,
+                low=0.0,
+                high=0.0,
+                reporting=safe,
+                source="criteria.safe_state",
+                at_s=float(t[-1]),
+            )
+        )
+    for n, p in enumerate(c.positions):
+        k = at(p.t)
+        margin = p.marginal_tolerance
+        checks.append(
+            Measurement(
+                f"position at {p.t:g} s",
+                float(pos[k]),
+                "m",
+                low=p.target - p.tolerance,
+                high=p.target + p.tolerance,
+                reporting=Reporting(
+                    description=p.description,
+                    requirements=p.requirements,
+                    marginal_low=None if margin is None else p.target - margin,
+                    marginal_high=None if margin is None else p.target + margin,
+                ),
+                source=f"criteria.positions[{n}]",
+                signal="position",
+                at_s=float(t[k]),
             )
         )
     return checks
 
 
-def describe(check: dict[str, Any]) -> str:
-    """A criterion's outcome as one line: ``name: value (limit L)``."""
-    value = check["value"]
-    shown = f"{value:.4g}" if isinstance(value, float) else str(value)
-    return f"{check['criterion']}: {shown} (limit {check['limit']})"
+def _arrival(
+    scenario: Scenario, judged: list[tuple[int, Any]], t: np.ndarray, pos: np.ndarray
+) -> Measurement:
+    """The implicit arrival measurement: the largest |position - target| of each judged move
+    from its t_f for :data:`SETTLE_S` (or to the next move, or the run's end)."""
+    tolerance = scenario.bench.controller.arrival_tolerance
+    starts = [m.t_start for m in scenario.moves]
+    worst, when, move_at = -math.inf, None, None
+    for _, m in judged:
+        until = min([m.t_end + SETTLE_S, *(s for s in starts if s > m.t_end - 1e-12)])
+        rows = (t >= m.t_end - 1e-9) & (t <= until + 1e-9)
+        err = np.abs(pos[rows] - m.target)
+        if not err.size:
+            continue
+        k = int(np.nanargmax(err)) if np.isfinite(err).any() else 0
+        if not err[k] <= worst:
+            worst, when, move_at = float(err[k]), float(t[rows][k]), m.t_end
+    return Measurement(
+        f"arrival error (t_f and {SETTLE_S:g} s after)",
+        worst if when is not None else math.nan,
+        "m",
+        high=tolerance,
+        source="[controller] arrival_tolerance (implicit: the scenario states no final_error_max)",
+        signal="error",
+        at_s=when,
+        detail=f"largest at {when:.4g} s, of the move due at {move_at:.4g} s" if when is not None else "",
+    )

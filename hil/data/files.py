@@ -60,6 +60,7 @@ _OURS = {
     ".pdf": _figure_is_ours,
     ".svg": _figure_is_ours,
     ".dbc": lambda data: data.startswith(b'VERSION "hil '),
+    ".html": lambda data: b'<meta name="generator" content="hil' in data[:4096],
     # A rerun recording whose store info names the application "hil".
     ".rrd": lambda data: data.startswith(b"RRF2") and b"\n\x03hil" in data[:4096],
 }
@@ -110,6 +111,34 @@ def claim_file(path: Path, force: bool, option: str) -> Path:
     if not ours:
         raise ConfigError(f"{option} {path}: not a file hil wrote; --force replaces only those")
     return path
+
+
+def check_writable(path: Path, option: str) -> None:
+    """That ``path`` can be created (its folder writable, the file system not read-only), by
+    creating and removing a file beside it, before any work is done for it.
+
+    Raises
+    ------
+    ConfigError
+        One line: why not.
+    """
+    probe = path.with_name(f".{path.name}.probe")
+    try:
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot write: {exc.strerror or exc}") from None
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """``text`` into ``path`` whole or not at all (a temporary file renamed over it)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ConfigError(f"{path}: cannot write: {exc.strerror or exc}") from None
 
 
 def save_figure(fig: Any, out: Path, dpi: int = 110) -> Path:

@@ -8,8 +8,7 @@ from typing import Any
 import numpy as np
 
 from hil.config import Bench, Move, Scenario
-from hil.control import FastSDRE
-from hil.control.feasibility import bound_of, fastest_feasible_tf, nominal_move
+from hil.control.feasibility import FastestTf, NominalLoop, bound_of, fastest_feasible_tf, nominal_move
 from hil.control.optimum import optimal_move
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, TraceBuffer
@@ -22,9 +21,32 @@ def _percentiles(values: np.ndarray) -> tuple[float, float, float]:
     return float(p50), float(p99), float(values.max())
 
 
-def _integral(f: np.ndarray, dt: float) -> float:
-    """Integral of a zero-order-held signal sampled at ``t_k`` (row k holds over a period)."""
-    return float(np.nansum(f) * dt)
+#: The most periods a drive's current sample may lag the command it was taken under.
+MAX_CURRENT_LAG = 5
+
+
+def measured_energy(
+    u: np.ndarray, i: np.ndarray, v: np.ndarray, R: float, ke: float, dt: float
+) -> tuple[float, float, int]:
+    """Energy delivered and copper loss (J) from the command ``u`` (V, held over period k) and
+    the sampled current ``i`` (A), and the samples' lag (periods) behind the commands.
+
+    The winding's time constant L/R (0.25 ms) is shorter than a period, so a current sample is
+    the quasi-static ``(u - ke v) / R`` (``v``: the estimated speed, m/s) of the command it was
+    taken under. The lag is the shift that fits that best: 1 for a sample at the end of its
+    period (the simulated drive), more over a bus (the status frame's age). Period k is then
+    ``u_k i_{k+lag}``. (The rectangle rule ``u_k i_k``, a sample from before the command took
+    effect, put the copper loss above the energy delivered over CAN.)
+    """
+    quasi_static = (u - ke * np.nan_to_num(v)) / R
+    residuals = []
+    for lag in range(MAX_CURRENT_LAG + 1):
+        a, b = quasi_static[: len(u) - lag], i[lag:]
+        ok = np.isfinite(a) & np.isfinite(b)
+        residuals.append(float(np.mean((a[ok] - b[ok]) ** 2)) if ok.any() else math.inf)
+    lag = int(np.argmin(residuals))
+    held, during = u[: len(u) - lag], i[lag:]
+    return float(np.nansum(held * during) * dt), float(np.nansum(R * during * during) * dt), lag
 
 
 def move_cost(
@@ -48,6 +70,7 @@ def move_cost(
 
 #: Per-move figures of :func:`analyse_move` (``None`` where not analysed).
 MOVE_ANALYSIS = (
+    "feasibility_of",
     "nominal_peak_voltage_v",
     "nominal_final_error_m",
     "nominal_settled_error_m",
@@ -66,21 +89,19 @@ MOVE_ANALYSIS = (
 )
 
 
-def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float], m: Move) -> dict[str, Any]:
-    """The nominal move (feasibility of its t_f), the physical bound and the fastest feasible
-    t_f of move ``m`` from the state ``x0`` it started in: LPs and nominal simulations, tens to
-    hundreds of milliseconds a move."""
+def analyse_move(
+    design: NominalLoop, bench: Bench, x0: tuple[float, float, float], m: Move
+) -> dict[str, Any]:
+    """The nominal move of the run's own loop ``design`` (feasibility of its t_f), the physical
+    bound and the fastest feasible t_f of move ``m`` from the state ``x0`` it started in: LPs
+    and nominal simulations, tens to hundreds of milliseconds a move."""
     dt, tol = bench.loop.dt, bench.controller.arrival_tolerance
-    nominal = nominal_move(design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps)
+    nominal = nominal_move(
+        design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps, m.minimum_time
+    )
     # The bound is the actuator's own: the simulated plant, where it differs from the model.
     bound = bound_of(bench.simulated_plant, bench.limits, x0, m.target, dt, bench.substeps)
-    fastest = (
-        fastest_feasible_tf(
-            design, bench.plant, bench.limits, x0, m.target, tol, bound.time_s, bench.substeps
-        )
-        if bound
-        else None
-    )
+    fastest = _fastest(design, bench, x0, m, bound.time_s) if bound else None
     w = bench.controller.weights
     optimum = optimal_move(
         bench.simulated_plant,
@@ -95,6 +116,7 @@ def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float],
         bench.substeps,
     )
     return {
+        "feasibility_of": design.name,
         "optimal_cost_j": optimum.cost if optimum else None,
         "optimal_peak_voltage_v": optimum.peak_voltage if optimum else None,
         "optimal_peak_current_a": optimum.peak_current if optimum else None,
@@ -114,6 +136,31 @@ def analyse_move(design: FastSDRE, bench: Bench, x0: tuple[float, float, float],
     }
 
 
+#: Fastest feasible t_f found in this process, by everything it depends on (a sweep's cells
+#: that differ only in their own t_f share one scan).
+_FASTEST: dict[bytes, FastestTf | None] = {}
+
+
+def _fastest(
+    design: NominalLoop, bench: Bench, x0: tuple[float, float, float], m: Move, bound_s: float
+) -> Any:
+    """:func:`fastest_feasible_tf` of the move, once per distinct loop, model and move in a process."""
+    import pickle
+
+    tol = bench.controller.arrival_tolerance
+    key = pickle.dumps(
+        (design.name, bench.plant, bench.limits, bench.controller, bench.estimator, bench.loop.dt,
+         bench.substeps, tuple(round(v, 12) for v in x0), m.target, bound_s, m.minimum_time)
+    )  # fmt: skip
+    if key not in _FASTEST:
+        if len(_FASTEST) >= 256:
+            _FASTEST.clear()
+        _FASTEST[key] = fastest_feasible_tf(
+            design, bench.plant, bench.limits, x0, m.target, tol, bound_s, bench.substeps, m.minimum_time
+        )
+    return _FASTEST[key]
+
+
 def compute_metrics(
     scenario: Scenario,
     controller_name: str,
@@ -121,7 +168,7 @@ def compute_metrics(
     drive_name: str,
     trace: TraceBuffer,
     result: LoopResult,
-    design: FastSDRE | None,
+    design: NominalLoop | None,
     analysis: bool = True,
     energy: dict[str, float] | None = None,
 ) -> dict[str, Any]:
@@ -136,6 +183,8 @@ def compute_metrics(
     cur = col["i"] if has_truth else col["i_meas"]
     w = bench.controller.weights
     by_current = bench.drive.interface == "current"
+    v_est = col["v"] if has_truth else col["v_hat"]
+    measured = measured_energy(u, cur, v_est, bench.plant.R, bench.plant.ke, dt)
 
     moves = []
     for m in scenario.moves:
@@ -186,14 +235,12 @@ def compute_metrics(
         "max_abs_demand_v": float(np.nanmax(np.abs(col["u_demand"]))),
         "max_abs_current_a": float(np.nanmax(np.abs(cur))) if not np.all(np.isnan(cur)) else None,
         # Exact (the plant's own integrals over every period) where the drive is simulated;
-        # from the measured current, a rectangle rule, over CAN.
+        # from the measured current (:func:`measured_energy`) over CAN.
         # Without the simulated drive's ledger, from u and i; a current set-point is no voltage.
-        "energy_delivered_j": (
-            energy["delivered_j"] if energy else None if by_current else _integral(u * cur, dt)
-        ),
-        "copper_loss_j": (
-            energy["copper_j"] if energy else None if by_current else _integral(bench.plant.R * cur**2, dt)
-        ),
+        "energy_delivered_j": (energy["delivered_j"] if energy else None if by_current else measured[0]),
+        "copper_loss_j": energy["copper_j"] if energy else None if by_current else measured[1],
+        # (the lag, in periods, of the current samples those two came from, when they did)
+        "current_lag_periods": None if energy or by_current else measured[2],
         "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
         # J* of every move (analysis), and the run's J against it (moves whose J* exists).
@@ -209,9 +256,13 @@ def compute_metrics(
             else None
         ),
         "min_feasible_tf_s": last.get("min_feasible_tf_s") if last else None,
+        # Feasibility and the nominal figures are of the run's own controller and estimator.
+        "feasibility_of": design.name if design else None,
         "min_time_bound_s": last.get("min_time_bound_s") if last else None,
         "tf_ratio_to_bound": last.get("tf_ratio_to_bound") if last else None,
         "supply_voltage_v": bench.limits.supply_voltage,
+        "clutch_current_a": bench.limits.clutch_current,
+        "arrival_tolerance_m": bench.controller.arrival_tolerance,
         # u is the terminal voltage (V), or a current set-point (A) to a drive's current loop;
         # supply_voltage_v then holds the current limit (hil.config.model_bench).
         "command_interface": bench.drive.interface,

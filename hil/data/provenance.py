@@ -6,6 +6,7 @@ as one of ours, which ``--force`` may replace (:func:`hil.data.files.claim_folde
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import platform
 import shlex
@@ -65,11 +66,40 @@ def command_line() -> str:
     return shlex.join(["hil", *sys.argv[1:]])
 
 
+def operator_record(given: str | None = None) -> dict[str, str]:
+    """Who ran it: ``--operator``, else ``$HIL_OPERATOR``, else the login name, and which."""
+    import getpass
+    import os
+
+    if given:
+        return {"name": given, "from": "--operator"}
+    if os.environ.get("HIL_OPERATOR"):
+        return {"name": os.environ["HIL_OPERATOR"], "from": "$HIL_OPERATOR"}
+    try:
+        return {"name": getpass.getuser(), "from": "login name"}
+    except (KeyError, OSError):
+        return {"name": "", "from": "unknown"}
+
+
+def records(bench: Any, operator: str | None = None) -> dict[str, Any]:
+    """The device-under-test, station and operator records of a bench, as reports show them."""
+    return {
+        "dut": dataclasses.asdict(bench.dut),
+        "station": dataclasses.asdict(bench.station),
+        "operator": operator_record(operator),
+    }
+
+
 def provenance(
-    scenario: Scenario | None, bench_origin: str, bench_file: str = "", **details: Any
+    scenario: Scenario | None,
+    bench_origin: str,
+    bench_file: str = "",
+    operator: str | None = None,
+    **details: Any,
 ) -> dict[str, Any]:
     """What made this output: command, versions, time, the bench file and how it was chosen,
-    the scenario file (which may override bench tables), plus ``details`` (options)."""
+    the scenario file (which may override bench tables), the DUT, station and operator, plus
+    ``details`` (options)."""
     import numpy
     import scipy
 
@@ -87,6 +117,9 @@ def provenance(
     }
     if bench is not None:
         info["bench"] = {"file": _absolute(bench_file or bench.source), "chosen_by": bench_origin}
+        info.update(records(bench, operator))
+    else:
+        info["operator"] = operator_record(operator)
     if scenario is not None:
         info["scenario"] = {"name": scenario.name, "file": _absolute(scenario.source)}
         info["seed"] = bench.sensor.seed if bench is not None else None

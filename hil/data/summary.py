@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from hil.data.criteria import describe
+from hil.data.measurements import describe
 
 
 def _fmt(value: Any, unit: str = "", scale: float = 1.0, digits: int = 4) -> str:
@@ -92,8 +92,11 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         rows.append(("scheduling", scheduling["note"]))
     for fault in m["faults"]:
         rows.append(("FAULT", fault))
-    for c in m.get("criteria", []):
-        rows.append(("PASS" if c["passed"] else "FAIL", describe(c)))
+    for c in m.get("measurements", []):
+        source = f"  <- {c['source']}" if c.get("source") else ""
+        rows.append((c["outcome"], describe(c) + source))
+    if "verdict" in m:
+        rows.append(("verdict", m["verdict"]))
     for err in m["recorder_errors"]:
         rows.append(("recorder error", err))
     return rows

@@ -151,6 +151,11 @@ class TraceBuffer:
         parts = [*self._chunks, self._chunk[: self._n]]
         return np.vstack(parts) if parts else np.empty((0, len(COLUMNS)))
 
+    def columns(self) -> dict[str, np.ndarray]:
+        """All committed rows by column name (views into :meth:`table`)."""
+        data = self.table()
+        return {name: data[:, n] for n, name in enumerate(COLUMNS)}
+
 
 class CsvSink:
     """Writes ``trace.csv`` as chunks arrive; every row on disk is complete.

@@ -68,7 +68,38 @@ def simulate(
         us[k] = u
         x = plant.step(x, u, load_force=offset)
     force = params.kf * (us / params.R if exp.drive_mode == "force" else cur)
-    return Simulated(pos, np.gradient(pos, dt), us, cur, force)
+    return Simulated(pos, speed_of(pos, dt), us, cur, force)
+
+
+#: The speed both sides are scored on: a Savitzky-Golay derivative (quadratic over this many
+#: seconds), the same filter on measured and simulated position. A bare finite difference of a
+#: measured position is its noise: a perfect model scored 39.5 % error on it.
+SPEED_WINDOW_S = 0.02
+
+
+def speed_of(position: np.ndarray, dt: float) -> np.ndarray:
+    """The speed (m/s) of a sampled ``position`` (m): :data:`SPEED_WINDOW_S`'s Savitzky-Golay derivative."""
+    from scipy.signal import savgol_filter
+
+    window = max(5, round(SPEED_WINDOW_S / dt) | 1)
+    if len(position) < window:
+        return np.gradient(position, dt)
+    return np.asarray(savgol_filter(position, window, 2, deriv=1, delta=dt))
+
+
+def compared_signals(exp: Experiment, sim: Simulated) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    """``(name, unit, measured, model)`` of every signal the data allow comparing: position,
+    speed (:func:`speed_of`, on both), and the current of a voltage-mode drive or the force."""
+    rows = [
+        ("position", "m", exp.position, sim.position),
+        ("velocity", "m/s", speed_of(exp.position, exp.dt), sim.velocity),
+    ]
+    force = exp.measured_force()
+    if exp.current is not None and exp.drive_mode == "voltage":
+        rows.append(("current", "A", exp.current, sim.current))
+    elif force is not None:
+        rows.append(("force", "N", force, sim.force))
+    return rows
 
 
 def fit_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
@@ -82,27 +113,16 @@ def relative_error_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
 
 
 def score(exp: Experiment, sim: Simulated) -> dict[str, dict[str, float]]:
-    """Fit and relative error per signal the data allow: position, velocity, force or current.
-
-    Velocity is the same numerical derivative (``np.gradient``) of measured and simulated
-    position. Force is compared in closed loop (the controller's output is a model output);
-    in open loop a force-mode drive's force is its input, and nothing is scored for it.
-    """
-    signals = {
-        "position": (exp.position, sim.position),
-        "velocity": (np.gradient(exp.position, exp.dt), sim.velocity),
-    }
-    measured_force = exp.measured_force()
-    if exp.current is not None and exp.drive_mode == "voltage":
-        signals["current"] = (exp.current, sim.current)
-    elif measured_force is not None and exp.closed_loop is not None:
-        signals["force"] = (measured_force, sim.force)
+    """Fit and relative error per signal of :func:`compared_signals`. Force is scored in closed
+    loop only (the controller's output is a model output); in open loop a force-mode drive's
+    force is its input."""
     return {
         name: {
             "fit_percent": fit_percent(y, y_hat),
             "relative_error_percent": relative_error_percent(y, y_hat),
         }
-        for name, (y, y_hat) in signals.items()
+        for name, _, y, y_hat in compared_signals(exp, sim)
+        if name != "force" or exp.closed_loop is not None
     }
 
 
@@ -114,14 +134,8 @@ def log_validation(rrd: Path, exp: Experiment, sim: Simulated) -> None:
 
     rec = open_recording(f"validate {exp.name}", rrd)
     t = exp.t - exp.t[0]
-    pairs = {
-        "position": (exp.position, sim.position),
-        "velocity": (np.gradient(exp.position, exp.dt), sim.velocity),
-        "input": (exp.u, sim.u),
-    }
-    force = exp.measured_force()
-    if force is not None:
-        pairs["force"] = (force, sim.force)
+    pairs = {name: (y, y_hat) for name, _, y, y_hat in compared_signals(exp, sim)}
+    pairs["input"] = (exp.u, sim.u)
     for name, (measured, model) in pairs.items():
         log_series(rec, f"/validation/{name}/measured", t, measured)
         log_series(rec, f"/validation/{name}/model", t, model)
@@ -140,13 +154,7 @@ def plot_validation(png: Path, exp: Experiment, sim: Simulated, scores: dict[str
     import matplotlib.pyplot as plt
 
     t = exp.t - exp.t[0]
-    rows = [
-        ("position", "m", exp.position, sim.position),
-        ("velocity", "m/s", np.gradient(exp.position, exp.dt), sim.velocity),
-    ]
-    force = exp.measured_force()
-    if force is not None:
-        rows.append(("force", "N", force, sim.force))
+    rows = compared_signals(exp, sim)
     fig, axes = plt.subplots(len(rows), 1, sharex=True, figsize=(10, 2.6 * len(rows)))
     for ax, (name, unit, measured, model) in zip(np.atleast_1d(axes), rows, strict=True):
         ax.plot(t, measured, lw=0.8, label="measured")
@@ -155,8 +163,10 @@ def plot_validation(png: Path, exp: Experiment, sim: Simulated, scores: dict[str
         title = (
             f"{name}: fit {s['fit_percent']:.2f} %, rel. error {s['relative_error_percent']:.3g} %"
             if s
-            else name
+            else f"{name} (not scored: the drive's input)"
         )
+        if name == "velocity":
+            title += f"  (both: Savitzky-Golay derivative over {SPEED_WINDOW_S * 1e3:g} ms)"
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(unit)
         ax.legend(fontsize=8, loc="upper right")

@@ -68,6 +68,9 @@ class FastSDRE:
         key = np.asarray(K_final, dtype=float).tobytes()
         rows = self._tables.get(key)
         if rows is None or (len(rows) - 1) * self.dt < horizon - 1e-9:
+            if rows is not None:
+                # Longer and longer t_f (a feasibility scan): double the table, not one solve each.
+                horizon = max(horizon, 2.0 * (len(rows) - 1) * self.dt)
             K = dre_backward(self.sdc.A1, self.G, self.weights.Q, K_final, horizon, self.dt)
             rows = [(a, b, c) for a, b, c in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
             self._tables[key] = rows

@@ -139,3 +139,6 @@ def friction_lqr(
 ) -> FrictionLQR:
     """The friction-aware LQR on the model ``[plant]``."""
     return FrictionLQR(params, config, dt, horizon, limits)
+
+
+friction_lqr.plans_minimum_time = True  # type: ignore[attr-defined]

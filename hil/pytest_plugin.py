@@ -1,0 +1,308 @@
+"""pytest as the way to script bench tests: scenario files as test items, and fixtures.
+
+Registered under the ``pytest11`` entry point, so an installed ``hil`` is a pytest plugin:
+
+- **Scenario files are test items.** A TOML file whose name matches the ini option
+  ``hil_scenario_files`` (default ``scenario_*.toml *.scenario.toml``) is collected as one
+  item; ``--hil-scenarios`` collects every scenario file under the paths given, and
+  ``--hil-suite`` the packaged scenarios. An item runs its scenario on the bench
+  (``--hil-bench``, ``--hil-drive``, ``--hil-controller``, ...) into a folder of pytest's
+  temporary directory, passes unless a measurement fails (MARGINAL passes), and records the
+  verdict, the requirement IDs, the DUT serial and every measurement with ``record_property``
+  (``--junitxml`` writes them as ``<properties>``).
+- **Fixtures.** ``hil_bench`` (the bench, once a session) and ``hil_run(scenario,
+  **overrides)``, which runs a scenario (a packaged name or a path) with run options
+  (``controller``, ``estimator``, ``drive``, ``bus``, ``realtime``) and overrides of its tables
+  or keys (``duration=2.0``, ``limits={"supply_voltage": 48.0}``, ``criteria={...}``) and
+  returns a :class:`HilResult`: measurements, metrics, trace and verdict.
+- **Markers.** Every scenario item is marked ``hil`` and ``hil_<drive>`` (``hil_sim``,
+  ``hil_cia402``, ...), and ``realtime`` where it runs on the wall clock; ``@pytest.mark.hil(
+  drive=..., controller=..., ...)`` on a test sets ``hil_run``'s defaults (and marks it
+  ``realtime`` where that runs on the wall clock). ``-k`` and ``-m`` select as usual; a rerun
+  (pytest-rerunfailures) runs the scenario again into a new folder.
+
+This module imports only pytest at start-up: the bench is imported when a test needs it.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import fnmatch
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+#: Run options ``hil_run`` and ``@pytest.mark.hil`` take (the rest are scenario overrides).
+RUN_OPTIONS = ("controller", "estimator", "drive", "bus", "realtime", "analysis", "record", "mf4")
+DEFAULT_FILES = "scenario_*.toml *.scenario.toml"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("hil", "hil bench scenarios")
+    group.addoption(
+        "--hil-bench", default=None, help="hil: the bench file (default: ./bench.toml, else packaged)."
+    )
+    group.addoption("--hil-drive", default="sim", help="hil: the drive of scenario items (default: sim).")
+    group.addoption("--hil-bus", default=None, help="hil: INTERFACE:CHANNEL of a bus drive.")
+    group.addoption("--hil-controller", default="", help="hil: the controller (default: the scenario's own).")
+    group.addoption("--hil-estimator", default="kf", help="hil: the estimator (default: kf).")
+    group.addoption("--hil-realtime", action="store_true", help="hil: run scenario items on the wall clock.")
+    group.addoption("--hil-dut-serial", default=None, help="hil: the DUT serial, over [dut] serial.")
+    group.addoption("--hil-operator", default=None, help="hil: who runs the tests.")
+    group.addoption(
+        "--hil-scenarios",
+        action="store_true",
+        help="hil: collect every scenario .toml under the paths given.",
+    )
+    group.addoption("--hil-suite", action="store_true", help="hil: collect the packaged scenarios.")
+    parser.addini(
+        "hil_scenario_files", "hil: glob patterns of scenario files to collect", default=DEFAULT_FILES
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "hil(**options): a hil bench test; options are hil_run's defaults")
+    config.addinivalue_line("markers", "realtime: runs on the wall clock or over a bus")
+    for drive in ("sim", "can", "cia402"):
+        config.addinivalue_line("markers", f"hil_{drive}: a hil scenario on the {drive} drive")
+    if config.getoption("hil_suite"):
+        from hil.config import scenario_dir
+
+        config.args.append(str(scenario_dir()))
+
+
+def _is_scenario_file(path: Path, config: pytest.Config) -> bool:
+    if path.suffix != ".toml":
+        return False
+    patterns = str(config.getini("hil_scenario_files")).split()
+    if any(fnmatch.fnmatch(path.name, p) for p in patterns):
+        return True
+    if not (config.getoption("hil_scenarios") or config.getoption("hil_suite")):
+        return False
+    if config.getoption("hil_suite"):
+        from hil.config import scenario_dir
+
+        if path.parent != scenario_dir() and not config.getoption("hil_scenarios"):
+            return False  # the packaged experiments and sweeps are not scenarios
+    return _looks_like_a_scenario(path)
+
+
+def _looks_like_a_scenario(path: Path) -> bool:
+    """A TOML file with a ``duration`` and a scenario kind's table (not a bench, sweep or experiment)."""
+    import tomllib
+
+    try:
+        document = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return True  # a scenario the user named that does not parse: its item says why
+    from hil.config import SCENARIO_KINDS
+
+    return "duration" in document and any(k in document for k in SCENARIO_KINDS.names())
+
+
+def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
+    if _is_scenario_file(file_path, parent.config):
+        return ScenarioFile.from_parent(parent, path=file_path)
+    return None
+
+
+class ScenarioFile(pytest.File):
+    """A scenario file: one item, its scenario."""
+
+    def collect(self) -> Iterator[pytest.Item]:
+        yield ScenarioItem.from_parent(self, name=self.path.stem)
+
+
+class ScenarioFailedError(Exception):
+    """A scenario item's failed measurements (reported as lines, without a traceback)."""
+
+
+class ScenarioItem(pytest.Item):
+    """One scenario run on the bench of the session's options."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        drive = self.config.getoption("hil_drive")
+        self.add_marker("hil")
+        self.add_marker(f"hil_{drive.replace('-', '_')}")
+        if self.config.getoption("hil_realtime") or _drive_is_realtime(drive):
+            self.add_marker("realtime")
+
+    def runtest(self) -> None:
+        options = {
+            "controller": self.config.getoption("hil_controller"),
+            "estimator": self.config.getoption("hil_estimator"),
+            "drive": self.config.getoption("hil_drive"),
+            "bus": self.config.getoption("hil_bus"),
+            "realtime": self.config.getoption("hil_realtime"),
+        }
+        result = _run(self.config, str(self.path), options, {}, self)
+        if not result.passed:
+            raise ScenarioFailedError(
+                "\n".join(result.failures) or result.metrics.get("end_reason", "failed")
+            )
+
+    def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException], style: Any = None) -> str:
+        from hil.config import ConfigError
+
+        if isinstance(excinfo.value, ScenarioFailedError | ConfigError):
+            return str(excinfo.value)
+        return str(super().repr_failure(excinfo))
+
+    def reportinfo(self) -> tuple[Path, int, str]:
+        return self.path, 0, f"hil scenario {self.name}"
+
+
+def _drive_is_realtime(drive: str) -> bool:
+    from drivers.base import DRIVES
+
+    try:
+        return bool(DRIVES.get(drive).realtime)
+    except Exception:
+        return False  # an unknown drive: the run says so
+
+
+@dataclasses.dataclass
+class HilResult:
+    """What ``hil_run`` returns.
+
+    Attributes
+    ----------
+    folder : Path
+        The run folder (``metrics.json``, ``trace.csv``, ...).
+    metrics : dict
+        ``metrics.json``.
+    measurements : dict of str to dict
+        Each measurement by name: ``value``, ``unit``, ``low``, ``high``, ``outcome``, ...
+    trace : dict of str to ndarray
+        ``trace.csv`` by column (SI units).
+    """
+
+    folder: Path
+    metrics: dict[str, Any]
+    measurements: dict[str, dict[str, Any]]
+    trace: dict[str, Any]
+
+    @property
+    def verdict(self) -> str:
+        """PASS, MARGINAL or FAIL."""
+        return str(self.metrics.get("verdict", "FAIL"))
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.metrics.get("passed"))
+
+    @property
+    def failures(self) -> list[str]:
+        """Each failed measurement as one line."""
+        from hil.data.measurements import describe
+
+        return [describe(m) for m in self.measurements.values() if not m["passed"]]
+
+
+_BENCHES: dict[str | None, Any] = {}
+
+
+def _bench(config: pytest.Config) -> Any:
+    from hil.config import load_bench
+
+    name = config.getoption("hil_bench")
+    if name not in _BENCHES:
+        _BENCHES[name] = load_bench(Path(name) if name else None)
+    return _BENCHES[name]
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` over the scenario document: tables merge key by key, the rest replace."""
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _run(
+    config: pytest.Config,
+    scenario: str,
+    options: dict[str, Any],
+    overrides: dict[str, Any],
+    node: pytest.Item,
+) -> HilResult:
+    """Run ``scenario`` with ``options`` and document ``overrides``, record its properties on
+    ``node``, and read the run folder back."""
+    from hil.bench.runner import RunOptions, run_scenario
+    from hil.cli.options import with_dut
+    from hil.config import load_toml, parse_scenario, resolve_scenario
+    from hil.data.report import read_run
+
+    path = resolve_scenario(scenario)
+    bench = _bench(config)
+    scen = parse_scenario(_merge(load_toml(path), overrides), path, bench)
+    scen = with_dut(scen, config.getoption("hil_dut_serial"), None)
+    # pytest's own temporary directory (kept for the last few sessions); a rerun gets a new one.
+    factory: pytest.TempPathFactory = config._tmp_path_factory  # type: ignore[attr-defined]
+    folder = factory.mktemp(f"hil-{scen.name}", numbered=True) / "run"
+    run_options = RunOptions(
+        out=folder,
+        bench_file=bench.source,
+        operator=config.getoption("hil_operator"),
+        **{k: v for k, v in options.items() if v is not None},
+    )
+    outcome = run_scenario(scen, run_options)
+    run = read_run(outcome.out)
+    measured = {m["name"]: m for m in outcome.metrics.get("measurements", [])}
+    _record(node, outcome.metrics, outcome.out)
+    return HilResult(outcome.out, outcome.metrics, measured, run.trace)
+
+
+def _record(node: pytest.Item, metrics: dict[str, Any], folder: Path) -> None:
+    """The run's verdict, requirements, DUT and measurements as the test's properties."""
+    from hil.bench.suite import CaseResult, case_properties
+
+    case = CaseResult(
+        metrics.get("scenario", ""), "", bool(metrics.get("passed")), [], 0.0, Path(), metrics=metrics
+    )
+    for name, value in case_properties(case):
+        node.user_properties.append((name, value))
+    node.user_properties.append(("run_folder", str(folder)))
+
+
+@pytest.fixture(scope="session")
+def hil_bench(pytestconfig: pytest.Config) -> Any:
+    """The bench (``--hil-bench``, else ``./bench.toml``, else the packaged one)."""
+    return _bench(pytestconfig)
+
+
+@pytest.fixture
+def hil_run(request: pytest.FixtureRequest) -> Callable[..., HilResult]:
+    """``hil_run(scenario, **overrides)``: run a scenario, return its :class:`HilResult`.
+
+    ``overrides`` are run options (:data:`RUN_OPTIONS`) or keys and tables of the scenario
+    (``duration=2.0``, ``limits={"supply_voltage": 48.0}``); the test's ``@pytest.mark.hil``
+    gives the options' defaults. The measurements become the test's properties.
+    """
+    marker = request.node.get_closest_marker("hil")
+    defaults = dict(marker.kwargs) if marker else {}
+
+    def run(scenario: str, **overrides: Any) -> HilResult:
+        merged = {**defaults, **overrides}
+        options = {k: merged.pop(k) for k in RUN_OPTIONS if k in merged}
+        return _run(request.config, scenario, options, merged, request.node)
+
+    return run
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """A test marked ``@pytest.mark.hil(drive=..., realtime=...)`` that runs on the wall clock
+    is ``realtime`` too (so that ``-m "not realtime"`` leaves it out)."""
+    for item in items:
+        marker = item.get_closest_marker("hil")
+        if marker is not None and not isinstance(item, ScenarioItem):
+            drive = marker.kwargs.get("drive", "sim")
+            if marker.kwargs.get("realtime") or _drive_is_realtime(drive):
+                item.add_marker("realtime")
