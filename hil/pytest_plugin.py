@@ -41,6 +41,7 @@ DEFAULT_FILES = "scenario_*.toml *.scenario.toml"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
+    """The ``--hil-*`` options and the ``hil_scenario_files`` ini option."""
     group = parser.getgroup("hil", "hil bench scenarios")
     group.addoption(
         "--hil-bench", default=None, help="hil: the bench file (default: ./bench.toml, else packaged)."
@@ -64,6 +65,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    """The markers, and with ``--hil-suite`` the packaged scenarios' folder among the paths."""
     config.addinivalue_line("markers", "hil(**options): a hil bench test; options are hil_run's defaults")
     config.addinivalue_line("markers", "realtime: runs on the wall clock or over a bus")
     for drive in ("sim", "can", "cia402"):
@@ -104,6 +106,7 @@ def _looks_like_a_scenario(path: Path) -> bool:
 
 
 def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
+    """A scenario file (:func:`_is_scenario_file`) as a :class:`ScenarioFile`."""
     if _is_scenario_file(file_path, parent.config):
         return ScenarioFile.from_parent(parent, path=file_path)
     return None

@@ -20,6 +20,19 @@ HIL = [sys.executable, "-P", "-m", "hil"]
 HIL_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
 
+#: A 2 s move of 50 mm in 1.5 s at 100 V: a scenario file's text, for tests that write their own.
+MOVE_SCENARIO = """
+duration = 2.0
+initial_state = [0.0, 0.0, 0.0]
+[limits]
+supply_voltage = 100.0
+[[moves]]
+t = 0.0
+target = 0.05
+tf = 1.5
+"""
+
+
 def run_hil(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     """``hil ...`` run to its end in its own OS process, its output captured."""
     return subprocess.run(

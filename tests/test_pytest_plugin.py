@@ -7,19 +7,15 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 
 import pytest
+from helpers import MOVE_SCENARIO
 
-MOVE = """
-duration = 2.0
-initial_state = [0.0, 0.0, 0.0]
-[limits]
-supply_voltage = 100.0
-[[moves]]
-t = 0.0
-target = 0.05
-tf = 1.5
+MOVE = (
+    MOVE_SCENARIO
+    + """
 [criteria]
 final_error_max = { limit = 1e-3, requirements = ["SPR-101"] }
 """
+)
 #: The same move held to an impossible limit (it fails every time).
 MISS = MOVE.replace("limit = 1e-3", "limit = 1e-9")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import ROOT, one_line_exit_2, run_hil
+from helpers import MOVE_SCENARIO, ROOT, one_line_exit_2, run_hil
 
 from hil.bench.runner import RunOptions, run_scenario
 from hil.config import load_bench, parse_scenario
@@ -20,16 +20,7 @@ from hil.config.toml import load_toml
 from hil.data.assessments import RunView, evaluate_assessments
 from hil.data.measurements import FAIL, MARGINAL, PASS, Measurement
 
-MOVE = """
-duration = 2.0
-initial_state = [0.0, 0.0, 0.0]
-[limits]
-supply_voltage = 100.0
-[[moves]]
-t = 0.0
-target = 0.05
-tf = 1.5
-"""
+MOVE = MOVE_SCENARIO
 
 
 def scenario_file(tmp_path: Path, text: str, name: str = "s.toml") -> Path:

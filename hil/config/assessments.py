@@ -19,7 +19,6 @@ and never imports the kinds (the registry finds them by package name).
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +26,9 @@ from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol
 
 from pydantic import Field
 
-from drivers.registry import Registry, UnknownNameError
+from drivers.registry import Registry
 from drivers.units import FORBID_EXTRA, FieldError, quantity
-from hil.config.toml import ConfigError, key_path, validate
+from hil.config.toml import ConfigError, kind_table, unknown_key, validate
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -225,24 +224,7 @@ def parse_assessments(tables: Any, run: RunShape) -> tuple[Assessment, ...]:
     parsed: list[Assessment] = []
     for n, table in enumerate(tables):
         where = f"assessments[{n}]"
-        if not isinstance(table, dict):
-            raise ConfigError(f"{file}: {where}: must be a table")
-        kind = table.get("kind")
-        if not isinstance(kind, str):
-            raise ConfigError(
-                f"{file}: {where}.kind: is required (one of {', '.join(ASSESSMENT_KINDS.names())})"
-            )
-        try:
-            spec = ASSESSMENT_KINDS.get(kind)
-        except UnknownNameError as exc:
-            raise ConfigError(f"{file}: {where}.kind: {exc}") from None
-        own = tuple(f.name for f in dataclasses.fields(spec.Params))
-        for key in table:
-            if key not in _COMMON_KEYS and key not in own:
-                known = (*_COMMON_KEYS, *own)
-                close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
-                hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
-                raise ConfigError(f"{file}: {key_path(where, (key,))}: unknown key{hint}")
+        kind, spec, own = kind_table(table, file, where, ASSESSMENT_KINDS, _COMMON_KEYS)
         name = table.get("name")
         if name is not None and (not isinstance(name, str) or not name.strip()):
             raise ConfigError(f"{file}: {where}.name: must be a non-empty string")
@@ -306,13 +288,7 @@ def split_criteria(table: Any, file: Path | str) -> tuple[Any, dict[str, Reporti
             raise ConfigError(f"{file}: {where}.limit: is required in a criterion's table (its value)")
         for sub in value:
             if sub != "limit" and sub not in REPORTING_KEYS:
-                close = difflib.get_close_matches(sub, ("limit", *REPORTING_KEYS), n=1, cutoff=0.5)
-                hint = (
-                    f"; did you mean {close[0]!r}?"
-                    if close
-                    else f" (known: limit, {', '.join(REPORTING_KEYS)})"
-                )
-                raise ConfigError(f"{file}: {where}.{sub}: unknown key{hint}")
+                raise unknown_key(file, where, sub, ("limit", *REPORTING_KEYS))
         plain[key] = value["limit"]
         report = validate(Reporting, {k: v for k, v in value.items() if k != "limit"}, file, where)
         limit = value["limit"]

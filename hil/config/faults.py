@@ -9,16 +9,15 @@ registry finds them by package name, as python-can finds its interfaces).
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Protocol
 
-from drivers.registry import Registry, UnknownNameError
+from drivers.registry import Registry
 from drivers.units import FORBID_EXTRA, quantity
 from hil.config.schema import FaultEvent
-from hil.config.toml import ConfigError, key_path, validate
+from hil.config.toml import ConfigError, kind_table, validate
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -70,22 +69,7 @@ def parse_faults(tables: Any, file: Path | str) -> tuple[FaultEvent, ...]:
     events = []
     for n, table in enumerate(tables):
         where = f"faults[{n}]"
-        if not isinstance(table, dict):
-            raise ConfigError(f"{file}: {where}: must be a table")
-        kind = table.get("kind")
-        if not isinstance(kind, str):
-            raise ConfigError(f"{file}: {where}.kind: is required (one of {', '.join(FAULT_KINDS.names())})")
-        try:
-            spec = FAULT_KINDS.get(kind)
-        except UnknownNameError as exc:
-            raise ConfigError(f"{file}: {where}.kind: {exc}") from None
-        names = tuple(f.name for f in dataclasses.fields(spec.Params))
-        for key in table:
-            if key not in _TIMING_KEYS and key not in names:
-                known = (*_TIMING_KEYS, *names)
-                close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
-                hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
-                raise ConfigError(f"{file}: {key_path(where, (key,))}: unknown key{hint}")
+        kind, spec, names = kind_table(table, file, where, FAULT_KINDS, _TIMING_KEYS)
         timing = validate(FaultTiming, {k: v for k, v in table.items() if k in _TIMING_KEYS}, file, where)
         params: Any = validate(spec.Params, {k: v for k, v in table.items() if k in names}, file, where)
         triggered = timing.when_position_below is not None or timing.when_position_above is not None

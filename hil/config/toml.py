@@ -19,6 +19,7 @@ from typing import Any, TypeVar, cast
 
 from pydantic import Field, TypeAdapter, ValidationError
 
+from drivers.registry import Registry, UnknownNameError
 from drivers.units import FieldError
 
 T = TypeVar("T")
@@ -244,3 +245,38 @@ def notes(data: Mapping[str, Any], file: Path | str) -> tuple[str, ...]:
 @dataclasses.dataclass(frozen=True)
 class _Notes:
     notes: tuple[typing.Annotated[str, Field(strict=True)], ...] = ()
+
+
+def unknown_key(file: Path | str, where: str, key: str, known: tuple[str, ...]) -> ConfigError:
+    """The one-line error of a key that is none of ``known``, with a did-you-mean."""
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
+    hint = f"; did you mean {close[0]!r}?" if close else f" (known: {', '.join(known)})"
+    return ConfigError(f"{file}: {key_path(where, (key,))}: unknown key{hint}")
+
+
+def kind_table(
+    table: Any, file: Path | str, where: str, registry: Registry[Any], common: tuple[str, ...]
+) -> tuple[str, Any, tuple[str, ...]]:
+    """A table of a registered kind (``[[faults]]``, ``[[assessments]]``): its ``kind``, the
+    kind's spec from ``registry`` and the names of the kind's own keys (its ``Params``); every
+    key is one of ``common`` or the kind's.
+
+    Raises
+    ------
+    ConfigError
+        Not a table, no or an unknown ``kind``, an unknown key.
+    """
+    if not isinstance(table, dict):
+        raise ConfigError(f"{file}: {where}: must be a table")
+    kind = table.get("kind")
+    if not isinstance(kind, str):
+        raise ConfigError(f"{file}: {where}.kind: is required (one of {', '.join(registry.names())})")
+    try:
+        spec = registry.get(kind)
+    except UnknownNameError as exc:
+        raise ConfigError(f"{file}: {where}.kind: {exc}") from None
+    own = tuple(f.name for f in dataclasses.fields(spec.Params))
+    for key in table:
+        if key not in common and key not in own:
+            raise unknown_key(file, where, key, (*common, *own))
+    return kind, spec, own

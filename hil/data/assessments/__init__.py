@@ -90,6 +90,11 @@ class RunView:
     def t(self) -> np.ndarray:
         return self.columns["t"]
 
+    @property
+    def dt(self) -> float:
+        """The period (s): the median step of ``t``."""
+        return float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.0
+
     def rows(self, window: Window) -> np.ndarray:
         """The rows in ``window`` (a boolean mask); the last row, the stop, is a row like the others."""
         end = np.inf if window.t_end is None else window.t_end

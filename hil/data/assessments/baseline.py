@@ -114,7 +114,7 @@ class Baseline(AssessmentKind):
         ref = read_baseline(Path(p.file))
         rows = run.rows(assessment.window)
         t = run.t[rows]
-        dt = float(np.median(np.diff(run.t))) if len(run.t) > 1 else 1.0
+        dt = run.dt or 1.0
         # The reference on the run's grid (same rate; the nearest row of each instant).
         index = np.clip(np.searchsorted(ref["t"], run.t - dt / 2), 0, len(ref["t"]) - 1)
         width = 2 * round(p.time_tol / dt) + 1

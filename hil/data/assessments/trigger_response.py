@@ -86,7 +86,7 @@ class TriggerResponse(AssessmentKind):
         p: TriggerResponseParams = assessment.params
         rows = run.rows(assessment.window)
         t = run.t[rows]
-        dt = float(np.median(np.diff(run.t))) if len(run.t) > 1 else 0.0
+        dt = run.dt
         trig = p.trigger.holds(run, rows)
         resp = p.response.holds(run, rows)
         # A rising edge; true at the window's start counts as one.

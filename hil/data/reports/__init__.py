@@ -65,6 +65,7 @@ details { display: block; } details > summary { display: none; } a { color: inhe
 
 
 def esc(value: Any) -> str:
+    """``value`` as HTML text (quotes escaped too: it may sit in an attribute)."""
     return html.escape(str(value), quote=True)
 
 
@@ -119,6 +120,7 @@ def figure(fig: Any, alt: str, dpi: int = 90) -> str:
 
 
 def image(png: bytes, alt: str) -> str:
+    """A PNG inline (a ``data:`` URI: no file beside the report, no URL), with its caption."""
     data = base64.b64encode(png).decode("ascii")
     return (
         f'<figure><img alt="{esc(alt)}" src="data:image/png;base64,{data}">'
@@ -143,6 +145,7 @@ def records_table(prov: dict[str, Any]) -> str:
 
 
 def provenance_table(prov: dict[str, Any]) -> str:
+    """What made the folder: command, time, versions, host, bench and scenario files."""
     keys = ("command", "started_utc", "hil", "git_commit", "python", "numpy", "scipy", "host", "cwd")
     rows = [(k, prov.get(k)) for k in keys if prov.get(k) is not None]
     for key in ("bench", "scenario"):
