@@ -47,6 +47,7 @@ from hil.control import (
     OpenLoop,
     make_controller,
     plans_minimum_time,
+    solves_each_period,
 )
 from hil.control.controllers.friction_lqr import FrictionLQR
 from hil.control.feasibility import NominalLoop
@@ -741,4 +742,5 @@ def feasibility_design(
         def estimator(x0: np.ndarray) -> Estimator:
             return ESTIMATORS.get(estimator_name)(dataclasses.replace(setup, x0=x0))
 
-    return NominalLoop(twin, bench.loop.dt, estimator, f"{controller_name} + {estimator_name}")
+    name = f"{controller_name} + {estimator_name}"
+    return NominalLoop(twin, bench.loop.dt, estimator, name, scan=not solves_each_period(controller_name))

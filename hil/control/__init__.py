@@ -15,6 +15,7 @@ from hil.control.base import (
     linear_sdc,
     make_controller,
     plans_minimum_time,
+    solves_each_period,
 )
 from hil.control.controllers.fast_sdre import FastSDRE, FiniteHorizonLQR
 from hil.control.controllers.pid import PID
@@ -40,4 +41,5 @@ __all__ = [
     "linear_sdc",
     "make_controller",
     "plans_minimum_time",
+    "solves_each_period",
 ]

@@ -127,6 +127,13 @@ def plans_minimum_time(name: str) -> bool:
     return bool(getattr(CONTROLLERS.get(name), "plans_minimum_time", False))
 
 
+def solves_each_period(name: str) -> bool:
+    """Whether controller ``name`` solves an equation each period (its factory says
+    ``solves_each_period = True``): its nominal moves cost seconds, so feasibility judges the
+    run's own t_f and does not scan for the fastest."""
+    return bool(getattr(CONTROLLERS.get(name), "solves_each_period", False))
+
+
 def make_controller(
     name: str, params: PlantParams, config: ControllerConfig, dt: float, horizon: float, limits: Limits
 ) -> Controller:

@@ -59,12 +59,16 @@ class NominalLoop:
         true state (``--estimator none``).
     name : str
         ``"CONTROLLER + ESTIMATOR"``, for the reports.
+    scan : bool
+        Scan for the fastest feasible t_f (not for a controller that solves an equation each
+        period: :func:`hil.control.base.solves_each_period`).
     """
 
     controller: Controller
     dt: float
     estimator: Callable[[np.ndarray], Estimator] | None = None
     name: str = ""
+    scan: bool = True
 
 
 @dataclass(frozen=True)

@@ -101,7 +101,7 @@ def analyse_move(
     )
     # The bound is the actuator's own: the simulated plant, where it differs from the model.
     bound = bound_of(bench.simulated_plant, bench.limits, x0, m.target, dt, bench.substeps)
-    fastest = _fastest(design, bench, x0, m, bound.time_s) if bound else None
+    fastest = _fastest(design, bench, x0, m, bound.time_s) if bound and design.scan else None
     w = bench.controller.weights
     optimum = optimal_move(
         bench.simulated_plant,
@@ -132,7 +132,13 @@ def analyse_move(
         "tf_ratio_to_bound": m.tf / bound.time_s if bound else None,
         "min_feasible_tf_s": fastest.tf_s if fastest else None,
         "min_feasible_tf_resolution_s": fastest.resolution_s if fastest else None,
-        "min_feasible_tf_method": fastest.method if fastest else None,
+        "min_feasible_tf_method": (
+            fastest.method
+            if fastest
+            else None
+            if design.scan
+            else f"not scanned: {design.name} solves an equation each period (a scan would take minutes)"
+        ),
     }
 
 

@@ -46,3 +46,7 @@ def sdre(
 ) -> ClassicSDRE:
     """The classic SDRE with ``sdre_position_weight`` in ``Q``."""
     return ClassicSDRE(actuator_sdc(params, config.sdc_v_min), config.weights, config.sdre_position_weight)
+
+
+#: An ARE every period (~0.4 ms): a nominal move costs seconds, a scan of them minutes.
+sdre.solves_each_period = True  # type: ignore[attr-defined]
