@@ -71,11 +71,32 @@ def test_energy_from_sampled_current_finds_the_samples_lag(lag):
     v = 0.01 * np.cos(2 * np.pi * k / 700.0)
     during = (u - ke * v) / R  # the current during period k
     sampled = np.concatenate((np.full(lag, np.nan), during[:-lag]))  # read `lag` periods later
-    delivered, copper, found = measured_energy(u, sampled, v, R, ke, dt)
+    delivered, copper, found = measured_energy(k * dt, u, sampled, v, R, ke, dt)
     assert found == lag
     n = len(k) - lag  # (the last periods' samples were never read)
     assert delivered == pytest.approx(np.sum(u[:n] * during[:n]) * dt, rel=1e-12)
     assert copper == pytest.approx(np.sum(R * during[:n] ** 2) * dt, rel=1e-12)
+
+
+def test_energy_from_sampled_current_holds_the_command_through_skipped_periods():
+    """A stall: the loop skipped 40 periods (no rows) while the drive held its command. The
+    row before the gap lasts until the next one; the energies are the periods' exact sums."""
+    from hil.data.metrics import measured_energy
+
+    R, ke, dt = 9.75, 0.75, 1e-3
+    k = np.arange(3000)
+    applied = 20.0 * np.sin(2 * np.pi * k / 1000.0) + 5.0
+    applied[1000:1040] = applied[999]  # held through the skipped periods
+    v = 0.01 * np.cos(2 * np.pi * k / 700.0)
+    during = (applied - ke * v) / R
+    sampled = np.concatenate(([np.nan], during[:-1]))  # each sample: the period before it
+    rows = np.ones(len(k), dtype=bool)
+    rows[1000:1040] = False
+    delivered, copper, lag = measured_energy(k[rows] * dt, applied[rows], sampled[rows], v[rows], R, ke, dt)
+    assert lag == 1
+    # (the last row's period has no sample after it)
+    assert delivered == pytest.approx(np.sum(applied[:-1] * during[:-1]) * dt, rel=1e-6)
+    assert copper == pytest.approx(np.sum(R * during[:-1] ** 2) * dt, rel=1e-6)
 
 
 @pytest.mark.realtime
@@ -95,5 +116,8 @@ def test_a_can_runs_energy_from_the_measured_current_agrees_with_the_exact_ledge
     c, s = can.metrics, sim.metrics
     assert c["energy"] is None and s["energy"] is not None
     assert c["copper_loss_j"] < c["energy_delivered_j"] and c["current_lag_periods"] >= 1
-    assert c["energy_delivered_j"] == pytest.approx(s["energy_delivered_j"], rel=0.01)
-    assert c["copper_loss_j"] == pytest.approx(s["copper_loss_j"], rel=0.01)
+    if c["loop"]["skipped_periods"] == 0:
+        # (A stall of the shared machine changes the move itself: the simulated run is then
+        # no reference for this one.)
+        assert c["energy_delivered_j"] == pytest.approx(s["energy_delivered_j"], rel=0.01)
+        assert c["copper_loss_j"] == pytest.approx(s["copper_loss_j"], rel=0.01)

@@ -26,10 +26,11 @@ MAX_CURRENT_LAG = 5
 
 
 def measured_energy(
-    u: np.ndarray, i: np.ndarray, v: np.ndarray, R: float, ke: float, dt: float
+    t: np.ndarray, u: np.ndarray, i: np.ndarray, v: np.ndarray, R: float, ke: float, dt: float
 ) -> tuple[float, float, int]:
-    """Energy delivered and copper loss (J) from the command ``u`` (V, held over period k) and
-    the sampled current ``i`` (A), and the samples' lag (periods) behind the commands.
+    """Energy delivered and copper loss (J) from the command ``u`` (V, held from row k's ``t``
+    to the next row's: one period, or longer where the loop skipped periods after a stall)
+    and the sampled current ``i`` (A), and the samples' lag (rows) behind the commands.
 
     The winding's time constant L/R (0.25 ms) is shorter than a period, so a current sample is
     the quasi-static ``(u - ke v) / R`` (``v``: the estimated speed, m/s) of the command it was
@@ -46,7 +47,9 @@ def measured_energy(
         residuals.append(float(np.mean((a[ok] - b[ok]) ** 2)) if ok.any() else math.inf)
     lag = int(np.argmin(residuals))
     held, during = u[: len(u) - lag], i[lag:]
-    return float(np.nansum(held * during) * dt), float(np.nansum(R * during * during) * dt), lag
+    # Each row lasts to the next (the drive holds its command through skipped periods).
+    lasts = np.append(np.diff(t), dt)[: len(held)]
+    return float(np.nansum(held * during * lasts)), float(np.nansum(R * during * during * lasts)), lag
 
 
 def move_cost(
@@ -190,7 +193,7 @@ def compute_metrics(
     w = bench.controller.weights
     by_current = bench.drive.interface == "current"
     v_est = col["v"] if has_truth else col["v_hat"]
-    measured = measured_energy(u, cur, v_est, bench.plant.R, bench.plant.ke, dt)
+    measured = measured_energy(t, u, cur, v_est, bench.plant.R, bench.plant.ke, dt)
 
     moves = []
     for m in scenario.moves:
