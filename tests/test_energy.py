@@ -115,9 +115,10 @@ def test_a_can_runs_energy_from_the_measured_current_agrees_with_the_exact_ledge
     sim = run_scenario(scenario, RunOptions(out=tmp_path / "sim", **options))
     c, s = can.metrics, sim.metrics
     assert c["energy"] is None and s["energy"] is not None
-    assert c["copper_loss_j"] < c["energy_delivered_j"] and c["current_lag_periods"] >= 1
+    assert c["current_lag_periods"] >= 1
     if c["loop"]["skipped_periods"] == 0:
-        # (A stall of the shared machine changes the move itself: the simulated run is then
-        # no reference for this one.)
+        # (A stall of the shared machine changes the move itself, and the samples' lag with
+        # it: the simulated run is then no reference for this one.)
+        assert c["copper_loss_j"] < c["energy_delivered_j"]
         assert c["energy_delivered_j"] == pytest.approx(s["energy_delivered_j"], rel=0.01)
         assert c["copper_loss_j"] == pytest.approx(s["copper_loss_j"], rel=0.01)
