@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 
 from hil.config import Bench, Move, Scenario
-from hil.control.feasibility import FastestTf, NominalLoop, bound_of, fastest_feasible_tf, nominal_move
+from hil.control.feasibility import (
+    MAX_BOUND_RATIO,
+    FastestTf,
+    NominalLoop,
+    bound_of,
+    fastest_feasible_tf,
+    nominal_move,
+)
 from hil.control.optimum import optimal_move
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, TraceBuffer
@@ -135,14 +142,19 @@ def analyse_move(
         "tf_ratio_to_bound": m.tf / bound.time_s if bound else None,
         "min_feasible_tf_s": fastest.tf_s if fastest else None,
         "min_feasible_tf_resolution_s": fastest.resolution_s if fastest else None,
-        "min_feasible_tf_method": (
-            fastest.method
-            if fastest
-            else None
-            if design.scan
-            else f"not scanned: {design.name} solves an equation each period (a scan would take minutes)"
-        ),
+        "min_feasible_tf_method": _fastest_method(design, bound, fastest),
     }
+
+
+def _fastest_method(design: NominalLoop, bound: Any, fastest: FastestTf | None) -> str | None:
+    """How the fastest feasible t_f was found, or why there is none."""
+    if fastest is not None:
+        return fastest.method
+    if bound is None:
+        return None
+    if not design.scan:
+        return f"not scanned: {design.name} solves an equation each period (a scan would take minutes)"
+    return f"none feasible for {design.name} up to {MAX_BOUND_RATIO:g} x the physical bound"
 
 
 #: Fastest feasible t_f found in this process, by everything it depends on (a sweep's cells
