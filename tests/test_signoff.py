@@ -341,7 +341,8 @@ def test_a_report_target_that_cannot_be_written_is_refused(tmp_path, bench):
 
 
 def test_suite_junit_has_requirements_dut_station_and_measurements_per_case(tmp_path):
-    bench = (ROOT / "bench.toml").read_text() + (
+    # The packaged bench with its own [dut] and [station] (its last tables) replaced.
+    bench = (ROOT / "bench.toml").read_text().split("\n[dut]")[0] + (
         '\n[dut]\nname = "width actuator"\nserial = "SN-1"\nfirmware = "1.2.3"\n'
         '[station]\nname = "bench-3"\n[[station.instruments]]\nname = "DMM"\nmodel = "34465A"\n'
         'serial = "MY123"\n'
