@@ -57,6 +57,7 @@ def test_the_trace_mf4_is_the_trace_with_units_and_its_inputs(sim_run: Path) -> 
         assert attached[name] == (sim_run / name).read_text()
 
 
+@pytest.mark.realtime
 def test_a_can_run_logs_its_frames_as_asam_bus_logging(tmp_path: Path) -> None:
     out = hil_run(tmp_path, "--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4")
     asc = list(can.LogReader(str(out / "can.asc")))

@@ -16,10 +16,16 @@ import pytest
 from helpers import run_hil
 
 CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
-#: CI installs Chromium (.ci/run); elsewhere a machine without one skips these.
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None and not os.environ.get("CI"), reason="no headless Chromium (apt-get install chromium)"
-)
+#: CI installs Chromium (.ci/run); elsewhere a machine without one skips these. Chromium runs
+#: several processes: beside the real-time tests it would be their CPU hog (a CAN run stalled
+#: 166 ms), so these run in their worker, one after another (conftest.py).
+pytestmark = [
+    pytest.mark.skipif(
+        CHROMIUM is None and not os.environ.get("CI"),
+        reason="no headless Chromium (apt-get install chromium)",
+    ),
+    pytest.mark.xdist_group("realtime"),
+]
 #: As the probe of this machine starts it: no sandbox (root), no network beyond the file.
 FLAGS = (
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
