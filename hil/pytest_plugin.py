@@ -265,12 +265,10 @@ def _run(
 
 def _record(node: pytest.Item, metrics: dict[str, Any], folder: Path) -> None:
     """The run's verdict, requirements, DUT and measurements as the test's properties."""
-    from hil.bench.suite import CaseResult, case_properties
+    from hil.bench.suite import run_properties
 
-    case = CaseResult(
-        metrics.get("scenario", ""), "", bool(metrics.get("passed")), [], 0.0, Path(), metrics=metrics
-    )
-    for name, value in case_properties(case):
+    description = (metrics.get("provenance") or {}).get("description", "")
+    for name, value in run_properties(metrics, str(metrics.get("verdict", "FAIL")), description):
         node.user_properties.append((name, value))
     node.user_properties.append(("run_folder", str(folder)))
 

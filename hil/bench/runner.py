@@ -585,7 +585,7 @@ def run_metrics(
         metrics["command_noise_v"], metrics["max_abs_command_true_state_v"] = noise, peak
     measured = evaluate_criteria(scenario, trace, result, parts.events, parts.injected, parts.has_truth)
     if scenario.assessments:
-        view = RunView.of(trace.columns(), "A" if scenario.bench.drive.interface == "current" else "V")
+        view = RunView.of(trace.columns(), scenario.bench.command_unit)
         measured += evaluate_assessments(scenario.assessments, view)
     metrics["measurements"] = [m.as_dict() for m in measured]
     metrics["verdict"] = verdict(metrics["measurements"])
@@ -641,7 +641,7 @@ def write_mf4(out: Path, scenario: Scenario, trace: TraceBuffer) -> None:
     that cannot be written is a trace error (the metrics are kept)."""
     from hil.data.mf4 import can_log_to_mf4, write_trace_mf4
 
-    unit = "A" if scenario.bench.drive.interface == "current" else "V"
+    unit = scenario.bench.command_unit
     inputs = {
         n: (out / n).read_text()
         for n in ("bench.resolved.toml", "scenario.resolved.toml")

@@ -71,18 +71,22 @@ def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
 
 
 def case_properties(r: CaseResult) -> list[tuple[str, str]]:
-    """A case's ``<properties>``: what Xray's and TestRail's JUnit importers read
-    (``requirements``, comma-separated; ``test_description``), the verdict, the DUT, station and
-    operator records, and each measurement as ``measurement:NAME`` = ``value unit (OUTCOME)``."""
-    m = r.metrics
+    """A case's ``<properties>`` (:func:`run_properties` of its run)."""
+    return run_properties(r.metrics, r.verdict, r.description)
+
+
+def run_properties(m: dict[str, Any], verdict: str, description: str) -> list[tuple[str, str]]:
+    """A run's JUnit properties: what Xray's and TestRail's importers read (``requirements``,
+    comma-separated; ``test_description``), the verdict, the DUT, station and operator records,
+    and each measurement as ``measurement:NAME`` = ``value unit (OUTCOME; limit ...)``."""
     measured = m.get("measurements", [])
     reqs = list(dict.fromkeys(req for x in measured for req in x.get("requirements", [])))
     prov = m.get("provenance", {})
-    props = [("verdict", r.verdict)]
+    props = [("verdict", verdict)]
     if reqs:
         props.append(("requirements", ",".join(reqs)))
-    if r.description:
-        props.append(("test_description", r.description))
+    if description:
+        props.append(("test_description", description))
     for key, value in (prov.get("dut") or {}).items():
         if value:
             props.append((f"dut_{key}", str(value)))

@@ -373,6 +373,11 @@ class Bench:
     station: StationConfig = field(default_factory=StationConfig)
 
     @property
+    def command_unit(self) -> str:
+        """The unit of the command ``u``: V, or A where the drive closes its own current loop."""
+        return "A" if self.drive.interface == "current" else "V"
+
+    @property
     def simulated_plant(self) -> PlantParams:
         """The parameters of the simulated actuator (``[plant]`` unless overridden)."""
         return self.true_plant or self.plant

@@ -69,7 +69,7 @@ def evaluate_criteria(
     t, u = col["t"], col["u"]
     pos = col["x"] if has_truth else col["x_meas"]
     cur = col["i"] if has_truth else col["i_meas"]
-    command_unit = "A" if scenario.bench.drive.interface == "current" else "V"
+    command_unit = scenario.bench.command_unit
     first_fault = events[0].t if events else math.inf
     expects_fault = c.fault_detected is not None
     ended = result.reason == "completed" or (expects_fault and result.reason.startswith("safe stop"))
@@ -124,34 +124,19 @@ def evaluate_criteria(
         own = [(n, m) for n, m in judged if not any(abs(p.t - m.t_end) <= half for p in c.positions)]
         if own:
             checks.append(_arrival(scenario, own, t, pos))
-    if c.peak_current_max is not None:
-        k = int(np.nanargmax(np.abs(cur))) if np.isfinite(cur).any() else 0
-        checks.append(
-            Measurement(
-                "peak current",
-                float(np.nanmax(np.abs(cur))) if np.isfinite(cur).any() else math.nan,
-                "A",
-                high=c.peak_current_max,
-                reporting=rep.get("peak_current_max", Reporting()),
-                source="criteria.peak_current_max",
-                signal="current",
-                at_s=float(t[k]),
-            )
-        )
-    if c.peak_voltage_max is not None:
-        k = int(np.nanargmax(np.abs(u)))
-        checks.append(
-            Measurement(
-                "peak voltage" if command_unit == "V" else "peak current set-point",
-                float(np.abs(u[k])),
-                command_unit,
-                high=c.peak_voltage_max,
-                reporting=rep.get("peak_voltage_max", Reporting()),
-                source="criteria.peak_voltage_max",
-                signal="u",
-                at_s=float(t[k]),
-            )
-        )
+    for key, name, values, unit, signal in (
+        ("peak_current_max", "peak current", cur, "A", "current"),
+        (
+            "peak_voltage_max",
+            "peak voltage" if command_unit == "V" else "peak current set-point",
+            u,
+            command_unit,
+            "u",
+        ),
+    ):
+        limit = getattr(c, key)
+        if limit is not None:
+            checks.append(_peak(name, values, unit, limit, key, rep.get(key, Reporting()), signal, t))
     if c.no_overrun:
         checks.append(
             Measurement(
@@ -243,6 +228,32 @@ def evaluate_criteria(
             )
         )
     return checks
+
+
+def _peak(
+    name: str,
+    values: np.ndarray,
+    unit: str,
+    limit: float,
+    key: str,
+    reporting: Reporting,
+    signal: str,
+    t: np.ndarray,
+) -> Measurement:
+    """The largest ``|values|`` against ``limit`` (criterion ``key``), where it was."""
+    magnitude = np.abs(values)
+    known = np.isfinite(magnitude).any()
+    k = int(np.nanargmax(magnitude)) if known else 0
+    return Measurement(
+        name,
+        float(magnitude[k]) if known else math.nan,
+        unit,
+        high=limit,
+        reporting=reporting,
+        source=f"criteria.{key}",
+        signal=signal,
+        at_s=float(t[k]),
+    )
 
 
 def _arrival(
