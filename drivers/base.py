@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
 from drivers.registry import Registry
 
 if TYPE_CHECKING:
-    from drivers.can_protocol import CanConfig
-    from drivers.cia402 import Cia402Config
+    from drivers.can_config import CanConfig
+    from drivers.cia402_config import Cia402Config
     from drivers.current_loop import DriveConfig
     from drivers.plant import Limits, PlantParams
     from drivers.simulated import SensorConfig
@@ -384,5 +384,10 @@ class DriveKind:
     uses_bus: bool = False
 
 
-#: Drive backends by ``--drive`` name, found in the modules of ``drivers``.
-DRIVES: Registry[DriveKind] = Registry("drive", discover=("drivers",))
+#: Drive backends by ``--drive`` name, found in the modules of ``drivers``; the built-in ones'
+#: modules are named, so that ``--drive sim`` imports neither python-can nor canopen.
+DRIVES: Registry[DriveKind] = Registry(
+    "drive",
+    discover=("drivers",),
+    where={"sim": "drivers.simulated", "can": "drivers.can_drive", "cia402": "drivers.cia402"},
+)

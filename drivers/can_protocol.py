@@ -19,7 +19,6 @@ the frame it rejected, so one lost frame costs one frame, not the link.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import socket
 import threading
@@ -31,26 +30,21 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Protocol, cast
+from typing import Any, Protocol, cast
 
 import can
 import cantools
 import cantools.database
 import numpy as np
-from pydantic import BeforeValidator, Field
 
 from drivers.base import Fault
-from drivers.signal_map import MapError, MessageMap, SignalMap, load_signal_map, resolve_map
-from drivers.units import FORBID_EXTRA, FieldError, count, quantity
+from drivers.can_config import CanConfig, split_bus_spec
+from drivers.map_files import MapError, resolve_map
+from drivers.signal_map import MessageMap, SignalMap, load_signal_map
 
 #: The two parts of a drive's protocol.
 COMMAND = "command"
 STATUS = "status"
-
-
-def _options(value: Any) -> Any:
-    """``[can.options]`` as a table, kept as sorted pairs (hashable, in a frozen dataclass)."""
-    return tuple(sorted(value.items())) if isinstance(value, dict) else value
 
 
 def dbc_path() -> Path:
@@ -83,7 +77,7 @@ def node_database(config: CanConfig) -> cantools.database.can.Database:
 def signal_map_of(config: CanConfig) -> SignalMap:
     """The signal map ``config`` names (parsed once per file).
 
-    :raises drivers.signal_map.MapError: the map or its DBC cannot be used.
+    :raises drivers.map_files.MapError: the map or its DBC cannot be used.
     """
     return _map_named(_map_key(config))
 
@@ -99,83 +93,9 @@ def _map_key(config: CanConfig) -> str:
     return config.map
 
 
-@dataclass(frozen=True, slots=True)
-class CanConfig:
-    """``[can]`` of ``bench.toml``.
-
-    Attributes
-    ----------
-    bus : str
-        ``INTERFACE:CHANNEL``, split at the first colon (``virtual:bench``,
-        ``remote:ws://127.0.0.1:54701/``, ``socketcan:vcan0``).
-    options : tuple of (str, value)
-        Further python-can arguments (``[can.options]``: ``bitrate``, ...).
-    node_id : int
-        The drive's node: added to both base IDs (the ``actuator`` map), or its J1939
-        source address (a ``j1939`` map; up to 253).
-    command_base_id, status_base_id : int
-        Arbitration IDs before the node ID.
-    status_period : float
-        The drive's status period (s).
-    watchdog_timeout : float
-        Drive side: no valid command for this long -> 0 V, brake, fault (s).
-    status_timeout : float
-        Bench side: no fresh status for this long stops the run (s).
-    bitrate : int
-        For the bus-load figure (bit/s).
-    map : str
-        The signal map: a packaged one (``actuator``, ``spreader-ecu``), a map file (a bench
-        file's relative path is resolved beside it), or an inline ``[can.map]`` table, which
-        the bench resolves to :func:`drivers.signal_map.inline_map_name`.
-    """
-
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-
-    bus: Annotated[str, Field(strict=True)] = "virtual:bench"
-    options: Annotated[tuple[tuple[str, Any], ...], BeforeValidator(_options)] = ()
-    node_id: Annotated[int, count(ge=1, le=253)] = 1
-    command_base_id: Annotated[int, count(le=0x7FF)] = 0x200
-    status_base_id: Annotated[int, count(le=0x7FF)] = 0x180
-    status_period: Annotated[float, quantity("s", gt=0, le=1.0)] = 1e-3
-    watchdog_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
-    status_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
-    bitrate: Annotated[int, count(ge=10_000, le=8_000_000)] = 500_000
-    # A name or file, or (as a bench file gives it, before the bench resolves it) a table.
-    map: Annotated[str, Field(strict=True, min_length=1)] | dict[str, Any] = "actuator"
-
-    def __post_init__(self) -> None:
-        try:
-            parse_bus_spec(self.bus)
-        except ValueError as exc:
-            raise FieldError("bus", str(exc)) from None
-        bases = (("command_base_id", self.command_base_id), ("status_base_id", self.status_base_id))
-        for key, can_id in bases:
-            if can_id + self.node_id > 0x7FF:
-                raise FieldError(key, f"ID {can_id + self.node_id:#x} (base + node_id) exceeds 11 bits")
-        if self.command_base_id == self.status_base_id:
-            raise FieldError("status_base_id", "command and status frames need different IDs")
-
-    @property
-    def command_id(self) -> int:
-        """The command frame's ID on the bus (the map's rule: base + node, the DBC's, J1939)."""
-        return signal_map_of(self).frame_id("command", self.node_id, self.command_base_id)
-
-    @property
-    def status_id(self) -> int:
-        """The status frame's ID on the bus."""
-        return signal_map_of(self).frame_id("status", self.node_id, self.status_base_id)
-
-    def with_bus(self, bus: str | None) -> CanConfig:
-        return self if bus is None else dataclasses.replace(self, bus=bus)
-
-
 def parse_bus_spec(spec: str) -> tuple[str, str]:
-    """``INTERFACE:CHANNEL`` -> ``(interface, channel)``, split at the first colon."""
-    interface, sep, channel = spec.partition(":")
-    if not sep or not interface or not channel:
-        raise ValueError(
-            f"bus {spec!r} is not INTERFACE:CHANNEL (e.g. virtual:bench, remote:ws://127.0.0.1:54701/)"
-        )
+    """``INTERFACE:CHANNEL`` -> ``(interface, channel)``, of an interface python-can knows."""
+    interface, channel = split_bus_spec(spec)
     if interface not in can.VALID_INTERFACES:
         raise ValueError(f"bus {spec!r}: unknown python-can interface {interface!r}")
     return interface, channel
@@ -189,7 +109,10 @@ def open_bus(config: CanConfig, **extra: Any) -> can.BusABC:
     server would stamp it as it relays it, perhaps a stall later, so its bus keeps the stamp
     the sender gave (:func:`send_frame`).
     """
-    interface, channel = parse_bus_spec(config.bus)
+    try:
+        interface, channel = parse_bus_spec(config.bus)
+    except ValueError as exc:
+        raise can.CanError(str(exc)) from None
     kwargs = {**dict(config.options), **extra}
     if interface == "virtual":
         kwargs.setdefault("preserve_timestamps", False)

@@ -40,17 +40,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Any
 
 import can
 import canopen
 from canopen.objectdictionary import ODVariable
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-from pydantic import Field
 
 from drivers import state402
 from drivers.base import (
@@ -78,8 +75,8 @@ from drivers.can_protocol import (
     send_frame,
     serving,
 )
+from drivers.cia402_config import Cia402Config, eds_path
 from drivers.current_loop import DriveConfig
-from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 
 #: Modes of operation (6060): cyclic synchronous torque.
 CST = 10
@@ -87,24 +84,12 @@ CST = 10
 ABORT_ACTIONS = {"none": 0, "fault": 1, "disable-voltage": 2, "quick-stop": 3}
 #: EMCY error code classes (CiA 301 table 21) -> the bench's fault bits.
 EMCY_CLASSES = {0x2: Fault.OVERCURRENT, 0x3: Fault.UNDERVOLTAGE, 0x8: Fault.WATCHDOG}
-#: The packaged EDS files by name.
-PACKAGED_EDS = ("hil-actuator",)
 #: The mapping the bench writes: (PDO, objects); optional objects are mapped where they fit.
 RPDO_OBJECTS = (0x6040, 0x6071)
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6078)
 TPDO2_OBJECTS = (0x606C, 0x6077, 0x6061)
 #: struct formats of the CiA 301 data types a PDO may map whole (BOOLEAN, INTEGER8-32, UNSIGNED8-32).
 PDO_STRUCT = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x1: "?"}
-
-
-def eds_path(name: str, beside: Path | None = None) -> Path:
-    """A packaged EDS (``hil-actuator``) or a file (relative to ``beside``, a bench file's folder)."""
-    if name in PACKAGED_EDS:
-        return Path(str(resources.files("drivers").joinpath(f"eds/{name}.eds")))
-    path = Path(name)
-    if not path.is_absolute() and beside is not None:
-        path = beside / path
-    return path
 
 
 def load_eds(path: Path, node_id: int) -> canopen.ObjectDictionary:
@@ -131,54 +116,6 @@ def load_eds(path: Path, node_id: int) -> canopen.ObjectDictionary:
         if not isinstance(obj, ODVariable) or int(obj.data_type or 0) not in PDO_STRUCT:
             raise ValueError(f"{path}: {index:04X} is not a numeric variable")
     return od
-
-
-@dataclass(frozen=True, slots=True)
-class Cia402Config:
-    """``[cia402]``: a CiA 402 drive on CANopen (the node ID is ``[can] node_id``).
-
-    Attributes
-    ----------
-    eds : str
-        The drive's EDS or DCF: a packaged one (``hil-actuator``, the emulator's) or a file (a
-        bench file's relative path is resolved beside it).
-    counts_per_metre : float
-        Position counts (6064) per metre of stroke; velocity (606C) is counts per second.
-    bench_node_id : int
-        The bench's own node ID, for its heartbeat (the drive consumes it in 1016).
-    heartbeat_period : float
-        Heartbeat period of drive (1017) and bench (s).
-    heartbeat_timeout : float
-        A heartbeat missing this long is lost, each way (s).
-    boot_timeout : float
-        The wait for the boot-up message after the reset (s).
-    sdo_timeout : float
-        The wait for each SDO response (s).
-    state_timeout : float
-        The wait for each state of the start-up and stop (NMT, 6061, the statusword) (s).
-    abort_action : {"none", "fault", "disable-voltage", "quick-stop"}
-        What the drive does when the bench's heartbeat is lost (6007).
-    reset_fault : bool
-        A drive found in FAULT at start-up is reset (controlword bit 7); otherwise start-up
-        stops there: a fault is reset only when asked for.
-    """
-
-    __pydantic_config__: ClassVar = FORBID_EXTRA
-
-    eds: Annotated[str, Field(strict=True, min_length=1)] = "hil-actuator"
-    counts_per_metre: Annotated[float, quantity("1/m", gt=0, le=1e12)] = 1e6
-    bench_node_id: Annotated[int, count(ge=1, le=127)] = 127
-    heartbeat_period: Annotated[float, quantity("s", ge=0.001, le=10.0)] = 0.05
-    heartbeat_timeout: Annotated[float, quantity("s", ge=0.002, le=60.0)] = 0.25
-    boot_timeout: Annotated[float, quantity("s", gt=0, le=60.0)] = 2.0
-    sdo_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.5
-    state_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.5
-    abort_action: Literal["none", "fault", "disable-voltage", "quick-stop"] = "quick-stop"
-    reset_fault: Annotated[bool, Field(strict=True)] = False
-
-    def __post_init__(self) -> None:
-        if self.heartbeat_timeout <= self.heartbeat_period:
-            raise FieldError("heartbeat_timeout", "must be longer than heartbeat_period")
 
 
 class StartupError(DriveError):

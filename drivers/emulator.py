@@ -56,7 +56,7 @@ class DriveEmulator:
 
     Raises
     ------
-    drivers.signal_map.MapError
+    drivers.map_files.MapError
         The signal map's signals are too narrow for the actuator's limits.
     """
 

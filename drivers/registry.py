@@ -23,7 +23,7 @@ import importlib.metadata
 import pkgutil
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 
@@ -70,13 +70,23 @@ class Registry(Generic[T]):
     entry_point_group : str or None
         Entry-point group of third-party implementations (default ``hil.<kind>``, spaces as
         underscores).
+    where : dict of str to str
+        The module that registers a name, where it is known (as python-can's ``BACKENDS``): a
+        lookup of that name imports that one module, not every module of ``discover``; a
+        command's start-up then does not pay for the implementations it does not use
+        (python-can, canopen, numba). A name not listed is found by discovery.
     """
 
     def __init__(
-        self, kind: str, discover: tuple[str, ...] = (), entry_point_group: str | None = None
+        self,
+        kind: str,
+        discover: tuple[str, ...] = (),
+        entry_point_group: str | None = None,
+        where: dict[str, str] | None = None,
     ) -> None:
         self.kind = kind
         self._discover = discover
+        self.where = dict(where or {})
         self._group = entry_point_group or "hil." + kind.replace(" ", "_")
         self._entries: dict[str, Entry[T]] = {}
         self._loaded = False
@@ -117,6 +127,17 @@ class Registry(Generic[T]):
         for point in importlib.metadata.entry_points(group=self._group):
             point.load()
 
+    def _find(self, name: str) -> Entry[T] | None:
+        """The entry of ``name``: from its module in :attr:`where`, else by discovery."""
+        entry = self._entries.get(name)
+        if entry is None and name in self.where:
+            importlib.import_module(self.where[name])
+            entry = self._entries.get(name)
+        if entry is None:
+            self._load()
+            entry = self._entries.get(name)
+        return entry
+
     def get(self, name: str) -> T:
         """The factory registered as ``name``.
 
@@ -125,8 +146,7 @@ class Registry(Generic[T]):
         UnknownNameError
             With the known names and the closest one.
         """
-        self._load()
-        entry = self._entries.get(name)
+        entry = self._find(name)
         if entry is None:
             close = difflib.get_close_matches(name, self._entries, n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else ""
@@ -161,5 +181,14 @@ class Registry(Generic[T]):
         return iter(tuple(self._entries.values()))
 
     def __contains__(self, name: object) -> bool:
-        self._load()
-        return name in self._entries
+        return isinstance(name, str) and self._find(name) is not None
+
+
+def registry_at(location: str) -> Registry[Any]:
+    """The registry at ``"module:NAME"``, imported now: for those who name a registry before
+    they need it (the command line's choices, ``hil list``)."""
+    module, _, name = location.partition(":")
+    found = getattr(importlib.import_module(module), name)
+    if not isinstance(found, Registry):
+        raise TypeError(f"{location} is not a registry")
+    return found

@@ -42,7 +42,6 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
-from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -52,12 +51,8 @@ import cantools.database
 import cantools.j1939
 
 from drivers.base import Fault
+from drivers.map_files import BESIDE, INLINE, MapError
 from drivers.registry import Registry
-
-
-class MapError(ValueError):
-    """A signal map or its DBC that the bench cannot use (one line, the key named)."""
-
 
 # Checksums ----------------------------------------------------------------------------------
 
@@ -409,39 +404,6 @@ def signal_range(message: cantools.database.can.Message, name: str) -> tuple[flo
 # Loading -------------------------------------------------------------------------------------
 
 
-def maps_dir() -> Path:
-    """Where the packaged maps are."""
-    return Path(str(resources.files("drivers").joinpath("maps")))
-
-
-def map_names() -> list[str]:
-    """The packaged maps' names."""
-    return sorted(p.stem for p in maps_dir().glob("*.toml"))
-
-
-def resolve_map(name_or_path: str, beside: Path | None = None) -> Path | str:
-    """A packaged map by name (``actuator``), a map file (relative to ``beside``) or an inline
-    map's name (:func:`inline_map_name`, returned as it is).
-
-    Raises
-    ------
-    MapError
-        None of those.
-    """
-    if name_or_path.startswith(INLINE):
-        return name_or_path
-    if name_or_path in map_names():
-        return maps_dir() / f"{name_or_path}.toml"
-    path = Path(name_or_path)
-    if not path.is_absolute() and beside is not None:
-        path = beside / path
-    if not path.is_file():
-        raise MapError(
-            f"map {name_or_path!r}: not a packaged map ({', '.join(map_names())}) nor a file ({path})"
-        )
-    return path
-
-
 COMMAND_KEYS = ("message", "voltage", "current", "enable", "clear_faults", "counter", "checksum", "constants")
 STATUS_KEYS = (
     "message", "position", "current", "enabled", "state", "fault_code", "faults", "counter",
@@ -464,36 +426,13 @@ def load_signal_map(path: Path | str) -> SignalMap:
             path = Path(path)
         else:
             doc = json.loads(path[len(INLINE) :])
-            return parse_signal_map(doc, "[can.map]", Path(doc.pop(_BESIDE)), "inline")
+            return parse_signal_map(doc, "[can.map]", Path(doc.pop(BESIDE)), "inline")
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise MapError(f"{path}: not a readable map file: {exc}") from None
     return parse_signal_map(doc, str(path), path.parent, path.stem)
-
-
-#: How an inline ``[can.map]`` table of a bench file is named (a string keeps ``[can]``
-#: hashable and the same in every process that reads the bench): this prefix, then the table
-#: as JSON, with the folder its ``dbc`` is relative to.
-INLINE = "inline:"
-_BESIDE = "__beside__"
-
-
-def inline_map_name(table: dict[str, Any], beside: Path) -> str:
-    """The name of an inline ``[can.map]`` table whose ``dbc`` is relative to ``beside``."""
-    return INLINE + json.dumps({**table, _BESIDE: str(beside.resolve())}, sort_keys=True)
-
-
-def inline_map_table(name: str) -> dict[str, Any] | None:
-    """The table of an inline map name (its ``dbc`` made absolute), else ``None``."""
-    if not name.startswith(INLINE):
-        return None
-    doc = json.loads(name[len(INLINE) :])
-    beside = Path(doc.pop(_BESIDE))
-    if isinstance(doc.get("dbc"), str):
-        doc["dbc"] = str(beside / doc["dbc"])
-    return dict(doc)
 
 
 def parse_signal_map(doc: dict[str, Any], where: str, beside: Path, name: str) -> SignalMap:

@@ -64,6 +64,9 @@ class EstimatorSetup:
         Plant sub-steps around events (for a model that integrates the full plant).
     truth : TrueStateSource or None
         The simulated drive's true state, where there is one.
+    realtime : bool
+        The loop runs on the wall clock: what the estimator may need later is loaded now,
+        never inside a period.
     """
 
     params: PlantParams
@@ -75,6 +78,7 @@ class EstimatorSetup:
     r: float
     substeps: int = 20
     truth: TrueStateSource | None = None
+    realtime: bool = False
 
 
 class BatchEstimator(Protocol):

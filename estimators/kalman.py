@@ -16,11 +16,12 @@ from __future__ import annotations
 import copy
 import functools
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from drivers.base import ANY_INTERFACE
+from drivers.cache import cached
 from drivers.plant import (
     Limits,
     PlantIntegrator,
@@ -29,6 +30,9 @@ from drivers.plant import (
     zoh_matrices,
 )
 from estimators.base import BATCH_ESTIMATORS, ESTIMATORS, BatchTruth, EstimatorSetup
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
 
 
 def process_noise(intensity: tuple[float, float, float], dt: float) -> np.ndarray:
@@ -68,21 +72,23 @@ class LinearKF:
         r: float,
     ) -> None:
         Ad, Bd, Ed = zoh_matrices(params, dt)
-        kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=2)
-        kf.x = np.asarray(x0, dtype=float).reshape(3, 1)
-        kf.F = Ad
-        kf.B = np.column_stack([Bd, Ed])  # inputs: voltage (V), friction acceleration (m/s^2)
-        kf.H = np.array([[1.0, 0.0, 0.0]])
-        kf.P = np.diag(P0)
-        kf.Q = process_noise(q, dt)
-        kf.R = np.array([[r]])
-        self.filter = kf
+        self._matrices = (Ad, np.column_stack([Bd, Ed]), np.diag(P0), process_noise(q, dt), np.array([[r]]))
+        self._x0 = np.asarray(x0, dtype=float).reshape(3, 1)
+        self._filter: KalmanFilter | None = None
         self.params = params
         self._F = tuple(tuple(row) for row in Ad.tolist())
         self._B = tuple(zip(Bd.tolist(), Ed.tolist(), strict=True))
-        self._x: tuple[float, ...] = tuple(kf.x[:, 0].tolist())
+        self._x: tuple[float, ...] = tuple(self._x0[:, 0].tolist())
         self._u = np.zeros((2, 1))
-        self._schedule, self._priors = self._gain_schedule()
+        # The schedule depends on the matrices only: computed once (drivers.cache), and a run
+        # that reads it imports filterpy only if its full filter must take over.
+        inputs = (
+            "kf gain schedule",
+            *(m.tobytes() for m in self._matrices),
+            self.steady_tol,
+            self.max_schedule,
+        )
+        self._schedule, self._priors = cached("estimators", inputs, self._gain_schedule)
         self._gain = self._schedule[0]
         self._n = 0  # updates so far
         self._since_update = 1  # predictions since the last update; the schedule starts with one
@@ -92,6 +98,21 @@ class LinearKF:
         self.steady_after: int | None = None
         self._braked = False
         self._decay = math.exp(-params.R * dt / params.L)  # the current's, over one period
+
+    @property
+    def filter(self) -> KalmanFilter:
+        """filterpy's filter of this design at the initial state (built, and filterpy imported,
+        when first asked for)."""
+        if self._filter is None:
+            from filterpy.kalman import KalmanFilter
+
+            kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=2)
+            kf.x = self._x0.copy()
+            # inputs: voltage (V), friction acceleration (m/s^2)
+            kf.F, kf.B, kf.P, kf.Q, kf.R = (m.copy() for m in self._matrices)
+            kf.H = np.array([[1.0, 0.0, 0.0]])
+            self._filter = kf
+        return self._filter
 
     def _gain_schedule(self) -> tuple[list[tuple[float, float, float]], list[np.ndarray]]:
         """Gains ``K_n`` and priors ``P_n^-`` (after update n and one prediction) until the gain
@@ -225,6 +246,8 @@ class NonlinearUKF:
         r: float,
         substeps: int = 20,
     ) -> None:
+        from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
         self._plant = PlantIntegrator(params, limits, dt, substeps)
         points = MerweScaledSigmaPoints(3, alpha=0.1, beta=2.0, kappa=0.0)
         ukf = UnscentedKalmanFilter(dim_x=3, dim_z=1, dt=dt, hx=self._hx, fx=self._fx, points=points)
@@ -271,8 +294,12 @@ class NonlinearUKF:
     "kf", "linear Kalman filter (filterpy) on the exact ZOH model, friction as a known input", ANY_INTERFACE
 )
 def linear_kf(setup: EstimatorSetup) -> LinearKF:
-    """The linear KF on the setup's plant."""
-    return LinearKF(setup.params, setup.dt, setup.x0, setup.P0, setup.q, setup.r)
+    """The linear KF on the setup's plant (in real time with filterpy's filter built now: a
+    hand-over to it must not import filterpy inside a period)."""
+    kf = LinearKF(setup.params, setup.dt, setup.x0, setup.P0, setup.q, setup.r)
+    if setup.realtime:
+        kf.filter  # noqa: B018 - built for its side effect
+    return kf
 
 
 @ESTIMATORS.register(

@@ -7,11 +7,27 @@ import pytest
 # One BLAS thread, as in the control process.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# The analysis cache (drivers.cache) of this session only, shared by its workers and the
+# ``hil`` processes they start (set before xdist starts them): a session begins empty, so the
+# analysis is computed by the session's first run of each move and checked like any other.
+_OWN_CACHE = "HIL_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    import tempfile
 
-from helpers import BENCH_FILE
+    os.environ["HIL_CACHE_DIR"] = tempfile.mkdtemp(prefix="hil-test-cache-")
+
+from helpers import BENCH_FILE  # noqa: E402  (after the environment it reads)
 
 #: pytest's own fixture for testing a plugin in a pytest of its own (hil's, tests/test_pytest_plugin.py).
 pytest_plugins = ["pytester"]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The session's analysis cache goes with the session (removed by the controller, not a worker)."""
+    if _OWN_CACHE and not hasattr(config, "workerinput"):
+        import shutil
+
+        shutil.rmtree(os.environ["HIL_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.fixture

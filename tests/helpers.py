@@ -33,10 +33,14 @@ tf = 1.5
 """
 
 
-def run_hil(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    """``hil ...`` run to its end in its own OS process, its output captured."""
+def run_hil(
+    *args: str, cwd: Path, timeout: float = 120, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    """``hil ...`` run to its end in its own OS process, its output captured (``env``: over
+    :data:`HIL_ENV`)."""
+    environment = {**HIL_ENV, **(env or {})}
     return subprocess.run(
-        [*HIL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=HIL_ENV
+        [*HIL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=environment
     )
 
 

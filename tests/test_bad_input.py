@@ -77,7 +77,7 @@ def test_a_misspelt_scenario_table_is_refused(tmp_path):
 
 def test_perf_with_a_bad_local_bench_is_one_line(tmp_path):
     (tmp_path / "bench.toml").write_text("[plant]\nM = -1.0\n")
-    r = hil("perf", "--seconds", "0.1", "--repeats", "10", "--runs", "1", cwd=tmp_path)
+    r = hil("perf", "--seconds", "0.1", "--repeats", "10", "--runs", "1", "--starts", "1", cwd=tmp_path)
     assert r.returncode == 2 and "plant.M: must be positive" in r.stderr and "Traceback" not in r.stderr
 
 

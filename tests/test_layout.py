@@ -137,3 +137,21 @@ def test_tests_run_against_the_installed_package() -> None:
         assert (location / "default_bench.toml").is_file()
     assert (location / "py.typed").is_file()
     assert (Path(drivers.__file__).parent / "actuator.dbc").is_file()
+
+
+def test_every_command_is_listed_where_the_group_finds_it() -> None:
+    """The group imports a command's module when the command is asked for: every command the
+    CLI's modules define is in ``COMMAND_MODULES``, under the module that defines it."""
+    import importlib
+    import pkgutil
+
+    import hil.cli
+    from hil.cli.options import COMMAND_MODULES, main
+
+    for info in pkgutil.iter_modules(hil.cli.__path__, "hil.cli."):
+        if info.name != "hil.cli.__main__":  # (it starts the CLI)
+            importlib.import_module(info.name)
+    defined = {
+        name: command.callback.__module__ for name, command in main.commands.items() if command.callback
+    }
+    assert defined == COMMAND_MODULES

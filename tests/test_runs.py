@@ -215,9 +215,16 @@ def test_realtime_run_counts_jitter(tmp_path):
 
 def test_perf_runs_every_benchmark_and_reports_it():
     """The benchmark command itself works (its figures are read by people, never asserted)."""
-    result = CliRunner().invoke(main, ["perf", "--seconds", "0.2", "--repeats", "60", "--runs", "1"])
+    quick = ["--seconds", "0.2", "--repeats", "60", "--runs", "1", "--starts", "1", "--batch", "1,2"]
+    result = CliRunner().invoke(main, ["perf", *quick, "--rounds", "1"])
     assert result.exit_code == 0, result.output
     for figure in (
+        "import baseline",
+        "hil run paper-tf2 (analysis cached)",
+        "the baseline",
+        "bare loop",
+        "batch N=2",
+        "protocol loop",
         "fast-sdre step",
         "classic sdre step",
         "fast-sdre + kf period",

@@ -23,7 +23,8 @@ from drivers.base import DriveTimeoutError, Fault
 from drivers.can_drive import CanDrive
 from drivers.can_protocol import CanConfig, Receiver, signal_map_of
 from drivers.emulator import DriveEmulator
-from drivers.signal_map import MapError, crc8_sae_j1850, load_signal_map, maps_dir
+from drivers.map_files import MapError, maps_dir
+from drivers.signal_map import crc8_sae_j1850, load_signal_map
 from hil.config import load_bench
 
 MAPS = maps_dir()

@@ -43,6 +43,48 @@ def _interleaved(
     return {name: _stats(s) for name, s in samples.items()}
 
 
+#: What a user waits for, process start to exit (``hil`` as ``python -m hil``), against the
+#: import baseline: the interpreter importing numpy, scipy.linalg and click.
+STARTUP_CASES: dict[str, tuple[str, ...]] = {
+    "import baseline": ("-c", "import numpy, scipy.linalg, click"),
+    "hil --version": ("-m", "hil", "--version"),
+    "hil list": ("-m", "hil", "list"),
+    "hil run --help": ("-m", "hil", "run", "--help"),
+    "hil run paper-tf2 (analysis cached)": ("-m", "hil", "run", "paper-tf2", "--force", "--out", "{out}"),
+    "hil run paper-tf2 (no cache)": ("-m", "hil", "run", "paper-tf2", "--force", "--out", "{out}"),
+}
+
+
+def startup_benchmark(rounds: int) -> dict[str, tuple[float, float]]:
+    """Each of :data:`STARTUP_CASES` ``rounds`` times, alternating (the machine's load then
+    falls on all alike): wall time from process start to exit, median and p99 (s). The cached
+    run reads the analysis from a cache of its own, filled by one run first; the other runs
+    with the cache off (``HIL_CACHE_DIR=""``)."""
+    import os
+    import subprocess
+    import sys
+
+    samples: dict[str, list[float]] = {name: [] for name in STARTUP_CASES}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "HIL_CACHE_DIR": str(Path(tmp) / "cache")}
+        env.pop("PYTHONPATH", None)
+
+        def start(name: str) -> float:
+            args = [a.replace("{out}", str(Path(tmp) / "run")) for a in STARTUP_CASES[name]]
+            cache = {"HIL_CACHE_DIR": ""} if "no cache" in name else {}
+            t0 = time.perf_counter()
+            subprocess.run(
+                [sys.executable, "-P", *args], env={**env, **cache}, cwd=tmp, check=True, capture_output=True
+            )
+            return time.perf_counter() - t0
+
+        start("hil run paper-tf2 (analysis cached)")  # fills the cache (and the OS's file cache)
+        for _ in range(rounds):
+            for name in STARTUP_CASES:
+                samples[name].append(start(name))
+    return {n: (float(np.median(s)), float(np.percentile(s, 99))) for n, s in samples.items()}
+
+
 def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]]:
     """Controller steps (fast vs classic SDRE) and the fast-SDRE + KF period, interleaved."""
     dt = bench.loop.dt
@@ -113,9 +155,12 @@ def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, floa
     return out
 
 
-def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dict[str, float]:
-    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive (with or without rerun)."""
+def realtime_benchmark(bench: Bench, seconds: float, record: bool = True, **loop: Any) -> dict[str, float]:
+    """A real-time 1 kHz run of fast-sdre + kf on the simulated drive (with or without rerun;
+    ``loop``: ``[loop]`` keys over the bench's, ``spin_s`` or ``priority``)."""
     from hil.config import Scenario
+
+    bench = bench.replace(loop=dataclasses.replace(bench.loop, **loop))
 
     scenario = Scenario(
         name="perf-realtime",
@@ -142,6 +187,38 @@ def realtime_benchmark(bench: Bench, seconds: float, record: bool = True) -> dic
         "controller_p99_us": steps["controller_p99"],
         "estimator_p99_us": steps["estimator_p99"],
         "step_p99_us": m["loop"]["step_p99_us"],
+        "fifo_and_mlock (1: applied)": float(
+            loop["scheduling"]["scheduler"] == "SCHED_FIFO" and loop["scheduling"]["memory_locked"]
+        ),
+    }
+
+
+def bare_loop_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
+    """The real-time clock alone for ``seconds``: sleep and spin to each tick, no work. What the
+    machine gives any 1 kHz loop; the run's loop is compared with it (overruns: ticks a period
+    or more late, as the loop counts them; jitter: lateness of the others)."""
+    from hil.bench.clock import RealTimeClock
+
+    dt = bench.loop.dt
+    clock = RealTimeClock(dt, bench.loop.spin_s)
+    clock.start()
+    lateness = np.empty(round(seconds / dt))
+    k = 0
+    overruns = 0
+    while k < len(lateness):
+        late = clock.wait_tick(k)
+        lateness[k] = late
+        if late >= dt:  # skipped to the latest due tick, as the loop does
+            overruns += 1
+            k += int(late / dt + 1e-9)
+        k += 1
+    on_time = lateness[lateness < dt] * 1e6
+    return {
+        "steps": float(len(lateness)),
+        "overruns": float(overruns),
+        "jitter_p50_us": float(np.percentile(on_time, 50)),
+        "jitter_p99_us": float(np.percentile(on_time, 99)),
+        "jitter_max_us": float(on_time.max()),
     }
 
 
@@ -198,9 +275,14 @@ def batch_benchmark(sizes: tuple[int, ...], rounds: int, protocol_runs: int = 3)
     return [{"case": name, **{k: float(np.median(v)) for k, v in row.items()}} for name, row in rows.items()]
 
 
-def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7) -> None:
+def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7, starts: int = 5) -> None:
     """Print every benchmark of ``hil perf``, measured side by side in this one run."""
     bench = load_bench()
+    click.echo(f"start-up, process start to exit, {starts} rounds alternating (median / p99, s):")
+    startup = startup_benchmark(starts)
+    base = startup["import baseline"][0]
+    for name, (med, p99) in startup.items():
+        click.echo(f"  {name:<38} {med:9.3f} / {p99:9.3f}   {med / base:5.1f}x the baseline")
     with threadpool_limits(limits=1):
         click.echo(f"micro-benchmarks, {repeats} samples each, interleaved (median / p99, us):")
         steps = step_benchmarks(bench, repeats)
@@ -215,11 +297,23 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
     click.echo(
         f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each (fast-sdre + kf, simulated drive):"
     )
-    with_rr = realtime_benchmark(bench, seconds, record=True)
-    without = realtime_benchmark(bench, seconds, record=False)
-    click.echo(f"  {'':<38} {'with rerun':>11} {'without':>11}")
-    for key in with_rr:
-        click.echo(f"  {key:<38} {with_rr[key]:11.2f} {without[key]:11.2f}")
+    spin_us = bench.loop.spin_s * 1e6
+    cases = {
+        "with rerun": realtime_benchmark(bench, seconds, record=True),
+        "without": realtime_benchmark(bench, seconds, record=False),
+        "no spin": realtime_benchmark(bench, seconds, record=True, spin_s=0.0),
+        "spin 1 ms": realtime_benchmark(bench, seconds, record=True, spin_s=min(1e-3, 0.9 * bench.loop.dt)),
+        "FIFO+mlock": realtime_benchmark(bench, seconds, record=True, priority=50),
+        "bare loop": bare_loop_benchmark(bench, seconds),
+    }
+    click.echo(f"  {'':<24}" + "".join(f"{name:>12}" for name in cases))
+    for key in cases["with rerun"]:
+        cells = "".join(f"{c[key]:12.2f}" if key in c else f"{'-':>12}" for c in cases.values())
+        click.echo(f"  {key:<24}{cells}")
+    click.echo(
+        f"  (spin: the busy-wait before each tick, {spin_us:g} us unless said; FIFO+mlock: SCHED_FIFO 50"
+        " and mlockall, where the OS allows; bare loop: the clock alone sleeping and spinning, no work)"
+    )
 
 
 #: The protocols ``hil perf --can`` runs side by side: a map of the ``can`` drive (its node)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import functools
 import math
 import shutil
 import time
@@ -28,8 +29,7 @@ from drivers.base import (
     Measurement,
     TrueStateSource,
 )
-from drivers.can_drive import CanDrive
-from drivers.can_protocol import bus_load
+from drivers.cache import cached
 from drivers.registry import Registry, UnknownNameError
 from drivers.simulated import SimulatedDrive
 from estimators.base import ESTIMATORS, Estimator, EstimatorSetup
@@ -59,7 +59,7 @@ from hil.data.measurements import FAIL, verdict
 from hil.data.metrics import compute_metrics
 from hil.data.outcome import LoopResult, SafetyEvent
 from hil.data.provenance import records, start_folder, write_resolved
-from hil.data.recording import RerunSink, check_viewer_url, log_events, log_series, open_recording
+from hil.data.recorder import Recorder, RecordingError, check_viewer_url
 from hil.data.trace import INDEX, CsvSink, TraceBuffer, TraceSink
 
 
@@ -112,7 +112,11 @@ class RunOutcome:
 
 
 def estimator_setup(
-    bench: Bench, truth: TrueStateSource | None, x0_measured: float, i0_measured: float | None = None
+    bench: Bench,
+    truth: TrueStateSource | None,
+    x0_measured: float,
+    i0_measured: float | None = None,
+    realtime: bool = False,
 ) -> EstimatorSetup:
     """What the run's estimator is built from: the bench's model and noise, its initial state
     from ``bench.toml`` or the first measurement: its position, at rest, and its current where
@@ -130,6 +134,7 @@ def estimator_setup(
         r=e.measurement_noise or max(s.noise_std**2 + s.resolution**2 / 12.0, 1e-14),
         substeps=bench.substeps,
         truth=truth,
+        realtime=realtime,
     )
 
 
@@ -139,6 +144,7 @@ def make_estimator(
     truth: TrueStateSource | None,
     x0_measured: float,
     i0_measured: float | None = None,
+    realtime: bool = False,
 ) -> Estimator:
     """Build the estimator registered as ``name`` (see :func:`estimator_setup`).
 
@@ -148,7 +154,7 @@ def make_estimator(
         An unknown name, or one the drive cannot serve (``none`` without a simulated drive).
     """
     try:
-        return ESTIMATORS.get(name)(estimator_setup(bench, truth, x0_measured, i0_measured))
+        return ESTIMATORS.get(name)(estimator_setup(bench, truth, x0_measured, i0_measured, realtime))
     except (UnknownNameError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
 
@@ -368,8 +374,13 @@ def assemble(scenario: Scenario, options: RunOptions, out: Path | None) -> Itera
         if scenario.faults:
             controller = FaultyController(controller, injector)
 
+        if realtime:
+            # What the estimator loads (filterpy, for a KF's hand-over to its full filter) is
+            # loaded now: from the drive's first status to the first command is one period.
+            make_estimator(options.estimator, bench, truth, scenario.initial_state[0], realtime=True)
+
         def estimator_for(m: Measurement) -> Estimator:
-            est = make_estimator(options.estimator, bench, truth, m.position, m.current)
+            est = make_estimator(options.estimator, bench, truth, m.position, m.current, clock.realtime)
             return FaultyEstimator(est, injector) if scenario.faults else est
 
         supervisor = Supervisor(bench.safety, bench.plant, bench.limits, dt)
@@ -408,6 +419,7 @@ def run_scenario(
     rows = round(scenario.duration * bench.loop.rate_hz) + 1
     files = ["trace.csv", *(["run.rrd"] if options.record and options.rrd is None else [])]
     claimed = loop_ran = False
+    rec: Recorder | None = None
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     try:
         with stop_on_signals() as signals:
@@ -432,11 +444,11 @@ def run_scenario(
                 trace.sinks.append(
                     CsvSink(out / "trace.csv", rows_per_task=chunk // 2 if realtime else chunk)
                 )
-                rrd = rec = None
+                rrd = None
                 if options.record:
                     rrd = options.rrd or out / "run.rrd"
-                    rec = open_recording(scenario.name, rrd, options.spawn, options.connect)
-                    trace.sinks.append(RerunSink(rec))
+                    rec = Recorder(scenario.name, rrd, options.spawn, options.connect)
+                    trace.sinks.append(rec)
                 trace.sinks.extend(extra_sinks or [])
                 priority = bench.loop.priority if realtime else 0
                 with realtime_priority(priority) as scheduling:
@@ -453,9 +465,10 @@ def run_scenario(
                 write_mf4(out, scenario, trace)
             if rec is not None:
                 try:
-                    log_events(rec, run_events(trace, result, supervisor.events, injector.log))
-                except Exception as exc:  # the recording's loss must not lose the metrics
-                    trace.errors.append(f"recording events: {exc}")
+                    rec.events(run_events(trace, result, supervisor.events, injector.log))
+                    rec.finish()
+                except RecordingError as exc:  # the recording's loss must not lose the metrics
+                    trace.errors.append(f"recording: {exc}")
             parts = _parts(scenario, rig)
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
@@ -488,6 +501,9 @@ def run_scenario(
     except BaseException:
         # Stopped, refused or failed before the loop ran: nothing ran, leave nothing behind.
         # (After it, signals are handled and a file that cannot be written keeps the rest.)
+        if rec is not None:
+            with contextlib.suppress(RecordingError):
+                rec.finish()  # (what was sent is written: the recording ends complete)
         if claimed and not loop_ran:
             shutil.rmtree(out, ignore_errors=True)
         raise
@@ -532,10 +548,14 @@ class RunParts:
 def _parts(scenario: Scenario, rig: Assembly) -> RunParts:
     """A protocol run's :class:`RunParts`, read off its assembly after the loop."""
     backend, supervisor = rig.backend, rig.supervisor
-    can = backend.can_metrics() if isinstance(backend, BusFigures) else None
-    if isinstance(backend, CanDrive):
-        assert can is not None
-        can["bus_load"] = bus_load(backend.config, scenario.bench.loop.rate_hz)
+    can = None
+    if isinstance(backend, BusFigures):
+        from drivers.can_drive import CanDrive  # (python-can: only for a run on a bus)
+        from drivers.can_protocol import bus_load
+
+        can = backend.can_metrics()
+        if isinstance(backend, CanDrive):
+            can["bus_load"] = bus_load(backend.config, scenario.bench.loop.rate_hz)
     return RunParts(
         controller_name=rig.controller.name,
         drive_name=backend.name,
@@ -609,10 +629,11 @@ def optimal_trajectories(scenario: Scenario, trace: TraceBuffer) -> np.ndarray:
             break
         start = int(np.argmin(np.abs(t - m.t_start)))
         x, v, i = (float(table[start, INDEX[c]]) for c in ("x", "v", "i"))
-        best = optimal_move(
+        args = (
             bench.simulated_plant, bench.limits, w.Q, float(w.R[0, 0]), w.S, (x, v, i), m.target, m.tf,
             bench.loop.dt, bench.substeps,
         )  # fmt: skip
+        best = cached("optimum", args, functools.partial(optimal_move, *args))
         if best is None:
             continue
         rows = np.full((len(best.x), 6), np.nan)
@@ -624,7 +645,7 @@ def optimal_trajectories(scenario: Scenario, trace: TraceBuffer) -> np.ndarray:
     return np.vstack(pieces) if pieces else np.empty((0, 6))
 
 
-def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Any) -> None:
+def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Recorder | None) -> None:
     """``optimal.csv`` and, in the recording, ``/optimal/x`` and ``/optimal/u`` beside the run's own."""
     rows = optimal_trajectories(scenario, trace)
     header = "t,x,v,i,u,move"
@@ -632,8 +653,8 @@ def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Any) -
         out / "optimal.csv", header + "\n" + "".join(",".join(f"{v:.17g}" for v in r) + "\n" for r in rows)
     )
     if rec is not None and len(rows):
-        log_series(rec, "/optimal/x", rows[:, 0], rows[:, 1])
-        log_series(rec, "/optimal/u", rows[:, 0], rows[:, 4])
+        rec.series("/optimal/x", rows[:, 0], rows[:, 1])
+        rec.series("/optimal/u", rows[:, 0], rows[:, 4])
 
 
 def write_mf4(out: Path, scenario: Scenario, trace: TraceBuffer) -> None:
@@ -743,4 +764,8 @@ def feasibility_design(
             return ESTIMATORS.get(estimator_name)(dataclasses.replace(setup, x0=x0))
 
     name = f"{controller_name} + {estimator_name}"
-    return NominalLoop(twin, bench.loop.dt, estimator, name, scan=not solves_each_period(controller_name))
+    # (the bench without its records: who tested which unit does not change the design)
+    inputs = (controller_name, estimator_name, horizon_for(scenario), bench.without_records())
+    return NominalLoop(
+        twin, bench.loop.dt, estimator, name, scan=not solves_each_period(controller_name), inputs=inputs
+    )

@@ -105,7 +105,7 @@ def run(
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
     from hil.bench.runner import RunOptions, drive_kind, run_scenario
-    from hil.data.recording import NO_DISPLAY, has_display
+    from hil.data.recorder import NO_DISPLAY, has_display
     from hil.data.summary import print_summary
 
     if spawn and not has_display():

@@ -2,32 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import click
 
-from drivers.base import DRIVES
-from drivers.registry import Registry
-from drivers.signal_map import CHECKSUMS, map_names, maps_dir
-from estimators.base import ESTIMATORS
+from drivers.map_files import map_names, maps_dir
+from drivers.registry import registry_at
 from hil.cli.options import bad_input_exits_2, main
-from hil.config import FAULT_KINDS, SCENARIO_KINDS, load_toml, resolve_scenario, scenario_names
-from hil.config.assessments import ASSESSMENT_KINDS
-from hil.control import CONTROLLERS
-from hil.data.readers import READERS
-from hil.data.reports import REPORTS
 
-#: What ``hil list KIND`` shows: every pluggable kind's registry.
-REGISTRIES: dict[str, Registry[Any]] = {
-    "controllers": CONTROLLERS,
-    "estimators": ESTIMATORS,
-    "drives": DRIVES,
-    "faults": FAULT_KINDS,
-    "scenario-kinds": SCENARIO_KINDS,
-    "data-formats": READERS,
-    "checksums": CHECKSUMS,
-    "assessments": ASSESSMENT_KINDS,
-    "reports": REPORTS,
+#: What ``hil list KIND`` shows: every pluggable kind's registry (imported when listed).
+REGISTRIES = {
+    "controllers": "hil.control:CONTROLLERS",
+    "estimators": "estimators.base:ESTIMATORS",
+    "drives": "drivers.base:DRIVES",
+    "faults": "hil.config:FAULT_KINDS",
+    "scenario-kinds": "hil.config:SCENARIO_KINDS",
+    "data-formats": "hil.data.readers:READERS",
+    "checksums": "drivers.signal_map:CHECKSUMS",
+    "assessments": "hil.config.assessments:ASSESSMENT_KINDS",
+    "reports": "hil.data.reports:REPORTS",
 }
 
 
@@ -36,6 +27,8 @@ REGISTRIES: dict[str, Registry[Any]] = {
 @bad_input_exits_2
 def list_things(kind: str) -> None:
     """List the packaged scenarios, sweeps or signal maps, or the registered KIND (controllers, ...)."""
+    from hil.config import load_toml, resolve_scenario, scenario_names
+
     if kind == "scenarios":
         rows = [(n, str(load_toml(resolve_scenario(n)).get("description", ""))) for n in scenario_names()]
     elif kind == "sweeps":
@@ -46,9 +39,12 @@ def list_things(kind: str) -> None:
     elif kind == "maps":
         rows = [(n, str(load_toml(maps_dir() / f"{n}.toml").get("description", ""))) for n in map_names()]
     elif kind in ("controllers", "estimators"):  # and the drives' command interfaces each works on
-        rows = [(e.name, f"{e.summary}  [{', '.join(e.interfaces)}]") for e in REGISTRIES[kind].entries()]
+        rows = [
+            (e.name, f"{e.summary}  [{', '.join(e.interfaces)}]")
+            for e in registry_at(REGISTRIES[kind]).entries()
+        ]
     else:
-        rows = [(e.name, e.summary) for e in REGISTRIES[kind].entries()]
+        rows = [(e.name, e.summary) for e in registry_at(REGISTRIES[kind]).entries()]
     width = max(len(name) for name, _ in rows)
     for name, summary in rows:
         click.echo(f"{name:<{width}}  {summary}")

@@ -3,21 +3,18 @@
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import click
 
-from drivers.base import DRIVES
-from drivers.can_protocol import parse_bus_spec
-from drivers.registry import Registry
-from drivers.signal_map import MapError
-from estimators.base import ESTIMATORS
-from hil.config import ConfigError, Scenario
-from hil.control import CONTROLLERS, DesignError
+if TYPE_CHECKING:
+    from drivers.registry import Registry
+    from hil.config import Scenario
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -27,6 +24,11 @@ def bad_input_exits_2(func: F) -> F:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        # (imported when the command runs: ``hil --version`` and ``--help`` parse no config)
+        from drivers.map_files import MapError
+        from hil.config import ConfigError
+        from hil.control.riccati import DesignError
+
         try:
             return func(*args, **kwargs)
         except (ConfigError, DesignError, MapError) as exc:
@@ -66,16 +68,22 @@ PORT = click.IntRange(1, 65535)
 
 
 class RegistryChoice(click.ParamType):
-    """A choice among a registry's names, looked up when first needed (the registry imports its
-    implementations, which a command that does not use them should not pay for)."""
+    """A name from a registry (``"module:NAME"``), imported when a value is converted: the
+    registry imports the implementation it names, and ``--help`` imports none of them."""
 
-    name = "choice"
+    name = "name"
 
-    def __init__(self, registry: Registry[Any]) -> None:
-        self.registry = registry
+    def __init__(self, registry: str) -> None:
+        self.location = registry
+
+    @property
+    def registry(self) -> Registry[Any]:
+        from drivers.registry import registry_at
+
+        return registry_at(self.location)
 
     def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
-        return "[" + "|".join(self.registry.names()) + "]"
+        return "NAME"
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
         if value == "" or value in self.registry:  # ("": not given, a default decided later)
@@ -84,17 +92,74 @@ class RegistryChoice(click.ParamType):
         self.fail(f"{value!r} is not one of {known}.", param, ctx)
 
 
+class LazyGroup(click.Group):
+    """A group whose commands are imported when one is asked for (click's documented lazy
+    loading): ``hil --version`` and ``hil list`` do not import what ``hil run`` needs.
+
+    ``modules`` maps a command's name to the module that defines it with ``@main.command()``;
+    ``helpers`` a command's name to a function (``"module:name"``) called before that import.
+    """
+
+    def __init__(
+        self, *args: Any, modules: dict[str, str], helpers: dict[str, str] | None = None, **kwargs: Any
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.modules = modules
+        self.helpers = helpers or {}
+
+    def resolve_command(
+        self, ctx: click.Context, args: list[str]
+    ) -> tuple[str | None, click.Command | None, list[str]]:
+        # A command's helper starts before its module is imported (a help text needs none).
+        helper = self.helpers.get(args[0]) if args else None
+        if helper is not None and not {"-h", "--help"} & set(args[1:]):
+            module, _, name = helper.partition(":")
+            getattr(importlib.import_module(module), name)()
+        return super().resolve_command(ctx, args)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*self.commands, *self.modules})
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in self.commands and cmd_name in self.modules:
+            importlib.import_module(self.modules[cmd_name])
+        return super().get_command(ctx, cmd_name)
+
+
 def print_version(ctx: click.Context, param: click.Parameter, value: bool) -> None:
     """``hil --version``: the package version and, from a checkout, its git commit."""
     if not value or ctx.resilient_parsing:
         return
-    from hil.data.provenance import version_line
+    from hil.version import version_line
 
     click.echo(version_line())
     ctx.exit()
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+#: Each command's module (one module per command group).
+COMMAND_MODULES = {
+    **dict.fromkeys(("run", "suite", "soak"), "hil.cli.bench"),
+    **dict.fromkeys(("validate", "identify"), "hil.cli.ident"),
+    "list": "hil.cli.listing",
+    "perf": "hil.cli.perf",
+    **dict.fromkeys(("plot", "report", "compare"), "hil.cli.report"),
+    **dict.fromkeys(("emulate", "dbc"), "hil.cli.rig"),
+    "sweep": "hil.cli.sweep",
+    "view": "hil.cli.view",
+}
+
+
+#: What a command starts first, before its module's imports: ``hil run``'s recording process,
+#: which then imports rerun on the other core while the run's own imports go on.
+COMMAND_HELPERS = {"run": "hil.data.recorder:prestart"}
+
+
+@click.group(
+    cls=LazyGroup,
+    modules=COMMAND_MODULES,
+    helpers=COMMAND_HELPERS,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
 @click.option(
     "--version",
     is_flag=True,
@@ -154,10 +219,10 @@ def drive_option(func: F) -> F:
     """``--drive`` from the drive registry."""
     return click.option(
         "--drive",
-        type=RegistryChoice(DRIVES),
+        type=RegistryChoice("drivers.base:DRIVES"),
         default="sim",
         show_default=True,
-        help="The simulated actuator, or a drive on a CAN bus (real time).",
+        help="The simulated actuator, or a drive on a CAN bus, in real time (hil list drives).",
     )(func)
 
 
@@ -165,15 +230,21 @@ def controller_option(func: F) -> F:
     """``--controller`` from the controller registry."""
     return click.option(
         "--controller",
-        type=RegistryChoice(CONTROLLERS),
+        type=RegistryChoice("hil.control:CONTROLLERS"),
         default="",
-        help="The controller (default: the scenario's own, else fast-sdre).",
+        help="The controller (default: the scenario's own, else fast-sdre; hil list controllers).",
     )(func)
 
 
 def estimator_option(func: F) -> F:
     """``--estimator`` from the estimator registry."""
-    return click.option("--estimator", type=RegistryChoice(ESTIMATORS), default="kf", show_default=True)(func)
+    return click.option(
+        "--estimator",
+        type=RegistryChoice("estimators.base:ESTIMATORS"),
+        default="kf",
+        show_default=True,
+        help="The estimator (hil list estimators).",
+    )(func)
 
 
 def record_options(func: F) -> F:
@@ -203,17 +274,19 @@ def check_bus(spec: str) -> None:
     """A bus that python-can knows and can open here, else a :class:`ConfigError` (before
     anything starts: a missing interface, driver or server is bad input, not a failed test).
     A ``virtual`` bus is in-process and always opens."""
+    import logging
+
+    import can
+
+    from drivers.can_protocol import CanConfig, open_bus, parse_bus_spec
+    from hil.config import ConfigError
+
     try:
         interface, _ = parse_bus_spec(spec)
     except ValueError as exc:
         raise ConfigError(f"--bus: {exc}") from None
     if interface == "virtual":
         return
-    import logging
-
-    import can
-
-    from drivers.can_protocol import CanConfig, open_bus
 
     # python-can logs why an interface is unusable ("Kvaser canlib is unavailable."): gathered
     # here into the one line, not printed beside it.

@@ -27,6 +27,13 @@ from hil.config import ConfigError
     "--runs", type=click.IntRange(min=1), default=7, show_default=True, help="Simulation runs per case."
 )
 @click.option(
+    "--starts",
+    type=click.IntRange(min=1),
+    default=5,
+    show_default=True,
+    help="Rounds of the start-up cases (each a process).",
+)
+@click.option(
     "--can",
     "can_seconds",
     type=POSITIVE,
@@ -43,39 +50,40 @@ from hil.config import ConfigError
 @click.option(
     "--batch",
     "batch_sizes",
-    default=None,
+    default="1,10,100,1000",
+    show_default=True,
     metavar="N,N,...",
-    help="Instead: the sweep's batch path at these batch sizes against the protocol loop (1,10,100,1000).",
+    help="Batch sizes of the sweep's batch path, against the protocol loop.",
 )
+@click.option("--batch-only", is_flag=True, help="Only the batch path's cases.")
 @click.option(
-    "--rounds", type=click.IntRange(min=1), default=3, show_default=True, help="Rounds of the --batch cases."
+    "--rounds", type=click.IntRange(min=1), default=2, show_default=True, help="Rounds of the batch cases."
 )
 @bad_input_exits_2
 def perf(
     seconds: float,
     repeats: int,
     runs: int,
+    starts: int,
     can_seconds: float | None,
     protocol_list: str,
-    batch_sizes: str | None,
+    batch_sizes: str,
+    batch_only: bool,
     rounds: int,
 ) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
     from hil.bench.perf import CAN_PROTOCOLS, batch_benchmark, can_benchmark, can_summary, run_benchmarks
 
-    if batch_sizes is not None:
-        try:
-            sizes = tuple(sorted({int(n) for n in batch_sizes.split(",")}))
-        except ValueError:
-            raise ConfigError(
-                f"--batch: {batch_sizes!r} is not a list of batch sizes (1,10,100,1000)"
-            ) from None
-        if not sizes or sizes[0] < 1:
-            raise ConfigError("--batch: batch sizes are whole numbers of runs, at least 1")
-        _print_batch(batch_benchmark(sizes, rounds), rounds)
-        return
+    try:
+        sizes = tuple(sorted({int(n) for n in batch_sizes.split(",")}))
+    except ValueError:
+        raise ConfigError(f"--batch: {batch_sizes!r} is not a list of batch sizes (1,10,100,1000)") from None
+    if not sizes or sizes[0] < 1:
+        raise ConfigError("--batch: batch sizes are whole numbers of runs, at least 1")
     if can_seconds is None:
-        run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs)
+        if not batch_only:
+            run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs, starts=starts)
+        _print_batch(batch_benchmark(sizes, rounds), rounds)
         return
     protocols = [p.strip() for p in protocol_list.split(",") if p.strip()]
     unknown = [p for p in protocols if p not in CAN_PROTOCOLS]

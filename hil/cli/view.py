@@ -33,7 +33,8 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
 
     from hil.bench.rig import stop_process_group
     from hil.bench.signals import stop_on_signals
-    from hil.data.recording import NO_DISPLAY, has_display, read_rrd, viewer_command
+    from hil.data.recorder import NO_DISPLAY, has_display
+    from hil.data.recording import read_rrd, viewer_command
 
     if not recording.is_file():
         raise ConfigError(f"{recording}: no such file")

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 
 from drivers.base import CommandInterface
-from drivers.can_protocol import CanConfig
-from drivers.cia402 import PACKAGED_EDS, Cia402Config, eds_path, load_eds
+from drivers.can_config import CanConfig
+from drivers.cia402_config import PACKAGED_EDS, Cia402Config, eds_path
 from drivers.current_loop import DriveConfig, current_limits, current_model
+from drivers.map_files import MapError, inline_map_name, map_names, resolve_map
 from drivers.plant import Limits, PlantParams
-from drivers.signal_map import MapError, inline_map_name, load_signal_map, map_names, resolve_map
 from drivers.simulated import SensorConfig
 from hil.config.schema import (
     BENCH_TABLES,
@@ -118,7 +118,8 @@ def check_safety(safety: SafetyConfig, limits: Limits, file: Path | str) -> None
 
 def _with_map(can: CanConfig, given: bool, file: Path | str) -> CanConfig:
     """``[can]`` with its signal map resolved (a map file beside the bench file) and checked,
-    before any bus is opened.
+    before any bus is opened. A packaged map is not read here: the tests check each, and
+    reading one (cantools, python-can) would cost a simulated run half a second.
 
     Raises
     ------
@@ -131,7 +132,10 @@ def _with_map(can: CanConfig, given: bool, file: Path | str) -> CanConfig:
         if isinstance(name, dict):  # an inline [can.map] table
             name = inline_map_name(name, beside or Path.cwd())
         path = resolve_map(name, beside)
-        load_signal_map(path)
+        if name not in map_names():
+            from drivers.signal_map import load_signal_map
+
+            load_signal_map(path)
     except MapError as exc:
         raise ConfigError(f"{file}: can.map: {exc}") from None
     if isinstance(path, Path) and name not in map_names():
@@ -210,6 +214,8 @@ def _with_eds(
         return config  # the packaged EDS, or one a bench below this scenario checked
     beside = Path(str(file)).parent
     path = eds_path(config.eds, beside)
+    from drivers.cia402 import load_eds  # (canopen: only for a drive's own EDS)
+
     try:
         load_eds(path, min(can.node_id, 127))
     except ValueError as exc:

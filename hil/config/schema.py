@@ -17,11 +17,11 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field, PlainValidator, ValidationInfo
 
-from drivers.can_protocol import CanConfig
-from drivers.cia402 import Cia402Config
+from drivers.can_config import CanConfig
+from drivers.cia402_config import Cia402Config
 from drivers.current_loop import DriveConfig
+from drivers.map_files import inline_map_table
 from drivers.plant import Limits, PlantParams
-from drivers.signal_map import inline_map_table
 from drivers.simulated import SensorConfig
 from drivers.units import FORBID_EXTRA, FieldError, count, quantity
 from hil.config.assessments import Assessment, Reporting, RequirementId
@@ -385,6 +385,11 @@ class Bench:
     def replace(self, **changes: Any) -> Bench:
         """A copy with some tables replaced."""
         return dataclasses.replace(self, **changes)
+
+    def without_records(self) -> Bench:
+        """This bench without what only records the test (its file, ``[dut]``, ``[station]``):
+        what a result computed from the bench depends on."""
+        return dataclasses.replace(self, source="", dut=DutConfig(), station=StationConfig())
 
     def document(self) -> dict[str, Any]:
         """The bench as TOML tables (the form a scenario's overrides are applied to)."""

@@ -28,13 +28,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
 from hil.config.scenario import BOUNDS
+
+
+def _linprog(*args: Any, **kwargs: Any) -> Any:
+    """scipy's ``linprog`` (HiGHS), imported when a bound is computed: 0.3 s of import that a
+    run reading its analysis from the cache does not pay."""
+    from scipy.optimize import linprog
+
+    return linprog(*args, **kwargs)
+
 
 #: Longest move (s) the bound looks for.
 MAX_TIME_S = 30.0
@@ -137,7 +146,7 @@ class _Reach:
         A_ub = np.vstack([np.hstack([eye, -np.ones((N, 1))]), np.hstack([-eye, -np.ones((N, 1))])])
         cost = np.zeros(N + 1)
         cost[-1] = 1.0
-        res = linprog(
+        res = _linprog(
             cost,
             A_ub=A_ub,
             b_ub=np.zeros(2 * N),
@@ -173,7 +182,7 @@ class _Reach:
         A_eq = (G[:, :2] * V).T
         b_eq = np.array([self.target, 0.0]) - free[:2]
         scale = np.abs(A_eq).max(axis=1)
-        res = linprog(
+        res = _linprog(
             np.zeros(N),
             A_eq=A_eq / scale[:, None],
             b_eq=b_eq / scale,
@@ -220,7 +229,7 @@ class _Reach:
         low[:3] = high[:3] = self.x0
         low[3 * N], high[3 * N] = self.target, self.target
         low[3 * N + 1] = high[3 * N + 1] = 0.0
-        res = linprog(
+        res = _linprog(
             np.zeros(nx + N), A_eq=A, b_eq=b, bounds=np.column_stack([low, high]), method="highs-ipm"
         )
         return np.asarray(res.x[nx:]) if res.status == 0 else None

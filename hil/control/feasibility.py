@@ -62,6 +62,9 @@ class NominalLoop:
     scan : bool
         Scan for the fastest feasible t_f (not for a controller that solves an equation each
         period: :func:`hil.control.base.solves_each_period`).
+    inputs : tuple
+        Everything the controller and estimator were built from (picklable), for a cache of
+        what is computed with them; empty: not to be cached.
     """
 
     controller: Controller
@@ -69,6 +72,7 @@ class NominalLoop:
     estimator: Callable[[np.ndarray], Estimator] | None = None
     name: str = ""
     scan: bool = True
+    inputs: tuple[object, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.cache import cached
 from hil.config import Bench, Move, Scenario
 from hil.control.feasibility import (
     MAX_BOUND_RATIO,
@@ -103,8 +104,19 @@ def analyse_move(
     design: NominalLoop, bench: Bench, x0: tuple[float, float, float], m: Move
 ) -> dict[str, Any]:
     """The nominal move of the run's own loop ``design`` (feasibility of its t_f), the physical
-    bound and the fastest feasible t_f of move ``m`` from the state ``x0`` it started in: LPs
-    and nominal simulations, tens to hundreds of milliseconds a move."""
+    bound, the fastest feasible t_f and ``J*`` of move ``m`` from the state ``x0`` it started
+    in: LPs, QPs and nominal simulations, about a second a move, computed once for the same
+    move, design and code (:func:`drivers.cache.cached`)."""
+    if not design.inputs:
+        return _analyse_move(design, bench, x0, m)
+    start = tuple(round(v, 12) for v in x0)  # (a state read back from a trace: its last bits)
+    inputs = (design.inputs, bench.without_records(), start, m.target, m.tf, m.minimum_time)
+    return cached("analysis", inputs, lambda: _analyse_move(design, bench, x0, m))
+
+
+def _analyse_move(
+    design: NominalLoop, bench: Bench, x0: tuple[float, float, float], m: Move
+) -> dict[str, Any]:
     dt, tol = bench.loop.dt, bench.controller.arrival_tolerance
     nominal = nominal_move(
         design, bench.plant, bench.limits, x0, m.target, m.tf, bench.substeps, m.minimum_time

@@ -7,58 +7,24 @@ as one of ours, which ``--force`` may replace (:func:`hil.data.files.claim_folde
 from __future__ import annotations
 
 import dataclasses
-import functools
 import platform
 import shlex
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomli_w
 
-from hil.config import Scenario
-from hil.config.scenario import scenario_document
 from hil.data.files import PROVENANCE, claim_folder, write_json, write_text
+from hil.version import package_version, source_commit, version_line
+
+if TYPE_CHECKING:  # (``hil --version`` reads this module and should not parse a config)
+    from hil.config import Scenario
 
 BENCH_RESOLVED = "bench.resolved.toml"
 SCENARIO_RESOLVED = "scenario.resolved.toml"
-
-
-def package_version() -> str:
-    """The installed ``hil`` version."""
-    from hil import __version__
-
-    return __version__
-
-
-@functools.lru_cache(maxsize=1)
-def source_commit() -> str | None:
-    """The git commit of the checkout ``hil`` runs from (``+dirty`` with local changes), or
-    ``None`` for an installed package."""
-    root = Path(__file__).resolve().parents[2]
-    if not (root / ".git").exists() or shutil.which("git") is None:
-        return None
-
-    def git(*args: str) -> str:
-        run = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5)
-        run.check_returncode()
-        return run.stdout.strip()
-
-    try:
-        head = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head + ("+dirty" if dirty else "")
-
-
-def version_line() -> str:
-    """``hil 0.1.0`` and the checkout's commit, if any."""
-    commit = source_commit()
-    return f"hil {package_version()}" + (f" (git {commit})" if commit else "")
 
 
 def command_line() -> str:
@@ -158,6 +124,8 @@ def write_resolved(folder: Path, scenario: Scenario) -> None:
     ``hil run scenario.resolved.toml --bench bench.resolved.toml``."""
     head = f"# {scenario.name}, resolved by {version_line()}: {command_line()}\n"
     write_text(folder / BENCH_RESOLVED, head + tomli_w.dumps(scenario.bench.document()))
+    from hil.config.scenario import scenario_document
+
     write_text(folder / SCENARIO_RESOLVED, head + tomli_w.dumps(scenario_document(scenario)))
 
 

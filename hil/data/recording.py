@@ -25,7 +25,6 @@ loop its period.
 from __future__ import annotations
 
 import functools
-import os
 import subprocess
 import sys
 from collections.abc import Callable
@@ -37,6 +36,7 @@ import rerun.blueprint as rrb
 import rerun.chunk
 
 from hil.config.toml import ConfigError
+from hil.data.recorder import NO_DISPLAY, has_display
 from hil.data.trace import INDEX
 from hil.net import wait_for_port
 
@@ -45,7 +45,6 @@ TIMELINE = "time"
 WALL_TIMELINE = "wall_time"
 #: The viewer's gRPC port (rerun's default).
 VIEWER_PORT = 9876
-NO_DISPLAY = "no display for the native rerun viewer (DISPLAY and WAYLAND_DISPLAY unset)"
 #: Entity path -> trace column.
 ENTITIES: dict[str, str] = {
     "/plant/x": "x",
@@ -93,31 +92,6 @@ def run_blueprint() -> rrb.Blueprint:
     )
 
 
-#: URL schemes rerun's gRPC sink accepts.
-VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
-
-
-def check_viewer_url(url: str) -> None:
-    """A viewer URL rerun can stream to, else a :class:`ConfigError` (before anything starts)."""
-    from urllib.parse import urlsplit
-
-    try:
-        parts = urlsplit(url)
-        parts.port  # noqa: B018 - raises ValueError for a bad port
-    except ValueError as exc:
-        raise ConfigError(f"--connect {url}: {exc}") from None
-    if not url.startswith(VIEWER_SCHEMES) or not parts.hostname:
-        raise ConfigError(f"--connect {url}: not a viewer URL (rerun+http://HOST:PORT/proxy)")
-    import socket
-
-    # rerun itself retries a viewer that is not there for the whole run, printing warnings.
-    port = parts.port or (443 if url.startswith("rerun+https") else 80)
-    try:
-        socket.create_connection((parts.hostname, port), timeout=2).close()
-    except OSError as exc:
-        raise ConfigError(f"--connect {url}: no viewer answers at {parts.hostname}:{port} ({exc})") from None
-
-
 def open_recording(
     name: str, rrd: Path | None, spawn: bool = False, connect: str | None = None
 ) -> rr.RecordingStream:
@@ -137,13 +111,6 @@ def open_recording(
     except (RuntimeError, ValueError, OSError) as exc:
         raise ConfigError(f"recording: {exc}") from None
     return rec
-
-
-def has_display() -> bool:
-    """Can a native viewer window open here? (Linux needs X11 or Wayland; others have one.)"""
-    if not sys.platform.startswith("linux"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def viewer_command(*args: str, port: int = VIEWER_PORT) -> list[str]:

@@ -157,6 +157,14 @@ class TraceBuffer:
         return {name: data[:, n] for n, name in enumerate(COLUMNS)}
 
 
+def _column(values: np.ndarray) -> pa.Array:
+    """``values`` as an arrow column, NaN as null (an empty cell), built from its buffers:
+    ``pa.array`` of an ndarray imports pandas (0.2 s, in the loop's first chunk) to check it."""
+    data = np.ascontiguousarray(values, dtype=np.float64)
+    valid = np.packbits(~np.isnan(data), bitorder="little")
+    return pa.Array.from_buffers(pa.float64(), len(data), [pa.py_buffer(valid), pa.py_buffer(data)])
+
+
 class CsvSink:
     """Writes ``trace.csv`` as chunks arrive; every row on disk is complete.
 
@@ -178,9 +186,7 @@ class CsvSink:
         return [functools.partial(self._write, rows[s : s + n]) for s in range(0, len(rows), n)]
 
     def _write(self, rows: np.ndarray) -> None:
-        table = pa.table(
-            {name: pa.array(rows[:, n], from_pandas=True) for n, name in enumerate(TRACE_COLUMNS)}
-        )
+        table = pa.Table.from_arrays([_column(rows[:, n]) for n in range(self._n)], names=list(TRACE_COLUMNS))
         try:
             pa_csv.write_csv(table, self._file, self._options)
             self._file.flush()

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.linalg
 
 from drivers.base import ANY_INTERFACE
+from drivers.cache import cached
 from drivers.plant import Limits, PlantParams, linear_matrices, zoh_matrices
 from hil.config import ControllerConfig, Move
 from hil.control.base import CONTROLLERS
@@ -101,7 +102,9 @@ class FrictionLQR:
             from hil.control.bound import least_peak_move  # (scipy.optimize: not at start-up)
 
             x0 = (float(x_hat[0]), float(x_hat[1]), float(x_hat[2]))
-            plan = least_peak_move(self.params, self.limits, x0, move.target, self.dt, n)
+            args = (self.params, self.limits, x0, move.target, self.dt, n)
+            # (LPs, about 2 s a plan: the run, its nominal twin and a re-run plan it once)
+            plan = cached("plans", ("least peak", *args), lambda: least_peak_move(*args))
             if plan is not None:
                 self._nominal = plan
                 return

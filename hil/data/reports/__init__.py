@@ -156,7 +156,7 @@ def provenance_table(prov: dict[str, Any]) -> str:
 
 def page(title: str, body: str) -> str:
     """The whole self-contained document."""
-    from hil.data.provenance import version_line
+    from hil.version import version_line
 
     made = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     return (

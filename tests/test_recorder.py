@@ -1,0 +1,124 @@
+"""The recording process (hil.data.recorder): what the run sends is in the file, read back by
+rerun's own reader; a failed or killed recorder is one line and no hang; a run that dies
+leaves its recording complete up to what it sent."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.data.recorder import Recorder, RecordingError
+from hil.data.recording import ENTITIES, read_events, read_rrd
+from hil.data.trace import COLUMNS, INDEX
+
+
+def chunk(start: int, rows: int) -> np.ndarray:
+    table = np.full((rows, len(COLUMNS)), np.nan)
+    table[:, INDEX["t"]] = (start + np.arange(rows)) * 1e-3
+    table[:, INDEX["wall_time"]] = 1.8e9 + table[:, INDEX["t"]]
+    for n, column in enumerate(ENTITIES.values()):
+        table[:, INDEX[column]] = np.sin(np.arange(rows) * 0.01 + n)
+    return table
+
+
+def read(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (rerun's note on a file without a footer)
+        return read_rrd(path), read_events(path)
+
+
+def test_what_is_sent_is_what_rerun_reads_back(tmp_path):
+    rrd = tmp_path / "run.rrd"
+    rec = Recorder("test", rrd)
+    parts = [chunk(0, 1000), chunk(1000, 1000), chunk(2000, 1)]
+    for rows in parts:
+        for task in rec.tasks(rows):
+            task()
+    rec.close()  # (the trace's end: the stream stays open)
+    rec.series("/optimal/x", np.array([0.0, 1.0]), np.array([0.1, 0.2]))
+    rec.events([(0.5, "ERROR", "overcurrent: 16 A -> brake", 0.01), (2.0, "INFO", "end: completed", 0.02)])
+    rec.finish()
+    series, events = read(rrd)
+    table = np.vstack(parts)
+    for entity, column in ENTITIES.items():
+        t, values = series[entity]
+        np.testing.assert_allclose(t, table[:, INDEX["t"]], rtol=0, atol=1e-9)  # (rerun: integer ns)
+        np.testing.assert_array_equal(values, table[:, INDEX[column]])
+    np.testing.assert_array_equal(series["/optimal/x"][1], [0.1, 0.2])
+    assert [e[2] for e in events] == ["overcurrent: 16 A -> brake", "end: completed"]
+    rec.finish()  # (again: nothing)
+
+
+def test_a_recorder_that_cannot_write_is_one_line(tmp_path):
+    rec = Recorder("test", tmp_path / "no such folder" / "run.rrd")
+    for task in rec.tasks(chunk(0, 10)):
+        task()
+    with pytest.raises(RecordingError) as caught:
+        rec.finish(timeout=60)
+    assert len(str(caught.value).splitlines()) == 1
+
+
+def test_a_killed_recorder_is_an_error_not_a_hang(tmp_path):
+    rec = Recorder("test", tmp_path / "run.rrd")
+    os.kill(rec._proc.pid, signal.SIGKILL)
+    rec._proc.wait(10)
+    for n in range(50):  # more than a pipe holds: the writer meets the broken pipe
+        for task in rec.tasks(chunk(n * 1000, 1000)):
+            task()
+    t0 = time.monotonic()
+    with pytest.raises(RecordingError):
+        rec.finish(timeout=60)
+    assert time.monotonic() - t0 < 30
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` still runs (a zombie nobody reaps has ended)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_ctrl_c_to_the_run_does_not_cut_its_recording_short(tmp_path):
+    """Ctrl-C reaches every process of the terminal's group: the run's process dies of it here
+    just after it sent its rows; the recorder, in a session of its own, writes them all."""
+    rrd = tmp_path / "run.rrd"
+    script = f"""
+import os, signal, sys
+from pathlib import Path
+sys.path.insert(0, {os.path.dirname(__file__)!r})
+from test_recorder import chunk
+from hil.data.recorder import Recorder
+rec = Recorder("interrupted", Path({str(rrd)!r}))
+for n in range(3):
+    for task in rec.tasks(chunk(n * 1000, 1000)):
+        task()
+rec._queue.put(None)
+rec._writer.join()  # (all of it in the pipe)
+print(rec._proc.pid, flush=True)
+signal.signal(signal.SIGINT, signal.SIG_DFL)
+os.killpg(os.getpgid(0), signal.SIGINT)
+"""
+    run = subprocess.run(
+        [sys.executable, "-P", "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        start_new_session=True,
+    )
+    assert run.returncode == -signal.SIGINT, run.stderr
+    pid = int(run.stdout.split()[0])
+    deadline = time.monotonic() + 60
+    while alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive(pid), "the recorder did not end after its run's process"
+    series, _ = read(rrd)
+    assert len(series["/plant/x"][0]) == 3000

@@ -1,0 +1,86 @@
+"""What a command imports before it does its work: ``hil --version`` nothing, ``hil run --help``
+no implementation, and a simulated ``hil run`` none of what only other drives, the analysis or
+the recording need (python-can, canopen, cantools, numba, pandas, rerun; filterpy and scipy's
+optimisers when the analysis and the KF's gains are cached). Start-up time is measured by
+``hil perf``, never asserted; what is imported is a property of the code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from helpers import HIL_ENV
+
+#: Prints the modules of ``WATCHED`` that a ``hil`` command imported in this process.
+PROBE = """
+import json, sys
+sys.argv = ["hil", *json.loads(sys.argv[1])]
+try:
+    from hil.__main__ import run
+    run()
+except SystemExit:
+    pass
+watched = {watched}
+print(json.dumps(sorted(m for m in watched if m in sys.modules)), file=sys.stderr)
+"""
+#: Only the other drives, the analysis, the KF's full filter or the recording need these.
+HEAVY = [
+    "can",
+    "canopen",
+    "cantools",
+    "numba",
+    "pandas",
+    "rerun",
+    "filterpy",
+    "scipy.optimize",
+    "scipy.stats",
+]
+
+
+def imported(args: list[str], cwd, env: dict[str, str] | None = None) -> list[str]:
+    """The modules of :data:`HEAVY` (and numpy) that ``hil ARGS`` imported in its own process."""
+    script = PROBE.replace("{watched}", repr(set(HEAVY) | {"numpy", "pydantic"}))
+    run = subprocess.run(
+        [sys.executable, "-P", "-c", script, json.dumps(args)],
+        cwd=cwd, capture_output=True, text=True, timeout=120, env={**HIL_ENV, **(env or {})},
+    )  # fmt: skip
+    return json.loads(run.stderr.strip().splitlines()[-1])
+
+
+def test_version_imports_nothing_of_the_bench(tmp_path):
+    assert imported(["--version"], tmp_path) == []
+
+
+@pytest.mark.parametrize("command", [["run", "--help"], ["list"]])
+def test_help_and_listing_import_no_implementation(tmp_path, command):
+    assert set(imported(command, tmp_path)) <= {"numpy", "pydantic"}
+
+
+def test_a_simulated_run_imports_what_it_uses_only(tmp_path):
+    """The second run of a move reads its analysis and the KF's gains from the cache: its
+    process imports none of :data:`HEAVY` (the recording's own process imports rerun)."""
+    env = {"HIL_CACHE_DIR": str(tmp_path / "cache")}
+    first = imported(["run", "paper-tf2", "--out", "first"], tmp_path, env)
+    assert "can" not in first and "canopen" not in first and "rerun" not in first, first
+    assert imported(["run", "paper-tf2", "--out", "second"], tmp_path, env) == ["numpy", "pydantic"]
+    metrics = json.loads((tmp_path / "second" / "metrics.json").read_text())
+    assert metrics["passed"] and metrics["moves"][0]["optimal_cost_j"] is not None
+    assert (tmp_path / "second" / "run.rrd").stat().st_size > 0
+
+
+def test_each_named_module_registers_its_drive():
+    """``DRIVES.where`` names the module of each built-in drive: importing that module alone, in
+    a fresh process, registers the name (a lookup then imports nothing else)."""
+    from drivers.base import DRIVES
+
+    for name, module in DRIVES.where.items():
+        script = (
+            f"import importlib; from drivers.base import DRIVES; importlib.import_module({module!r}); "
+            f"assert {name!r} in DRIVES._entries, sorted(DRIVES._entries)"
+        )
+        run = subprocess.run(
+            [sys.executable, "-P", "-c", script], capture_output=True, text=True, env=HIL_ENV
+        )
+        assert run.returncode == 0, (name, module, run.stderr)
