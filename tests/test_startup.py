@@ -55,7 +55,7 @@ def test_version_imports_nothing_of_the_bench(tmp_path):
 
 @pytest.mark.parametrize("command", [["run", "--help"], ["list"]])
 def test_help_and_listing_import_no_implementation(tmp_path, command):
-    assert set(imported(command, tmp_path)) <= {"numpy", "pydantic"}
+    assert set(imported(command, tmp_path)) <= {"pydantic"}
 
 
 def test_a_simulated_run_imports_what_it_uses_only(tmp_path):

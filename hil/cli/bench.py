@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import click
 
@@ -26,9 +26,12 @@ from hil.cli.options import (
     record_options,
     with_dut,
 )
-from hil.config import Bench, ConfigError, Scenario, bench_origin, load_bench, load_scenario, scenario_names
-from hil.config.bench import LOCAL_BENCH
-from hil.control import check_design
+
+# (each command imports the configuration and what runs it: ``hil run --help`` parses nothing)
+from hil.config.toml import ConfigError
+
+if TYPE_CHECKING:
+    from hil.config import Bench, Scenario
 
 T = TypeVar("T")
 
@@ -42,6 +45,10 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     ConfigError, DesignError
         One line naming the file and the key.
     """
+    from hil.config import bench_origin, load_bench, load_scenario
+    from hil.config.bench import LOCAL_BENCH
+    from hil.control import check_design
+
     bench = load_bench(bench_file)
     if bench_origin(bench_file) == LOCAL_BENCH:
         click.echo(f"note: bench {bench.source}: {LOCAL_BENCH}", err=True)
@@ -105,6 +112,7 @@ def run(
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
     from hil.bench.runner import RunOptions, drive_kind, run_scenario
+    from hil.config import bench_origin
     from hil.data.recorder import NO_DISPLAY, has_display
     from hil.data.summary import print_summary
 
@@ -195,6 +203,7 @@ def suite(
     """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
     from hil.bench.runner import RunOptions, drive_kind, with_controller
     from hil.bench.suite import junit_xml, run_case
+    from hil.config import bench_origin, scenario_names
 
     # bad input stops here, before any run
     bench, parsed, _ = load_checked(bench_file, list(scenarios) or scenario_names())
@@ -300,6 +309,7 @@ def soak(
     """Hours of simulated operation with a random set-point every few seconds."""
     from hil.bench.soak import soak as run_soak
     from hil.bench.soak import soak_passed
+    from hil.config import bench_origin, load_bench
     from hil.data.files import write_json
 
     bench = load_bench(bench_file)

@@ -27,13 +27,12 @@ REGISTRIES = {
 @bad_input_exits_2
 def list_things(kind: str) -> None:
     """List the packaged scenarios, sweeps or signal maps, or the registered KIND (controllers, ...)."""
-    from hil.config import load_toml, resolve_scenario, scenario_names
+    from hil.config.packaged import resolve_scenario, scenario_names, sweep_dir
+    from hil.config.toml import load_toml
 
     if kind == "scenarios":
         rows = [(n, str(load_toml(resolve_scenario(n)).get("description", ""))) for n in scenario_names()]
     elif kind == "sweeps":
-        from hil.config.sweep import sweep_dir
-
         paths = sorted(sweep_dir().glob("*.toml"))
         rows = [(p.stem, str(load_toml(p).get("description", ""))) for p in paths]
     elif kind == "maps":

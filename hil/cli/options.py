@@ -19,19 +19,30 @@ if TYPE_CHECKING:
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+#: The errors that are bad input, by module and class.
+BAD_INPUT = (
+    ("hil.config.toml", "ConfigError"),
+    ("hil.control.riccati", "DesignError"),
+    ("drivers.map_files", "MapError"),
+)
+
+
+def is_bad_input(exc: BaseException) -> bool:
+    """``exc`` is one of :data:`BAD_INPUT`. A class whose module was never imported cannot have
+    been raised, so none is imported here (``hil list`` does not load the controllers for it)."""
+    return any(isinstance(exc, getattr(sys.modules[m], c)) for m, c in BAD_INPUT if m in sys.modules)
+
+
 def bad_input_exits_2(func: F) -> F:
     """Bad input becomes one line on stderr and exit status 2, never a traceback."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        # (imported when the command runs: ``hil --version`` and ``--help`` parse no config)
-        from drivers.map_files import MapError
-        from hil.config import ConfigError
-        from hil.control.riccati import DesignError
-
         try:
             return func(*args, **kwargs)
-        except (ConfigError, DesignError, MapError) as exc:
+        except Exception as exc:
+            if not is_bad_input(exc):
+                raise
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
 

@@ -17,14 +17,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from hil.config.bench import bench_origin, default_bench_path, load_bench, model_bench, parse_bench
     from hil.config.faults import FAULT_KINDS, parse_faults
-    from hil.config.scenario import (
-        SCENARIO_KINDS,
-        load_scenario,
-        parse_scenario,
-        resolve_scenario,
-        scenario_dir,
-        scenario_names,
-    )
+    from hil.config.packaged import resolve_scenario, scenario_dir, scenario_names
+    from hil.config.scenario import SCENARIO_KINDS, load_scenario, parse_scenario
     from hil.config.schema import (
         BENCH_TABLES,
         Bench,
@@ -67,9 +61,9 @@ _WHERE = {
     "parse_bench": "hil.config.bench",
     "parse_faults": "hil.config.faults",
     "parse_scenario": "hil.config.scenario",
-    "resolve_scenario": "hil.config.scenario",
-    "scenario_dir": "hil.config.scenario",
-    "scenario_names": "hil.config.scenario",
+    "resolve_scenario": "hil.config.packaged",
+    "scenario_dir": "hil.config.packaged",
+    "scenario_names": "hil.config.packaged",
 }
 
 __all__ = [

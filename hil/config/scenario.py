@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Protocol
 
@@ -24,8 +23,9 @@ from drivers.units import FORBID_EXTRA, quantity
 from hil.config.assessments import RunShape, parse_assessments, reporting_document, split_criteria
 from hil.config.bench import check_tables, parse_bench
 from hil.config.faults import parse_faults
+from hil.config.packaged import resolve_scenario
 from hil.config.schema import BENCH_TABLES, Bench, Criteria, FaultEvent, Move, Real, Scenario
-from hil.config.toml import ConfigError, load_toml, notes, resolve_packaged, validate
+from hil.config.toml import ConfigError, load_toml, notes, validate
 
 
 @dataclass
@@ -72,21 +72,6 @@ def check_target(file: Path | str, key: str, target: float, lim: Limits) -> None
     if not lim.stroke_min < target < lim.stroke_max:
         stroke = f"({lim.stroke_min:g}, {lim.stroke_max:g})"
         raise ConfigError(f"{file}: {key}: target {target:g} m is outside the stroke {stroke}")
-
-
-def scenario_dir() -> Path:
-    """Where the packaged scenarios are."""
-    return Path(str(resources.files("scenarios")))
-
-
-def scenario_names() -> list[str]:
-    """The packaged scenarios' names."""
-    return sorted(p.stem for p in scenario_dir().glob("*.toml"))
-
-
-def resolve_scenario(name_or_path: str) -> Path:
-    """A scenario by packaged name (``paper-tf2``) or by file path."""
-    return resolve_packaged(name_or_path, scenario_dir(), "scenario")
 
 
 def load_scenario(name_or_path: str, bench: Bench) -> Scenario:

@@ -44,9 +44,10 @@ from pydantic import Field
 
 from drivers.units import FORBID_EXTRA, FieldError, count
 from hil.config.bench import load_bench, parse_bench
-from hil.config.scenario import load_scenario, parse_scenario, resolve_packaged, scenario_document
+from hil.config.packaged import sweep_dir
+from hil.config.scenario import load_scenario, parse_scenario, scenario_document
 from hil.config.schema import BENCH_TABLES, Criteria, Real, Scenario
-from hil.config.toml import ConfigError, load_toml, validate
+from hil.config.toml import ConfigError, load_toml, resolve_packaged, validate
 
 OPTION_KEYS = ("controller.name", "estimator.name")
 MOVE_KEYS = ("moves.tf", "moves.target")
@@ -144,13 +145,6 @@ class Sweep:
     seed: int
     samples: int
     digest: str = ""
-
-
-def sweep_dir() -> Path:
-    """Where the packaged sweeps are."""
-    from hil.config.scenario import scenario_dir
-
-    return scenario_dir() / "sweeps"
 
 
 def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
