@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib
 import os
 import pickle
 import tempfile
@@ -43,8 +44,6 @@ def cache_dir() -> Path | None:
 @functools.cache
 def code_fingerprint() -> str:
     """A hash of every ``.py`` file of :data:`SOURCES`, as this process imported them."""
-    import importlib
-
     digest = hashlib.sha256()
     for name in SOURCES:
         root = Path(str(importlib.import_module(name).__file__)).parent

@@ -155,3 +155,15 @@ def test_every_command_is_listed_where_the_group_finds_it() -> None:
         name: command.callback.__module__ for name, command in main.commands.items() if command.callback
     }
     assert defined == COMMAND_MODULES
+
+
+def test_the_configurations_lazy_names_are_its_exports() -> None:
+    """``hil.config`` imports a name where it is first used: every exported name has a module,
+    and each module defines it."""
+    import importlib
+
+    import hil.config
+
+    assert set(hil.config._WHERE) == set(hil.config.__all__)
+    for name, module in hil.config._WHERE.items():
+        assert getattr(hil.config, name) is getattr(importlib.import_module(module), name)

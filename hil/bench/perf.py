@@ -43,23 +43,24 @@ def _interleaved(
     return {name: _stats(s) for name, s in samples.items()}
 
 
+_RUN = ("-m", "hil", "run", "paper-tf2", "--force", "--out", "{out}")
 #: What a user waits for, process start to exit (``hil`` as ``python -m hil``), against the
-#: import baseline: the interpreter importing numpy, scipy.linalg and click.
-STARTUP_CASES: dict[str, tuple[str, ...]] = {
-    "import baseline": ("-c", "import numpy, scipy.linalg, click"),
-    "hil --version": ("-m", "hil", "--version"),
-    "hil list": ("-m", "hil", "list"),
-    "hil run --help": ("-m", "hil", "run", "--help"),
-    "hil run paper-tf2 (analysis cached)": ("-m", "hil", "run", "paper-tf2", "--force", "--out", "{out}"),
-    "hil run paper-tf2 (no cache)": ("-m", "hil", "run", "paper-tf2", "--force", "--out", "{out}"),
+#: import baseline (the interpreter importing numpy, scipy.linalg and click): each case's
+#: arguments and its environment over the benchmark's (which has a filled analysis cache).
+STARTUP_CASES: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
+    "import baseline": (("-c", "import numpy, scipy.linalg, click"), {}),
+    "hil --version": (("-m", "hil", "--version"), {}),
+    "hil list": (("-m", "hil", "list"), {}),
+    "hil run --help": (("-m", "hil", "run", "--help"), {}),
+    "hil run paper-tf2 (analysis cached)": (_RUN, {}),
+    "hil run paper-tf2 (no cache)": (_RUN, {"HIL_CACHE_DIR": ""}),
 }
 
 
 def startup_benchmark(rounds: int) -> dict[str, tuple[float, float]]:
     """Each of :data:`STARTUP_CASES` ``rounds`` times, alternating (the machine's load then
     falls on all alike): wall time from process start to exit, median and p99 (s). The cached
-    run reads the analysis from a cache of its own, filled by one run first; the other runs
-    with the cache off (``HIL_CACHE_DIR=""``)."""
+    run reads the analysis from a cache of its own, filled by one run first."""
     import os
     import subprocess
     import sys
@@ -70,12 +71,10 @@ def startup_benchmark(rounds: int) -> dict[str, tuple[float, float]]:
         env.pop("PYTHONPATH", None)
 
         def start(name: str) -> float:
-            args = [a.replace("{out}", str(Path(tmp) / "run")) for a in STARTUP_CASES[name]]
-            cache = {"HIL_CACHE_DIR": ""} if "no cache" in name else {}
+            args, changes = STARTUP_CASES[name]
+            command = [sys.executable, "-P", *(a.replace("{out}", str(Path(tmp) / "run")) for a in args)]
             t0 = time.perf_counter()
-            subprocess.run(
-                [sys.executable, "-P", *args], env={**env, **cache}, cwd=tmp, check=True, capture_output=True
-            )
+            subprocess.run(command, env={**env, **changes}, cwd=tmp, check=True, capture_output=True)
             return time.perf_counter() - t0
 
         start("hil run paper-tf2 (analysis cached)")  # fills the cache (and the OS's file cache)
@@ -202,7 +201,7 @@ def bare_loop_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
     dt = bench.loop.dt
     clock = RealTimeClock(dt, bench.loop.spin_s)
     clock.start()
-    lateness = np.empty(round(seconds / dt))
+    lateness = np.full(round(seconds / dt), np.nan)  # (NaN: a tick skipped after a late one)
     k = 0
     overruns = 0
     while k < len(lateness):
@@ -212,9 +211,10 @@ def bare_loop_benchmark(bench: Bench, seconds: float) -> dict[str, float]:
             overruns += 1
             k += int(late / dt + 1e-9)
         k += 1
-    on_time = lateness[lateness < dt] * 1e6
+    ran = lateness[np.isfinite(lateness)]
+    on_time = ran[ran < dt] * 1e6
     return {
-        "steps": float(len(lateness)),
+        "steps": float(len(ran)),
         "overruns": float(overruns),
         "jitter_p50_us": float(np.percentile(on_time, 50)),
         "jitter_p99_us": float(np.percentile(on_time, 99)),

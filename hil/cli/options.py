@@ -226,36 +226,27 @@ def bus_option(func: F) -> F:
     )(func)
 
 
-def drive_option(func: F) -> F:
-    """``--drive`` from the drive registry."""
+def _registry_option(name: str, registry: str, default: str, what: str) -> Callable[[F], F]:
+    """``--NAME``, a name from ``registry`` (``"module:NAME"``: imported when the value is)."""
     return click.option(
-        "--drive",
-        type=RegistryChoice("drivers.base:DRIVES"),
-        default="sim",
-        show_default=True,
-        help="The simulated actuator, or a drive on a CAN bus, in real time (hil list drives).",
-    )(func)
+        f"--{name}",
+        type=RegistryChoice(registry),
+        default=default,
+        show_default=bool(default),
+        help=f"{what} (hil list {name}s).",
+    )
 
 
-def controller_option(func: F) -> F:
-    """``--controller`` from the controller registry."""
-    return click.option(
-        "--controller",
-        type=RegistryChoice("hil.control:CONTROLLERS"),
-        default="",
-        help="The controller (default: the scenario's own, else fast-sdre; hil list controllers).",
-    )(func)
-
-
-def estimator_option(func: F) -> F:
-    """``--estimator`` from the estimator registry."""
-    return click.option(
-        "--estimator",
-        type=RegistryChoice("estimators.base:ESTIMATORS"),
-        default="kf",
-        show_default=True,
-        help="The estimator (hil list estimators).",
-    )(func)
+#: ``--drive`` from the drive registry.
+drive_option = _registry_option(
+    "drive", "drivers.base:DRIVES", "sim", "The simulated actuator, or a drive on a CAN bus, in real time"
+)
+#: ``--controller`` from the controller registry (default: the scenario's own).
+controller_option = _registry_option(
+    "controller", "hil.control:CONTROLLERS", "", "The controller (default: the scenario's, else fast-sdre)"
+)
+#: ``--estimator`` from the estimator registry.
+estimator_option = _registry_option("estimator", "estimators.base:ESTIMATORS", "kf", "The estimator")
 
 
 def record_options(func: F) -> F:

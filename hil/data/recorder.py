@@ -123,7 +123,8 @@ class Recorder:
         self._send("open", name, None if rrd is None else str(rrd), spawn, connect)
 
     def _send(self, *message: Any) -> None:
-        self._queue.put(message)
+        if self._lost is None:  # (a recorder that is gone is not sent a run's worth of rows)
+            self._queue.put(message)
 
     def _write(self) -> None:
         # A thread of its own: a pipe that is full (the child still importing) blocks here, in
