@@ -226,8 +226,20 @@ def bus_option(func: F) -> F:
     )(func)
 
 
-def _registry_option(name: str, registry: str, default: str, what: str) -> Callable[[F], F]:
-    """``--NAME``, a name from ``registry`` (``"module:NAME"``: imported when the value is)."""
+def registry_option(name: str, registry: str, default: str, what: str) -> Callable[[F], F]:
+    """``--NAME``: a name from a registry, checked when the value is converted.
+
+    Parameters
+    ----------
+    name : str
+        The option (``drive``); its help points to ``hil list NAMEs``.
+    registry : str
+        The registry, ``"module:NAME"`` (imported then, not when the option is declared).
+    default : str
+        The default name (``""``: decided later, not shown).
+    what : str
+        The help text's start.
+    """
     return click.option(
         f"--{name}",
         type=RegistryChoice(registry),
@@ -238,15 +250,15 @@ def _registry_option(name: str, registry: str, default: str, what: str) -> Calla
 
 
 #: ``--drive`` from the drive registry.
-drive_option = _registry_option(
+drive_option = registry_option(
     "drive", "drivers.base:DRIVES", "sim", "The simulated actuator, or a drive on a CAN bus, in real time"
 )
 #: ``--controller`` from the controller registry (default: the scenario's own).
-controller_option = _registry_option(
+controller_option = registry_option(
     "controller", "hil.control:CONTROLLERS", "", "The controller (default: the scenario's, else fast-sdre)"
 )
 #: ``--estimator`` from the estimator registry.
-estimator_option = _registry_option("estimator", "estimators.base:ESTIMATORS", "kf", "The estimator")
+estimator_option = registry_option("estimator", "estimators.base:ESTIMATORS", "kf", "The estimator")
 
 
 def record_options(func: F) -> F:
