@@ -209,14 +209,17 @@ def test_sigint_while_a_suite_sets_a_case_up_exits_1_and_leaves_no_empty_folder(
 
 @pytest.mark.parametrize("delay", [0.1, 0.25, 0.4, 0.6])
 def test_ctrl_c_during_start_up_is_one_line(tmp_path, delay):
-    """SIGINT while Python imports the CLI (half a second here): a line, never a traceback."""
+    """SIGINT while Python imports the CLI, reads the bench or analyses the move (0.1 to 0.6 s in):
+    a line, never a traceback."""
     # As from a terminal: SIGINT at its default (a test runner started in the background of a
-    # script inherits it ignored, and a Python started so ignores Ctrl-C altogether).
+    # script inherits it ignored, and a Python started so ignores Ctrl-C altogether). Without
+    # the analysis cache the run takes seconds; with it, it may end before the last delay.
     proc = hil_process(
-        "run", "paper-tf2", "--out", "r", cwd=tmp_path,
+        "run", "paper-tf2", "--out", "r", cwd=tmp_path, env={**HIL_ENV, "HIL_CACHE_DIR": ""},
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     time.sleep(delay)
+    assert proc.poll() is None, "the run ended before the signal: nothing was tested"
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert "Traceback" not in stderr, stderr
