@@ -7,6 +7,7 @@ import json
 import os
 import stat
 
+import numpy as np
 import pytest
 from helpers import MOVE_SCENARIO, run_hil
 
@@ -96,3 +97,22 @@ def test_a_cached_analysis_is_the_computed_one(tmp_path):
     assert moves[0] == moves[1] == moves[2]
     assert moves[0][0]["optimal_cost_j"] is not None
     assert list((tmp_path / "cache" / "analysis").glob("*.pickle"))
+
+
+def test_a_bound_is_computed_once_whatever_its_guess(cache_dir, monkeypatch):
+    """A scenario's ``tf = "min"`` and its analysis (which guesses from a similar move) ask for
+    one bound: computed once, and the guessed search finds the same one."""
+    from hil.config import load_bench
+    from hil.control import bound
+
+    b = load_bench(None)
+    args = (b.plant, b.limits, (0.0, 0.0, 0.0), 0.05, b.loop.dt, b.substeps)
+    searches = []
+    real = bound._minimum_time
+    monkeypatch.setattr(bound, "_minimum_time", lambda *a: searches.append(a[-1]) or real(*a))
+    first = bound.minimum_time(*args)
+    again = bound.minimum_time(*args, guess=round(first.time_s / b.loop.dt) + 7)
+    assert searches == [None] and again.time_s == first.time_s
+    np.testing.assert_array_equal(again.voltages, first.voltages)
+    guessed = real(*args, round(first.time_s / b.loop.dt) + 7)  # (searched from the guess)
+    assert guessed.time_s == first.time_s

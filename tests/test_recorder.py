@@ -55,6 +55,46 @@ def test_what_is_sent_is_what_rerun_reads_back(tmp_path):
     np.testing.assert_array_equal(series["/optimal/x"][1], [0.1, 0.2])
     assert [e[2] for e in events] == ["overcurrent: 16 A -> brake", "end: completed"]
     rec.finish()  # (again: nothing)
+    # The layout's views, each with its entities (the recording process runs without pandas,
+    # which pyarrow reaches for while rerun encodes them).
+    views = blueprint_views(rrd)
+    assert views["position (m)"] == [
+        "/plant/x",
+        "/measured/x",
+        "/estimate/x",
+        "/target/x",
+        "/optimal/x",
+        "/events/markers",
+    ]
+    assert views["current (A)"] == ["/plant/i", "/measured/i", "/estimate/i"]
+    assert set(views) == {
+        "position (m)",
+        "speed (m/s)",
+        "current (A)",
+        "voltage (V)",
+        "loop timing (us)",
+        "events",
+    }
+
+
+def blueprint_views(rrd: Path) -> dict[str, list[str]]:
+    """The recording's blueprint, by rerun's reader: each view's name and its queries."""
+    import rerun
+
+    reader = rerun.chunk.RrdReader(str(rrd))
+    (store,) = reader.blueprints()
+    names: dict[str, str] = {}
+    queries: dict[str, list[str]] = {}
+    for part in reader.stream(store=store):
+        batch = part.to_record_batch()
+        view = part.entity_path.rstrip("/").split("/")[-1]
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            names[view] = batch.column("ViewBlueprint:display_name").to_pylist()[-1][0]
+        if "ViewContents:query" in batch.schema.names:
+            queries[part.entity_path.rstrip("/").split("/")[-2]] = batch.column(
+                "ViewContents:query"
+            ).to_pylist()[-1]
+    return {name: queries.get(view, []) for view, name in names.items()}
 
 
 def test_a_recorder_that_cannot_write_is_one_line(tmp_path):

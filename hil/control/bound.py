@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from drivers.cache import cached
 from drivers.plant import Limits, PlantIntegrator, PlantParams, stribeck_force, zoh_matrices
 from hil.config.scenario import BOUNDS
 
@@ -142,8 +143,11 @@ class _Reach:
         A_eq = np.hstack([(G[:, :2] * V).T, np.zeros((2, 1))])
         b_eq = np.array([self.target, 0.0]) - free[:2]
         scale = np.abs(A_eq).max(axis=1)
-        eye = np.eye(N)
-        A_ub = np.vstack([np.hstack([eye, -np.ones((N, 1))]), np.hstack([-eye, -np.ones((N, 1))])])
+        # w_k - t <= 0 and -w_k - t <= 0, sparse: dense, the 2N x (N+1) rows cost 0.1 GB and
+        # 2 s a solve to build and for linprog to convert back at N = 3000.
+        eye = sp.identity(N, format="csr")
+        minus_t = sp.csr_matrix(-np.ones((N, 1)))
+        A_ub = sp.bmat([[eye, minus_t], [-eye, minus_t]], format="csr")
         cost = np.zeros(N + 1)
         cost[-1] = 1.0
         res = _linprog(
@@ -280,8 +284,23 @@ def minimum_time(
         Plant sub-steps, for the check on the real plant.
     guess : int, optional
         A likely answer in periods (a similar move's): bracketed outwards from it, a good
-        guess costs two or three programmes instead of a dozen. The answer is the same.
+        guess costs two or three programmes instead of a dozen. The answer is the same, so it
+        is kept on disk without it (:func:`drivers.cache.cached`): a scenario's ``tf = "min"``
+        and its analysis ask for the same bound, 1-2 s of programmes.
     """
+    inputs = (p, limits, tuple(float(c) for c in x0), float(target), float(dt), int(substeps))
+    return cached("bounds", inputs, lambda: _minimum_time(*inputs, guess))
+
+
+def _minimum_time(
+    p: PlantParams,
+    limits: Limits,
+    x0: tuple[float, float, float],
+    target: float,
+    dt: float,
+    substeps: int,
+    guess: int | None,
+) -> MinimumTime | None:
     reach = _Reach(p, limits, x0, target, dt)
     # No move is faster than the distance at the steady full-supply speed: bisect from there.
     v_max = (p.kf * limits.supply_voltage / p.R - p.Fc) / (p.beta + p.kf * p.ke / p.R)

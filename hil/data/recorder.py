@@ -6,7 +6,9 @@ out of what the user waits for and out of the loop's slack; in a process of its 
 when the run starts, importing while the loop runs on the other core) they cost the loop a
 pickled chunk on a pipe. The recording is the same (:mod:`hil.data.recording` writes it, in the
 child): the parent's :class:`Recorder` sends it what to log, in order, and :meth:`Recorder.finish`
-waits until the file is complete.
+waits until the file is complete. The run waits for the child, so the child's own costs are
+cut too: it runs without pandas (which pyarrow would import, 0.3 s, the first time rerun
+encodes a list) and leaves without the interpreter's teardown (0.15 s).
 
 The child runs in a session of its own, so a Ctrl-C to the run does not cut its file short; it
 ends when its input does (the run closing it, or the run's process gone), after it has written
@@ -15,6 +17,7 @@ everything it was sent.
 
 from __future__ import annotations
 
+import importlib.abc
 import os
 import pickle
 import queue
@@ -208,13 +211,28 @@ def serve(source: BinaryIO) -> None:
         rec.disconnect()
 
 
+class _WithoutPandas(importlib.abc.MetaPathFinder):
+    """An import of pandas fails, as where it is not installed. pyarrow imports it (0.3 s, the
+    recording's largest cost after rerun) only to ask whether what rerun hands it is a pandas
+    object, which nothing here is; without it, pyarrow knows that none is."""
+
+    def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> None:
+        if fullname.partition(".")[0] == "pandas":
+            raise ModuleNotFoundError(f"no pandas in the recording process: {fullname}", name=fullname)
+
+
 def main() -> None:
     """``python -m hil.data.recorder``: one line on stderr and exit status 1 on failure."""
+    sys.meta_path.insert(0, _WithoutPandas())
     try:
         serve(sys.stdin.buffer)
     except Exception as exc:
         sys.stderr.write(f"{type(exc).__name__}: {exc}\n")
         sys.exit(1)
+    # The file is closed (the stream disconnected): the interpreter's teardown, rerun's SDK
+    # shutting down, would cost the run's user 0.15 s more for nothing.
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":
