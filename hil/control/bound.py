@@ -288,7 +288,8 @@ def minimum_time(
         is kept on disk without it (:func:`drivers.cache.cached`): a scenario's ``tf = "min"``
         and its analysis ask for the same bound, 1-2 s of programmes.
     """
-    inputs = (p, limits, tuple(float(c) for c in x0), float(target), float(dt), int(substeps))
+    start = (float(x0[0]), float(x0[1]), float(x0[2]))
+    inputs = (p, limits, start, float(target), float(dt), int(substeps))
     return cached("bounds", inputs, lambda: _minimum_time(*inputs, guess))
 
 
