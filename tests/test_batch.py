@@ -92,13 +92,29 @@ scenario = "paper-tf2"
 [set]
 duration = 2.6
 [grid]
-"controller.name" = ["fast-sdre", "lqr", "pid"]
+"controller.name" = ["fast-sdre", "lqr", "pid", "friction-lqr"]
 "estimator.name" = ["kf", "none"]
 "limits.supply_voltage" = [24.0, 100.0]
 """,
     )
     stats = compare(pts)
-    assert stats.batched == len(pts) == 12
+    assert stats.batched == len(pts) == 16
+
+
+def test_friction_lqr_along_a_minimum_time_plan_agrees(tmp_path):
+    """Its least-peak plan tracked (``tf = "min"``), on two drawn plants."""
+    pts = points(
+        tmp_path,
+        """
+scenario = "paper-min-time"
+samples = 2
+[random]
+"simulation.plant.M" = {normal = [0.25, 0.025]}
+""",
+    )
+    assert {p.controller for p in pts} == {"friction-lqr"}
+    stats = compare(pts)
+    assert stats.batched == len(pts) == 2
 
 
 @pytest.mark.parametrize(

@@ -40,6 +40,7 @@ from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
 from hil.bench.signals import StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario, model_bench
+from hil.config.scenario import DEFAULT_CONTROLLER
 from hil.control import (
     CONTROLLERS,
     Controller,
@@ -265,9 +266,6 @@ def drive_kind(name: str) -> DriveKind:
         return DRIVES.get(name)
     except UnknownNameError as exc:
         raise ConfigError(str(exc)) from None
-
-
-DEFAULT_CONTROLLER = "fast-sdre"
 
 
 def with_controller(options: RunOptions, scenario: Scenario) -> RunOptions:

@@ -207,6 +207,9 @@ class MinimumTimeFinder(Protocol):
 #: The bound that ``tf = "min"`` is resolved with, found in :mod:`hil.control` at first use.
 BOUNDS: Registry[MinimumTimeFinder] = Registry("bound", discover=("hil.control",))
 
+#: The controller of a run or a sweep that names none, where its scenario names none either.
+DEFAULT_CONTROLLER = "fast-sdre"
+
 #: A minimum-time move's t_f over the bound: the feedback's share of the supply (the plan keeps
 #: |u| below the supply by about this much), and what the goal allows (2 %).
 MIN_TIME_MARGIN = 0.015

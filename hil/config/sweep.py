@@ -5,7 +5,7 @@ A sweep file (``scenarios/sweeps/*.toml``)::
     scenario = "paper-tf2"          # packaged name or path; bench = "..." optional
     samples = 100                   # draws of the [random] axes per grid point (default 1)
     seed = 1                        # the draws' seed: the same seed, the same sweep
-    controller = "fast-sdre"        # and estimator = "kf"; both may be axes too
+    controller = "fast-sdre"        # default: the scenario's, else fast-sdre; estimator: kf; both may be axes
     analysis = false                # per-move bound and fastest t_f (slow; the map needs it)
 
     [set]                           # fixed overrides
@@ -45,7 +45,7 @@ from pydantic import Field
 from drivers.units import FORBID_EXTRA, FieldError, count
 from hil.config.bench import load_bench, parse_bench
 from hil.config.packaged import sweep_dir
-from hil.config.scenario import load_scenario, parse_scenario, scenario_document
+from hil.config.scenario import DEFAULT_CONTROLLER, load_scenario, parse_scenario, scenario_document
 from hil.config.schema import BENCH_TABLES, Criteria, Real, Scenario
 from hil.config.toml import ConfigError, load_toml, resolve_packaged, validate
 
@@ -110,7 +110,7 @@ class _SweepFile:
     description: Annotated[str, Field(strict=True)] = ""
     samples: Annotated[int, count(ge=1, le=MAX_POINTS)] = 1
     seed: Annotated[int, count()] = 0
-    controller: Annotated[str, Field(strict=True)] = "fast-sdre"
+    controller: Annotated[str, Field(strict=True)] | None = None
     estimator: Annotated[str, Field(strict=True)] = "kf"
     analysis: Annotated[bool, Field(strict=True)] = False
     set: dict[str, Any] = field(default_factory=dict)
@@ -269,6 +269,8 @@ def _point(
             node[last] = value
     where = f"{path} (point {index}: {', '.join(f'{k} = {v!r}' for k, v in values.items())})"
     scenario = parse_scenario(scen, Path(where), parse_bench(bench, where), name=name)
+    if controller is None:  # (as hil run: the scenario's own, else the default)
+        controller = scenario.default_controller or DEFAULT_CONTROLLER
     for kind, chosen in (("controller", controller), ("estimator", estimator)):
         if not isinstance(chosen, str):
             raise ConfigError(f"{where}: {kind}.name: must be a registry name (a string)")

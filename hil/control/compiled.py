@@ -107,3 +107,42 @@ def affine_lqr(
     for k in range(N):
         u[k] = -(K[k, 0] * e[k, 0] + K[k, 1] * e[k, 1] + K[k, 2] * e[k, 2]) - f[k]
         _step(Ad, Bd, e[k], u[k], d[k], e[k + 1])
+
+
+@numba.njit(cache=True)
+def friction_lqr_command(
+    t: float,
+    dt: float,
+    active: np.ndarray,
+    nominal: np.ndarray,
+    t_start: np.ndarray,
+    length: np.ndarray,
+    gain_row: np.ndarray,
+    gains: np.ndarray,
+    hold: np.ndarray,
+    target: np.ndarray,
+    feed: np.ndarray,
+    path: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba); its results are tested against FrictionLQR's
+    """FrictionLQR.command of every run, with its expressions in their order: in the move
+    ``u = -K e - f`` (``feed``: ``f``), or along a minimum-time plan ``u = u* - K (x - x*)``
+    (``feed``: ``u*``, ``path``: ``x*``); after it ``-K_hold e``; 0 V before the first move."""
+    for r in range(x.shape[0]):
+        if not active[r]:
+            out[r] = 0.0
+            continue
+        e0, e1, e2 = x[r] - target[r], v[r] - 0.0, i[r] - 0.0
+        k = int(np.rint((t - t_start[r]) / dt))
+        if 0 <= k < length[r]:
+            g = gain_row[r] + k
+            if nominal[r]:
+                d0, d1, d2 = x[r] - path[r, k, 0], v[r] - path[r, k, 1], i[r] - path[r, k, 2]
+                out[r] = feed[r, k] - (gains[g, 0] * d0 + gains[g, 1] * d1 + gains[g, 2] * d2)
+            else:
+                out[r] = -(gains[g, 0] * e0 + gains[g, 1] * e1 + gains[g, 2] * e2) - feed[r, k]
+        else:
+            out[r] = -(hold[r, 0] * e0 + hold[r, 1] * e1 + hold[r, 2] * e2)

@@ -27,7 +27,7 @@ from drivers.base import ANY_INTERFACE
 from drivers.cache import cached
 from drivers.plant import Limits, PlantParams, linear_matrices, zoh_matrices
 from hil.config import ControllerConfig, Move
-from hil.control.base import CONTROLLERS
+from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller
 from hil.control.riccati import check_controllable, check_weights, riccati_gains
 
 #: Forward-backward passes of the feedforward (the friction's fixed point: settled in three).
@@ -120,16 +120,101 @@ class FrictionLQR:
         move = self._move
         if move is None:
             return 0.0
-        e = np.asarray(x_hat) - self._x_ref
+        # Written out, term by term: the batch form (hil.control.compiled.friction_lqr_command)
+        # computes the same expressions in the same order, so the two agree to the last bit.
+        x, v, i = float(x_hat[0]), float(x_hat[1]), float(x_hat[2])
+        e0, e1, e2 = x - self._x_ref[0], v - 0.0, i - 0.0
         k = round((t - move.t_start) / self.dt)
-        if self._nominal is not None:
-            u_star, x_star = self._nominal
-            if 0 <= k < len(u_star):
-                return float(u_star[k] - self.K[self._offset + k] @ (np.asarray(x_hat) - x_star[k]))
-            return float(-(self.hold_gain @ e))
-        if 0 <= k < len(self._f):
-            return float(-(self.K[self._offset + k] @ e) - self._f[k])
-        return float(-(self.hold_gain @ e))
+        if 0 <= k < self.length:
+            g = self.K[self._offset + k]
+            if self._nominal is not None:
+                u_star, x_star = self._nominal
+                d0, d1, d2 = x - x_star[k, 0], v - x_star[k, 1], i - x_star[k, 2]
+                return float(u_star[k] - (g[0] * d0 + g[1] * d1 + g[2] * d2))
+            return float(-(g[0] * e0 + g[1] * e1 + g[2] * e2) - self._f[k])
+        h = self.hold_gain
+        return float(-(h[0] * e0 + h[1] * e1 + h[2] * e2))
+
+    @property
+    def length(self) -> int:
+        """Periods of the planned move (its table's rows; 0 before the first plan)."""
+        return len(self._nominal[0]) if self._nominal is not None else len(self._f)
+
+
+class FrictionLQRBatch:
+    """:class:`FrictionLQR` for ``N`` runs: each run plans with its own controller, and the
+    batch keeps what the plan made (the gains' rows, the feedforward or the minimum-time path)
+    for :func:`hil.control.compiled.friction_lqr_command`, the same expressions as
+    :meth:`FrictionLQR.command`."""
+
+    def __init__(self, controllers: list[Controller]) -> None:
+        self.controllers = [c for c in controllers if isinstance(c, FrictionLQR)]
+        assert len(self.controllers) == len(controllers), (
+            "friction-lqr's batch form needs FrictionLQR controllers"
+        )
+        from hil.control import compiled
+
+        self._compiled = compiled
+        n = len(controllers)
+        self.dt = self.controllers[0].dt
+        self.unsupported = np.zeros(n, dtype=bool)
+        # The gains' rows of each distinct plan (a design's table, from an offset), stacked; the
+        # table is kept with its key, so that its id is never reused while the batch lives.
+        self._blocks: dict[tuple[int, int, int], tuple[int, np.ndarray]] = {}
+        self._rows: list[np.ndarray] = []
+        self._gains = np.zeros((1, 3))
+        self._gain_row = np.zeros(n, dtype=int)
+        self._length = np.zeros(n, dtype=int)
+        self._active = np.zeros(n, dtype=bool)
+        self._nominal = np.zeros(n, dtype=bool)
+        self._t_start = np.zeros(n)
+        self._target = np.zeros(n)
+        self._hold = np.array([c.hold_gain for c in self.controllers]).reshape(n, 3)
+        self._feed = np.zeros((n, 1))  # f, or u* along a minimum-time plan (V), by period of the move
+        self._path = np.zeros((n, 1, 3))  # x* along a minimum-time plan (allocated when one is)
+
+    def plan(self, run: int, move: Move, x_hat: np.ndarray) -> None:
+        c = self.controllers[run]
+        c.plan(move, x_hat)  # (a controller may be shared by runs: what it made is copied out)
+        n = c.length
+        key = (id(c.K), c._offset, n)
+        if key not in self._blocks:
+            self._blocks[key] = (sum(len(r) for r in self._rows), c.K)
+            self._rows.append(c.K[c._offset : c._offset + n])
+            self._gains = np.concatenate(self._rows)
+        self._gain_row[run] = self._blocks[key][0]
+        self._length[run] = n
+        self._grow(n, path=c._nominal is not None)
+        if c._nominal is not None:
+            u_star, x_star = c._nominal
+            self._feed[run, :n] = u_star
+            self._path[run, :n] = x_star[:n]
+        else:
+            self._feed[run, :n] = c._f
+        self._nominal[run] = c._nominal is not None
+        self._t_start[run] = move.t_start
+        self._target[run] = c._x_ref[0]
+        self._active[run] = True
+
+    def _grow(self, periods: int, path: bool) -> None:
+        """Room for a move of ``periods`` in every run's feedforward (and path)."""
+        n = len(self.controllers)
+        if self._feed.shape[1] < periods:
+            feed = np.zeros((n, periods))
+            feed[:, : self._feed.shape[1]] = self._feed
+            self._feed = feed
+        if path and self._path.shape[1] < self._feed.shape[1]:
+            grown = np.zeros((n, self._feed.shape[1], 3))
+            grown[:, : self._path.shape[1]] = self._path
+            self._path = grown
+
+    def command(self, t: float, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> np.ndarray:
+        u = np.empty(len(x))
+        self._compiled.friction_lqr_command(
+            t, self.dt, self._active, self._nominal, self._t_start, self._length, self._gain_row,
+            self._gains, self._hold, self._target, self._feed, self._path, x, v, i, u,
+        )  # fmt: skip
+        return u
 
 
 @CONTROLLERS.register(
@@ -145,3 +230,6 @@ def friction_lqr(
 
 
 friction_lqr.plans_minimum_time = True  # type: ignore[attr-defined]
+BATCH_CONTROLLERS.register("friction-lqr", "the friction-aware LQR for N runs: the plans' tables, compiled")(
+    FrictionLQRBatch
+)
