@@ -364,6 +364,25 @@ def test_each_failure_is_one_line_exit_2_and_no_run_folder(tmp_path: Path, remot
         assert not out.exists()
 
 
+def test_an_eds_edited_after_it_was_read_is_read_again(tmp_path: Path) -> None:
+    """A bench's EDS is read once per version of the file (a sweep's points share it), never
+    from a copy the file no longer is."""
+    from hil.config import ConfigError
+
+    eds = tmp_path / "drive.eds"
+    eds.write_bytes(PACKAGED.read_bytes())
+    bench = tmp_path / "bench.toml"
+    bench.write_text(CI_BENCH.read_text().replace("[cia402]\n", f'[cia402]\neds = "{eds.name}"\n'))
+    assert load_bench(bench).cia402.eds == str(eds.resolve())
+    assert load_bench(bench).cia402.eds == str(eds.resolve())
+    eds.write_text("this is not an EDS any more\n")
+    with pytest.raises(ConfigError, match=r"cia402\.eds: .*not a readable EDS"):
+        load_bench(bench)
+    eds.unlink()
+    with pytest.raises(ConfigError, match=r"cia402\.eds: .*no such EDS"):
+        load_bench(bench)
+
+
 # Supervision -------------------------------------------------------------------------------
 def test_the_drives_heartbeat_lost_stops_the_run() -> None:
     with rig() as (drive, emulator):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -214,14 +215,23 @@ def _with_eds(
         return config  # the packaged EDS, or one a bench below this scenario checked
     beside = Path(str(file)).parent
     path = eds_path(config.eds, beside)
-    from drivers.cia402 import load_eds  # (canopen: only for a drive's own EDS)
-
     try:
-        load_eds(path, min(can.node_id, 127))
-    except ValueError as exc:
-        raise ConfigError(f"{file}: cia402.eds: {exc}") from None
+        stat = path.stat()
+        _check_eds(str(path), min(can.node_id, 127), stat.st_mtime_ns, stat.st_size)
+    except (OSError, ValueError) as exc:
+        why = exc if isinstance(exc, ValueError) else f"{path}: no such EDS or DCF file"
+        raise ConfigError(f"{file}: cia402.eds: {why}") from None
     name = config.eds if config.eds in PACKAGED_EDS else str(path.resolve())
     return dataclasses.replace(config, eds=name)
+
+
+@functools.lru_cache(maxsize=32)
+def _check_eds(path: str, node_id: int, mtime_ns: int, size: int) -> None:
+    """An EDS read and checked once per file version in a process: a sweep's points each
+    carry the bench's EDS, and canopen reads one in 5 ms (1,000 points: 5 s)."""
+    from drivers.cia402 import load_eds  # (canopen: only for a drive's own EDS)
+
+    load_eds(Path(path), node_id)
 
 
 def model_bench(bench: Bench, interface: CommandInterface) -> Bench:
