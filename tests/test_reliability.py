@@ -7,6 +7,7 @@ faulted data. Signals are real signals sent to real processes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -198,6 +199,40 @@ def test_ctrl_c_stops_a_sweep_with_workers_and_resume_always_makes_progress(tmp_
     assert sorted(table.column("index").to_pylist()) == list(range(12))
     assert len(counts) >= 1  # it was interrupted at least once
     assert not [p for p in _children_of_sweeps()]  # no worker left behind
+
+
+def test_ctrl_c_while_a_sweep_is_read_stops_its_warm_workers(tmp_path):
+    """The local pool starts while the sweep file is read (1,000 points here, a second or
+    more): a Ctrl-C then is one line, no folder, and the workers end with the sweep."""
+    out = tmp_path / "sweep"
+    proc = hil_process("sweep", "production-spread", "--workers", "2", "--out", str(out), cwd=tmp_path)
+    workers: set[int] = set()
+    deadline = time.monotonic() + 30
+    while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        workers = _pool_workers(proc.pid)
+        time.sleep(0.02)
+    # (the sweep's folder is made once its points are read)
+    assert len(workers) == 2 and not out.exists(), "the pool did not start while the sweep was read"
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=STOP_GRACE_S)
+    assert proc.returncode in (1, 130) and "Traceback" not in stderr, stderr
+    assert len(stderr.strip().splitlines()) == 1, stderr
+    assert not out.exists()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in workers):
+        time.sleep(0.05)
+    assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+
+
+def _pool_workers(pid: int) -> set[int]:
+    """The pool workers ``pid`` started (Linux's /proc; not its resource tracker)."""
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):  # (the thread or the child has ended)
+            for child in (task / "children").read_text().split():
+                if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                    found.add(int(child))
+    return found
 
 
 def _children_of_sweeps() -> list[str]:

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivers.registry import Registry
-from estimators.base import ESTIMATORS
+from estimators.base import BATCH_ESTIMATORS, ESTIMATORS
 from hil.bench.batch import refusal, simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
 from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
@@ -354,19 +354,65 @@ def _results(
         yield from _pool(chunks, job, workers, guard)
 
 
-def _pool(
-    chunks: list[list[Point]], job: Callable[..., list[dict[str, Any]]], workers: int, guard: SignalGuard
-) -> Iterator[list[dict[str, Any]]]:
-    """The chunks on a local pool. A signal is passed on to every worker, which then hands back
-    the runs it finished and takes no more."""
+#: A local pool started ahead of its sweep (:func:`warm_pool`), and its size.
+_WARM: tuple[ProcessPoolExecutor, int] | None = None
+
+
+def warm_pool(workers: int) -> None:
+    """Start the local pool of ``workers`` processes now, while the sweep file is still being
+    read: each worker imports the batch path (0.6 s, more on a busy machine) meanwhile instead
+    of after its first chunk is handed out. The sweep's :func:`execute` takes it over; unused,
+    it ends with this process."""
+    global _WARM
+    if workers > 1 and _WARM is None:
+        pool = _new_pool(workers)
+        _WARM = (pool, workers)
+        with _sigint_ignored():
+            for _ in range(workers):  # (one task a process: each spawns one)
+                pool.submit(_warm_up)
+
+
+def _warm_up() -> None:
+    """A worker's share of the start-up: the batch path and every registered batch form."""
+    from hil.control import BATCH_CONTROLLERS
+
+    BATCH_CONTROLLERS.names()  # (imports the controllers, numba's kernels with them)
+    BATCH_ESTIMATORS.names()
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored while workers start: they keep it ignored until their own handler is in
+    (a Ctrl-C during their start-up would kill them: a broken pool)."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
     import multiprocessing
-    from concurrent.futures.process import BrokenProcessPool
 
     # spawn: a fresh interpreter per worker (a forked copy of a process with threads, such
     # as a rerun or python-can one, is not safe).
-    pool = ProcessPoolExecutor(
+    return ProcessPoolExecutor(
         workers, mp_context=multiprocessing.get_context("spawn"), initializer=_pool_worker_start
     )
+
+
+def _pool(
+    chunks: list[list[Point]], job: Callable[..., list[dict[str, Any]]], workers: int, guard: SignalGuard
+) -> Iterator[list[dict[str, Any]]]:
+    """The chunks on a local pool (the warm one if it has ``workers``). A signal is passed on
+    to every worker, which then hands back the runs it finished and takes no more."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    global _WARM
+    warm, _WARM = _WARM, None
+    if warm is not None and warm[1] != workers:
+        warm[0].shutdown(wait=False, cancel_futures=True)
+    pool = warm[0] if warm is not None and warm[1] == workers else _new_pool(workers)
     processes = pool._processes  # the workers' PIDs, to pass a signal on to
 
     def stop() -> None:  # in the signal handler: no locks, only signals
@@ -377,13 +423,8 @@ def _pool(
 
     guard.on_request = stop
     try:
-        # The workers start while SIGINT is ignored, and keep it ignored until their own
-        # handler is in: a Ctrl-C during their start-up would kill them (a broken pool).
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
+        with _sigint_ignored():  # (workers not started yet start now)
             futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
-        finally:
-            signal.signal(signal.SIGINT, previous)
 
         def first_done(pending: set[Any], timeout: float) -> set[Any]:
             return futures_wait(pending, timeout, return_when=FIRST_COMPLETED).done

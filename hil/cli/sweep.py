@@ -44,18 +44,20 @@ def sweep(
     force: bool,
 ) -> None:
     """Run the sweep SPEC (a packaged name or a .toml): results.parquet, summary.json, plots."""
-    from hil.bench.sweep import check_names, cluster_workers, execute, map_bounds
+    from hil.bench.sweep import check_names, cluster_workers, execute, map_bounds, warm_pool
     from hil.config.sweep import load_sweep
     from hil.data import sweep_report
     from hil.data.files import write_json
 
+    cores = os.cpu_count() or 1
+    if scheduler is None:
+        warm_pool(min(workers, cores))  # (its workers start while the sweep is read)
     plan = load_sweep(spec, samples)
     check_names(plan)
     if scheduler is not None and workers != 1:
         raise ConfigError("--workers and --scheduler: give one (the cluster has its own workers)")
     if scheduler is not None:
         cluster_workers(scheduler)  # a cluster that is not there: one line, before any folder
-    cores = os.cpu_count() or 1
     if workers > min(len(plan.points), cores):
         capped = min(len(plan.points), cores)
         click.echo(
