@@ -50,6 +50,8 @@ MAX_CHUNK = 500
 STOP_GRACE_S = 30.0
 #: How long a Dask scheduler has to answer the client's handshake (s).
 CONNECT_TIMEOUT_S = 10.0
+#: The signals a pool worker starts with blocked (:func:`_signals_held`).
+HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class _WorkerStop:
@@ -87,9 +89,11 @@ class _WorkerStop:
 
 
 def _pool_worker_start() -> None:
-    """A pool process: SIGINT and SIGTERM ask it to stop, and hand back what it finished."""
+    """A pool process: SIGINT and SIGTERM ask it to stop, and hand back what it finished
+    (one that came while it started, held back until now, too)."""
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _WorkerStop.handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
 
 
 def _rows_until_stopped(points: list[Point], one: Callable[[Point], dict[str, Any]]) -> list[dict[str, Any]]:
@@ -367,7 +371,7 @@ def warm_pool(workers: int) -> None:
     if workers > 1 and _WARM is None:
         pool = _new_pool(workers)
         _WARM = (pool, workers)
-        with _sigint_ignored():
+        with _signals_held():
             for _ in range(workers):  # (one task a process: each spawns one)
                 pool.submit(_warm_up)
 
@@ -381,14 +385,16 @@ def _warm_up() -> None:
 
 
 @contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """SIGINT ignored while workers start: they keep it ignored until their own handler is in
-    (a Ctrl-C during their start-up would kill them: a broken pool)."""
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back (blocked, not ignored: kept pending) while workers are
+    started. A worker inherits the mask and unblocks them once its own handler is in, since a
+    Ctrl-C during its start-up would kill it (a broken pool); here they are acted on once the
+    workers are started. (Ignored instead, a Ctrl-C in that window was lost.)"""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _new_pool(workers: int) -> ProcessPoolExecutor:
@@ -423,7 +429,7 @@ def _pool(
 
     guard.on_request = stop
     try:
-        with _sigint_ignored():  # (workers not started yet start now)
+        with _signals_held():  # (workers not started yet start now)
             futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
 
         def first_done(pending: set[Any], timeout: float) -> set[Any]:
