@@ -68,6 +68,8 @@ def pytest_collection_modifyitems(config, items):
     each other they would be each other's CPU hogs. The rest spread over the other workers."""
     for item in items:
         module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        if item.get_closest_marker("no_bus") is not None:
+            continue  # (a test of such a module that opens no bus and runs nothing in real time)
         if (
             module in REALTIME_MODULES
             or "remote_bus" in getattr(item, "fixturenames", ())

@@ -364,6 +364,7 @@ def test_each_failure_is_one_line_exit_2_and_no_run_folder(tmp_path: Path, remot
         assert not out.exists()
 
 
+@pytest.mark.no_bus
 def test_an_eds_edited_after_it_was_read_is_read_again(tmp_path: Path) -> None:
     """A bench's EDS is read once per version of the file (a sweep's points share it), never
     from a copy the file no longer is."""

@@ -171,6 +171,7 @@ BAD_MAPS = [
 ]
 
 
+@pytest.mark.no_bus
 @pytest.mark.parametrize(("old", "new", "dbc", "message"), BAD_MAPS)
 def test_a_bad_map_or_dbc_is_one_line_before_the_bus_opens(tmp_path, old, new, dbc, message):
     path = _map_file(tmp_path, old, new, dbc)
@@ -186,6 +187,7 @@ def test_a_bad_map_or_dbc_is_one_line_before_the_bus_opens(tmp_path, old, new, d
         assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.no_bus
 def test_an_unknown_map_name_is_refused(tmp_path):
     bench = bench_with(tmp_path / "bench.toml", map="vendor-x")
     r = subprocess.run([*HIL, "run", "paper-tf2", "--bench", str(bench)], cwd=tmp_path, capture_output=True,
@@ -193,6 +195,7 @@ def test_an_unknown_map_name_is_refused(tmp_path):
     assert r.returncode == 2 and "can.map: map 'vendor-x': not a packaged map" in r.stderr, r.stderr
 
 
+@pytest.mark.no_bus
 def test_every_packaged_map_loads_and_covers_the_default_limits():
     for path in sorted(MAPS.glob("*.toml")):
         smap = load_signal_map(path)

@@ -192,10 +192,13 @@ def test_feasibility_map_runs_and_its_summary_is_its_results(tmp_path):
         assert (out / png).read_bytes()[:4] == b"\x89PNG", png
 
 
-@pytest.mark.parametrize("name", ["production-spread", "controllers"])
-def test_packaged_sweeps_run(tmp_path, name):
+@pytest.mark.parametrize(("name", "samples"), [("production-spread", "2"), ("controllers", "1")])
+def test_packaged_sweeps_run(tmp_path, name, samples):
+    """Every grid point of each (controllers: 15, sdre's an ARE a period on the loop)."""
     out = tmp_path / name
-    r = hil("sweep", name, "--samples", "2", "--out", str(out), "--workers", "2", "--keep-runs", cwd=tmp_path)
+    r = hil(
+        "sweep", name, "--samples", samples, "--out", str(out), "--workers", "2", "--keep-runs", cwd=tmp_path
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs_done"] == summary["runs_planned"] and summary["errors"] == 0
