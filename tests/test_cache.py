@@ -111,8 +111,10 @@ def test_a_bound_is_computed_once_whatever_its_guess(cache_dir, monkeypatch):
     real = bound._minimum_time
     monkeypatch.setattr(bound, "_minimum_time", lambda *a: searches.append(a[-1]) or real(*a))
     first = bound.minimum_time(*args)
-    again = bound.minimum_time(*args, guess=round(first.time_s / b.loop.dt) + 7)
+    guess = round(first.time_s / b.loop.dt) + 7
+    again = bound.minimum_time(*args, guess=guess)
     assert searches == [None] and again.time_s == first.time_s
     np.testing.assert_array_equal(again.voltages, first.voltages)
-    guessed = real(*args, round(first.time_s / b.loop.dt) + 7)  # (searched from the guess)
-    assert guessed.time_s == first.time_s
+    monkeypatch.setenv("HIL_CACHE_DIR", "")  # (searched from the guess)
+    assert bound.minimum_time(*args, guess=guess).time_s == first.time_s
+    assert searches == [None, guess]

@@ -289,20 +289,15 @@ def minimum_time(
         and its analysis ask for the same bound, 1-2 s of programmes.
     """
     start = (float(x0[0]), float(x0[1]), float(x0[2]))
-    inputs = (p, limits, start, float(target), float(dt), int(substeps))
-    return cached("bounds", inputs, lambda: _minimum_time(*inputs, guess))
+    reach = _Reach(p, limits, start, float(target), float(dt))
+    inputs = (p, limits, start, reach.target, reach.dt, int(substeps))
+    return cached("bounds", inputs, lambda: _minimum_time(reach, start, int(substeps), guess))
 
 
 def _minimum_time(
-    p: PlantParams,
-    limits: Limits,
-    x0: tuple[float, float, float],
-    target: float,
-    dt: float,
-    substeps: int,
-    guess: int | None,
+    reach: _Reach, x0: tuple[float, float, float], substeps: int, guess: int | None
 ) -> MinimumTime | None:
-    reach = _Reach(p, limits, x0, target, dt)
+    p, limits, target, dt = reach.p, reach.limits, reach.target, reach.dt
     # No move is faster than the distance at the steady full-supply speed: bisect from there.
     v_max = (p.kf * limits.supply_voltage / p.R - p.Fc) / (p.beta + p.kf * p.ke / p.R)
     lo = int(abs(target - x0[0]) / v_max / dt) if v_max > 0 else 0
