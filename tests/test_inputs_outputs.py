@@ -239,6 +239,7 @@ def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path
     while time.monotonic() < deadline and not _loop_done(out):
         time.sleep(0.05)
     time.sleep(1.0)  # well into the analysis of 100 moves (about 10 s of it)
+    assert proc.poll() is None, "the run ended before the signal: nothing was tested"
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=60)

@@ -156,3 +156,21 @@ os.killpg(os.getpgid(0), signal.SIGINT)
     assert not alive(pid), "the recorder did not end after its run's process"
     series, _ = read(rrd)
     assert len(series["/plant/x"][0]) == 3000
+
+
+def test_a_recorder_whose_run_ends_before_recording_ends_at_once(tmp_path):
+    """A run that records nothing (bad input: it ends before its recording opens) does not
+    leave its recording process importing rerun: it ends when its input does. Here rerun's
+    import would take 60 s."""
+    fake = tmp_path / "slow" / "rerun"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("import time\ntime.sleep(60)\n")
+    env = {**os.environ, "PYTHONPATH": str(fake.parent)}
+    proc = subprocess.Popen([sys.executable, "-m", "hil.data.recorder"], stdin=subprocess.PIPE, env=env)
+    try:
+        time.sleep(0.5)  # (well into its imports)
+        assert proc.stdin is not None
+        proc.stdin.close()
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()

@@ -17,7 +17,10 @@ everything it was sent.
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import importlib.abc
+import io
 import os
 import pickle
 import queue
@@ -27,7 +30,7 @@ import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 import numpy as np
 
@@ -211,6 +214,11 @@ def serve(source: BinaryIO) -> None:
         rec.disconnect()
 
 
+def _import_recording() -> None:
+    with contextlib.suppress(Exception):
+        importlib.import_module("hil.data.recording")
+
+
 class _WithoutPandas(importlib.abc.MetaPathFinder):
     """An import of pandas fails, as where it is not installed. pyarrow imports it (0.3 s, the
     recording's largest cost after rerun) only to ask whether what rerun hands it is a pandas
@@ -224,8 +232,17 @@ class _WithoutPandas(importlib.abc.MetaPathFinder):
 def main() -> None:
     """``python -m hil.data.recorder``: one line on stderr and exit status 1 on failure."""
     sys.meta_path.insert(0, _WithoutPandas())
+    # rerun is imported beside the wait for the first message: a run that ends before it
+    # records anything (bad input, most often) ends this process at once, not after 0.5 s of
+    # imports of a CPU the machine may need. (A failed import is raised again by serve.)
+    importer = threading.Thread(target=_import_recording, name="import", daemon=True)
+    importer.start()
+    source = cast(io.BufferedReader, sys.stdin.buffer)
+    if not source.peek(1):
+        os._exit(0)
+    importer.join()
     try:
-        serve(sys.stdin.buffer)
+        serve(source)
     except Exception as exc:
         sys.stderr.write(f"{type(exc).__name__}: {exc}\n")
         sys.exit(1)
