@@ -89,3 +89,33 @@ def test_a_file_that_is_not_mf4_is_one_line(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="not an MF4 file asammdf reads") as info:
         read_data(bad, {}, tmp_path)
     assert "\n" not in str(info.value)
+
+
+def test_the_csv_reader_agrees_with_numpy_and_pyarrow(tmp_path: Path) -> None:
+    """The CSV reader reads its columns from arrow's buffers (pyarrow's own conversion imports
+    pandas): a file of several blocks with empty cells reads as numpy's ``genfromtxt`` does,
+    and chunked, sliced columns with nulls as pyarrow's ``to_numpy``."""
+    import pyarrow as pa
+
+    from hil.data.readers.csv import _floats, read_csv
+
+    rng = np.random.default_rng(7)
+    values = rng.standard_normal((60_000, 3))
+    values[rng.random(values.shape) < 0.1] = np.nan  # (written as empty cells)
+    path = tmp_path / "t.csv"
+    text = "\n".join(",".join("" if np.isnan(v) else repr(float(v)) for v in row) for row in values)
+    path.write_text("a,b,c\n" + text + "\n")  # (3 MB: pyarrow reads it in several chunks)
+    table = read_csv(path)
+    reference = np.genfromtxt(path, delimiter=",", names=True)
+    for name in ("a", "b", "c"):
+        np.testing.assert_array_equal(table[name], reference[name])
+    for _ in range(100):
+        chunks = []
+        for _ in range(int(rng.integers(0, 4))):
+            n = int(rng.integers(0, 30))
+            cells = [None if rng.random() < 0.3 else float(v) for v in rng.standard_normal(n)]
+            lo = int(rng.integers(0, n + 1))
+            chunks.append(pa.array(cells, type=pa.float64()).slice(lo, int(rng.integers(0, n - lo + 1))))
+        column = pa.chunked_array(chunks, type=pa.float64())
+        expected = column.to_numpy(zero_copy_only=False) if len(column) else np.empty(0)
+        np.testing.assert_array_equal(_floats(column), expected)

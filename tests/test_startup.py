@@ -68,6 +68,9 @@ def test_a_simulated_run_imports_what_it_uses_only(tmp_path):
     metrics = json.loads((tmp_path / "second" / "metrics.json").read_text())
     assert metrics["passed"] and metrics["moves"][0]["optimal_cost_j"] is not None
     assert (tmp_path / "second" / "run.rrd").stat().st_size > 0
+    # Reading the run back (its trace.csv): no pandas either (pyarrow's to_numpy imports it).
+    shown = imported(["plot", "second"], tmp_path, env)
+    assert "pandas" not in shown and (tmp_path / "second" / "plot.png").is_file(), shown
 
 
 def test_each_named_module_registers_its_drive():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
@@ -27,5 +28,22 @@ def read_csv(path: Path) -> Table:
             values = column.cast(pa.float64())
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
             raise ConfigError(f"{path}: cannot read: column {name!r} is not numeric") from None
-        out[name.strip()] = values.to_numpy(zero_copy_only=False).astype(float)
+        out[name.strip()] = _floats(values)
     return out
+
+
+def _floats(column: pa.ChunkedArray) -> np.ndarray:
+    """A float64 column as an array, a null (an empty cell) as NaN, read from its buffers:
+    pyarrow's ``to_numpy`` imports pandas (0.2 s of every command that reads a CSV) to do it."""
+    parts = []
+    for chunk in column.chunks:
+        if not len(chunk):
+            continue  # (its buffers may be absent)
+        start, end = chunk.offset, chunk.offset + len(chunk)
+        validity, data = chunk.buffers()[:2]
+        values = np.frombuffer(data, dtype=np.float64, count=end)[start:]
+        if chunk.null_count:
+            valid = np.unpackbits(np.frombuffer(validity, dtype=np.uint8), count=end, bitorder="little")
+            values = np.where(valid[start:].astype(bool), values, np.nan)
+        parts.append(values)
+    return np.concatenate(parts) if parts else np.empty(0)
