@@ -11,6 +11,7 @@ rows.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 import os
@@ -377,11 +378,17 @@ def warm_pool(workers: int) -> None:
 
 
 def _warm_up() -> None:
-    """A worker's share of the start-up: the batch path and every registered batch form."""
+    """A worker's share of the start-up: the batch path and every registered batch form, and a
+    20 ms run on it, which loads numba's kernels from its cache (0.2 s of a first chunk)."""
+    from hil.config import load_scenario
+    from hil.config.bench import builtin_bench
     from hil.control import BATCH_CONTROLLERS
 
-    BATCH_CONTROLLERS.names()  # (imports the controllers, numba's kernels with them)
+    BATCH_CONTROLLERS.names()  # (imports the controllers)
     BATCH_ESTIMATORS.names()
+    short = dataclasses.replace(load_scenario("paper-tf2", builtin_bench()), duration=0.02)
+    options = RunOptions(controller="fast-sdre", estimator="kf", analysis=False, record=False)
+    simulate_batch([short], [options])
 
 
 @contextlib.contextmanager
