@@ -224,6 +224,28 @@ def test_ctrl_c_while_a_sweep_is_read_stops_its_warm_workers(tmp_path):
     assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]
 
 
+def test_ctrl_c_while_the_report_is_written_finishes_it_and_exits_1(tmp_path):
+    """After the runs, a Ctrl-C is recorded, not raised (raised, it landed in a finalizer once,
+    printed as an ignored exception, and the sweep went on to exit 0): the summary and the
+    plots are written whole, then one line and status 1."""
+    spec = tmp_path / "s.toml"
+    spec.write_text(SWEEP.replace('controller = "sdre"\n', ""))  # (12 quick runs)
+    out = tmp_path / "sweep"
+    proc = hil_process("sweep", str(spec), "--out", str(out), cwd=tmp_path)
+    deadline = time.monotonic() + 120
+    while not (out / "results.parquet").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.002)
+    assert proc.poll() is None and not (out / "summary.json").exists(), "no report phase to signal in"
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in stderr, stderr
+    said = "interrupted (SIGINT) while the report was written; it is complete"
+    assert stderr.strip().splitlines() == [said], stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs_done"] == 12 and summary["plots"]
+    assert all(Path(p).read_bytes()[:4] == b"\x89PNG" for p in summary["plots"])
+
+
 def _pool_workers(pid: int) -> set[int]:
     """The pool workers ``pid`` started (Linux's /proc; not its resource tracker)."""
     found: set[int] = set()

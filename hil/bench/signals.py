@@ -35,6 +35,8 @@ class SignalGuard:
         self.polled = False
         #: The name of the first signal that arrived while polled, else ``None``.
         self.requested: str | None = None
+        #: The name of the first signal that arrived while deferred (not acted on), else ``None``.
+        self.late: str | None = None
         #: Called when a signal is recorded: it cuts short what would delay the loop's stop
         #: (the clock's injected stall).
         self.on_request: Callable[[], None] | None = None
@@ -50,9 +52,10 @@ class SignalGuard:
         self.deferred = self.polled = False
 
     def handler(self, signum: int, frame: object) -> None:
-        if self.deferred:
-            return
         name = signal.Signals(signum).name
+        if self.deferred:
+            self.late = self.late or name
+            return
         if not self.polled:
             raise StopRunError(name)
         self.requested = self.requested or name

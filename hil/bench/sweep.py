@@ -264,7 +264,8 @@ def join_chunks(folder: Path) -> pa.Table | None:
 @dataclass
 class SweepRun:
     """How a sweep went: runs done now and before, whether it was interrupted, its wall time,
-    the workers' time running points, and how many workers there were."""
+    the workers' time running points, how many workers there were, and a signal that came
+    once every run had finished (while the results were joined: acted on after)."""
 
     done: int
     skipped: int
@@ -272,6 +273,7 @@ class SweepRun:
     wall_s: float
     worker_s: float
     workers: int
+    late_signal: str | None = None
 
     @property
     def busy_fraction(self) -> float | None:
@@ -331,7 +333,8 @@ def execute(
         guard.defer()
         join_chunks(folder)
     interrupted = guard.requested is not None
-    return SweepRun(finished, len(done), interrupted, time.perf_counter() - t0, worker_s, slots)
+    wall_s = time.perf_counter() - t0
+    return SweepRun(finished, len(done), interrupted, wall_s, worker_s, slots, guard.late)
 
 
 def _results(

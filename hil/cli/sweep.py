@@ -44,6 +44,7 @@ def sweep(
     force: bool,
 ) -> None:
     """Run the sweep SPEC (a packaged name or a .toml): results.parquet, summary.json, plots."""
+    from hil.bench.signals import stop_on_signals
     from hil.bench.sweep import check_names, cluster_workers, execute, map_bounds, warm_pool
     from hil.config.sweep import load_sweep
     from hil.data import sweep_report
@@ -90,40 +91,49 @@ def sweep(
     else:
         folder = out_dir(out, f"sweep-{plan.name}", force, None, **definition)
         write_json(folder / "sweep.json", definition)
-    shown = sys.stderr if sys.stderr.isatty() else io.StringIO()  # (a log file gets no bar)
-    with click.progressbar(length=len(plan.points), label=f"sweep {plan.name}", file=shown) as bar:
-        outcome = execute(
-            plan,
-            folder,
-            workers=workers,
-            scheduler=scheduler,
-            resume=resume,
-            keep=folder / "runs" if keep_runs else None,
-            batch=not no_batch,
-            on_progress=bar.update,
+    # A signal after the sweep's own handling (the report) is recorded, not raised: raised, it
+    # can land in a finalizer, where Python prints it as an ignored exception and goes on (seen
+    # in the plots). The report is finished whole, then the sweep ends with status 1.
+    with stop_on_signals() as guard:
+        guard.poll()
+        shown = sys.stderr if sys.stderr.isatty() else io.StringIO()  # (a log file gets no bar)
+        with click.progressbar(length=len(plan.points), label=f"sweep {plan.name}", file=shown) as bar:
+            outcome = execute(
+                plan,
+                folder,
+                workers=workers,
+                scheduler=scheduler,
+                resume=resume,
+                keep=folder / "runs" if keep_runs else None,
+                batch=not no_batch,
+                on_progress=bar.update,
+            )
+        table = sweep_report.read_results(folder)
+        if table is None:
+            click.echo("interrupted before the first chunk finished; --resume starts it again", err=True)
+            sys.exit(1)
+        report = sweep_report.summary(table, len(plan.points))
+        report["wall_s"] = outcome.wall_s
+        report["runs_this_time"] = outcome.done
+        report["runs_per_s"] = outcome.done / outcome.wall_s if outcome.wall_s else None
+        report["workers"] = outcome.workers
+        report["worker_busy_fraction"] = outcome.busy_fraction
+        # An interrupted sweep's plots would show a part of it, and cost seconds after a Ctrl-C.
+        plots = [] if outcome.interrupted else sweep_report.plot_all(table, folder, map_bounds(plan))
+        report["plots"] = [str(p) for p in plots]
+        write_json(folder / "summary.json", report)
+        rate = report["pass_rate"]
+        click.echo(
+            f"{plan.name}: {report['runs_done']} of {len(plan.points)} runs, "
+            f"pass rate {'-' if rate is None else f'{100 * rate:.1f} %'}, {outcome.wall_s:.1f} s"
         )
-    table = sweep_report.read_results(folder)
-    if table is None:
-        click.echo("interrupted before the first chunk finished; --resume starts it again", err=True)
+        for name, p in report["percentiles"].items():
+            click.echo(f"  {name:<24} p50 {p['p50']:.4g}  p95 {p['p95']:.4g}  max {p['max']:.4g} {p['unit']}")
+        click.echo(f"  results {folder / 'results.parquet'}")
+    late = guard.requested or outcome.late_signal
+    if late and not outcome.interrupted:
+        click.echo(f"interrupted ({late}) while the report was written; it is complete", err=True)
         sys.exit(1)
-    report = sweep_report.summary(table, len(plan.points))
-    report["wall_s"] = outcome.wall_s
-    report["runs_this_time"] = outcome.done
-    report["runs_per_s"] = outcome.done / outcome.wall_s if outcome.wall_s else None
-    report["workers"] = outcome.workers
-    report["worker_busy_fraction"] = outcome.busy_fraction
-    # An interrupted sweep's plots would show a part of it, and cost seconds after a Ctrl-C.
-    plots = [] if outcome.interrupted else sweep_report.plot_all(table, folder, map_bounds(plan))
-    report["plots"] = [str(p) for p in plots]
-    write_json(folder / "summary.json", report)
-    rate = report["pass_rate"]
-    click.echo(
-        f"{plan.name}: {report['runs_done']} of {len(plan.points)} runs, "
-        f"pass rate {'-' if rate is None else f'{100 * rate:.1f} %'}, {outcome.wall_s:.1f} s"
-    )
-    for name, p in report["percentiles"].items():
-        click.echo(f"  {name:<24} p50 {p['p50']:.4g}  p95 {p['p95']:.4g}  max {p['max']:.4g} {p['unit']}")
-    click.echo(f"  results {folder / 'results.parquet'}")
     if outcome.interrupted:
         click.echo(
             f"interrupted: {len(plan.points) - report['runs_done']} runs not done; --resume finishes them",
