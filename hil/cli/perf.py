@@ -12,27 +12,18 @@ from hil.cli.options import POSITIVE, bad_input_exits_2, main
 from hil.config import ConfigError
 
 
+def _count(name: str, default: int, help: str) -> Any:
+    """A ``--NAME`` option of a positive count, its default shown."""
+    return click.option(name, type=click.IntRange(min=1), default=default, show_default=True, help=help)
+
+
 @main.command()
 @click.option(
     "--seconds", type=POSITIVE, default=10.0, show_default=True, help="Length of the real-time loop run."
 )
-@click.option(
-    "--repeats",
-    type=click.IntRange(min=1),
-    default=2000,
-    show_default=True,
-    help="Samples per micro-benchmark.",
-)
-@click.option(
-    "--runs", type=click.IntRange(min=1), default=7, show_default=True, help="Simulation runs per case."
-)
-@click.option(
-    "--starts",
-    type=click.IntRange(min=1),
-    default=5,
-    show_default=True,
-    help="Rounds of the start-up cases (each a process).",
-)
+@_count("--repeats", 2000, "Samples per micro-benchmark.")
+@_count("--runs", 7, "Simulation runs per case.")
+@_count("--starts", 5, "Rounds of the start-up cases (each a process).")
 @click.option(
     "--can",
     "can_seconds",
@@ -56,9 +47,7 @@ from hil.config import ConfigError
     help="Batch sizes of the sweep's batch path, against the protocol loop.",
 )
 @click.option("--batch-only", is_flag=True, help="Only the batch path's cases.")
-@click.option(
-    "--rounds", type=click.IntRange(min=1), default=2, show_default=True, help="Rounds of the batch cases."
-)
+@_count("--rounds", 2, "Rounds of the batch cases.")
 @bad_input_exits_2
 def perf(
     seconds: float,
