@@ -86,8 +86,9 @@ class CanDrive(DriveBase):
         command = self._map.command
         self._modulus = command.counter_modulus if command.counter is not None else 256
         self._receiver = Receiver(STATUS, config.status_id, self._map)
-        # (monotonic t_rx, (position m, current A, faults, enabled, command counter))
-        self._latest: tuple[float, tuple[float, float | None, Fault, bool, int | None]] | None = None
+        # (monotonic t_rx, t_rx on the loop's clock, (position m, current A, faults, enabled,
+        # command counter))
+        self._latest: tuple[float, float, tuple[float, float | None, Fault, bool, int | None]] | None = None
         self._enabled = False
         self._clear_faults = True  # the first commands clear what a previous run latched
         self._counter = 0
@@ -132,7 +133,7 @@ class CanDrive(DriveBase):
     def _latched(self) -> Fault:
         """The latest status's faults that clear_faults clears (none before a status)."""
         latest = self._latest
-        return latest[1][2] & CLEARABLE if latest is not None else Fault.NONE
+        return latest[2][2] & CLEARABLE if latest is not None else Fault.NONE
 
     def _close(self) -> None:
         if self._notifier is not None:
@@ -183,15 +184,19 @@ class CanDrive(DriveBase):
         latest = self._latest
         if latest is None:
             raise DriveTimeoutError("no status from the drive")
-        t_rx, (position, current, faults, _enabled, _echo) = latest
+        t_rx, t_sample, (position, current, faults, _enabled, _echo) = latest
         age = time.monotonic() - t_rx
         if age > self.config.status_timeout:
             raise DriveTimeoutError(f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms")
-        return Measurement(t=self._now() - age, position=position, current=current, faults=faults, age=age)
+        # t is the sample's, fixed when it arrived: a sample read again is the same sample (the
+        # supervisor tells a repeat by it), where a time worked back from its age moved by the
+        # microseconds between two clock reads.
+        return Measurement(t=t_sample, position=position, current=current, faults=faults, age=age)
 
     # Notifier thread ---------------------------------------------------------------------
     def _on_message(self, msg: can.Message) -> None:
         t_rx = time.monotonic()
+        t_sample = self._now()
         self._write_log(msg, rx=True)
         if msg.is_error_frame:
             self.bus_errors.append("error frame")
@@ -213,7 +218,7 @@ class CanDrive(DriveBase):
             if not np.isnan(sent):
                 self._latencies.append(t_rx - sent)
                 self._sent_at[echo] = np.nan  # first status only
-        self._latest = (t_rx, status)
+        self._latest = (t_rx, t_sample, status)
 
     def _write_log(self, msg: can.Message, rx: bool) -> None:
         log = self._log

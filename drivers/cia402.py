@@ -597,8 +597,10 @@ class Cia402Drive(DriveBase):
         if self._latest is None:
             raise DriveTimeoutError(f"no TPDO1 from node {self.node_id}")
         latest = self._latest
+        # t stays the sample's (set in _take): a TPDO missed repeats the sample, and the
+        # supervisor tells a repeat by its time.
         age = time.monotonic() - self._last_fresh
-        return latest._replace(age=age, t=self._now() - age, faults=latest.faults | self._emcy_fault())
+        return latest._replace(age=age, faults=latest.faults | self._emcy_fault())
 
     def _supervise(self, now: float) -> None:
         """Stale status and the drive's heartbeat; raises to stop the run."""

@@ -188,6 +188,40 @@ def test_cyclic_exchange_over_each_interface(interface, request):
     assert metrics["latency_us"]["p50"] is not None
 
 
+def test_a_status_read_again_is_the_same_sample_with_the_same_time():
+    """The supervisor tells a repeated sample (no new status since the last read) by its time.
+    A time worked back from the sample's age at each read moved by the microseconds between two
+    clock reads, so about half the repeats passed as new samples: on a loaded machine whose
+    notifier thread fell behind, a run tripped sensor-implausible on its own stale position."""
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(bus=f"virtual:repeat-{time.monotonic_ns()}", watchdog_timeout=0.1, status_timeout=0.1)
+    emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
+    thread.start()
+    assert ready.wait(5)
+    t0 = time.monotonic()
+    drive = CanDrive(config, lambda: time.monotonic() - t0)
+    try:
+        drive.open()
+        fresh = drive.read()
+        stop.set()  # the drive goes silent: every read from now on repeats its last status
+        thread.join(5)
+        last = drive.read()
+        repeats = []
+        for _ in range(5):
+            time.sleep(0.005)
+            repeats.append(drive.read())
+        assert last.t >= fresh.t
+        assert {m.t for m in repeats} == {last.t}
+        ages = [m.age for m in (last, *repeats)]
+        assert ages == sorted(ages) and ages[-1] >= ages[0] + 0.02  # its age grows, its time does not
+    finally:
+        drive.close()
+
+
 def test_no_drive_on_the_bus_is_a_clear_drive_error():
     drive = CanDrive(CanConfig(bus=f"virtual:empty-{os.getpid()}"), time.monotonic)
     with pytest.raises(DriveError, match="no status from the drive"):

@@ -436,6 +436,9 @@ def test_a_tpdo_that_stops_stops_the_run() -> None:
         periods(drive, 0.0, 0.1)
         emulator._tpdo_frames = []  # the drive goes on with heartbeats, not with TPDOs
         stopped = time.monotonic()
+        repeats = [drive.read() for _ in range(3)]  # (within the TPDO timeout)
+        assert len({m.t for m in repeats}) == 1, "a missed TPDO repeats the last sample, and its time"
+        assert repeats[0].age < repeats[1].age < repeats[2].age
         with pytest.raises(DriveTimeoutError, match=r"TPDO timeout: no TPDO1 from node 1"):
             periods(drive, 0.0, 5.0)
         assert time.monotonic() - stopped < CI_CAN["status_timeout"] + 0.2
