@@ -13,6 +13,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 #: The packaged default bench, as a file of the checkout (the same as the installed one).
 BENCH_FILE = ROOT / "bench.toml"
+#: The bench of the real-time CAN tests: 100 ms watchdog and status timeouts instead of the rig's
+#: 20 ms, so that a stall of the shared CI machine does not end a run.
+CI_BENCH = ROOT / "tests" / "ci_bench.toml"
 #: ``hil`` as a user starts it, from the installed package: ``-P`` keeps the current folder
 #: (perhaps the checkout) off the module path.
 HIL = [sys.executable, "-P", "-m", "hil"]

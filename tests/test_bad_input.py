@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import HIL, HIL_ENV, ROOT, wait_for_rows
+from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -212,15 +212,16 @@ def test_a_signal_landing_inside_a_writer_stops_the_run_and_loses_no_row(tmp_pat
 @pytest.mark.realtime
 def test_ctrl_c_stops_the_whole_suite(tmp_path):
     """SIGINT during a suite's first (real-time, CAN) case: the suite stops there, reports it,
-    and writes its JUnit file for what ran."""
+    and writes its JUnit file for what ran. (On the CI bench: with the rig's 20 ms watchdog a
+    stall of a loaded machine ended the first case before its trace had rows to wait for.)"""
     out = tmp_path / "suite"
-    env = HIL_ENV
     args = ["suite", "paper-tf3", "paper-tf2", "paper-tf2.5", "--drive", "can", "--bus", "virtual:s"]
     proc = subprocess.Popen(
-        [*HIL, *args, "--out", str(out)],
-        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [*HIL, *args, "--bench", str(CI_BENCH), "--out", str(out)],
+        cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     wait_for_rows(out / "paper-tf3", timeout=60)
+    assert proc.poll() is None, "the suite ended before its first case was mid-move"
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "Traceback" not in stderr, stderr

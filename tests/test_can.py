@@ -13,7 +13,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from helpers import HIL_ENV, ROOT, hil_process
+from helpers import CI_BENCH, HIL_ENV, hil_process
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -227,11 +227,6 @@ def test_no_drive_on_the_bus_is_a_clear_drive_error():
     with pytest.raises(DriveError, match="no status from the drive"):
         drive.open()
     drive.close()
-
-
-#: Real-time CAN runs in tests use this bench: a 100 ms watchdog and status timeout instead of
-#: the rig's 20 ms, so that a stall of the shared CI machine does not end them.
-CI_BENCH = ROOT / "tests" / "ci_bench.toml"
 
 
 def start_emulator(bus: str, scenario: str):

@@ -26,7 +26,7 @@ import canopen
 import numpy as np
 import pytest
 from canopen.profiles.p402 import State402
-from helpers import BENCH_FILE, HIL, HIL_ENV
+from helpers import BENCH_FILE, CI_BENCH, HIL, HIL_ENV
 from test_drive_contract import CI_CAN, X0, DriveContract
 
 from drivers import state402
@@ -37,7 +37,6 @@ from drivers.current_loop import DriveConfig
 from hil.config import load_bench
 
 BENCH = load_bench(BENCH_FILE)
-CI_BENCH = BENCH_FILE.parent / "tests" / "ci_bench.toml"
 PACKAGED = eds_path("hil-actuator")
 #: The CI machine's tolerances, as tests/ci_bench.toml's [cia402].
 CI_CIA402 = load_bench(CI_BENCH).cia402

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from helpers import BENCH_FILE
+from helpers import BENCH_FILE, CI_BENCH
 
 from drivers.base import (
     DRIVES,
@@ -212,7 +212,7 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
 
         self.spec = remote_bus
         bench = tmp_path / "bench.toml"  # the CI bench, on this class's map
-        ci_bench = (BENCH_FILE.parent / "tests" / "ci_bench.toml").read_text()
+        ci_bench = CI_BENCH.read_text()
         bench.write_text(
             ci_bench.replace("[can]\n", f'[can]\nmap = "{self.can_map}"\nnode_id = {MAPS[self.can_map]}\n', 1)
         )

@@ -104,9 +104,9 @@ def test_a_can_runs_energy_from_the_measured_current_agrees_with_the_exact_ledge
     """Over CAN there is no ledger: the figures come from the measured current. On the paper
     move they agree with the simulated drive's exact integrals to 1 %, and the copper loss stays
     below the energy delivered (it was above it: 337.9 J of 337.5 J)."""
-    from helpers import ROOT
+    from helpers import CI_BENCH
 
-    bench = load_bench(ROOT / "tests" / "ci_bench.toml")
+    bench = load_bench(CI_BENCH)
     scenario = load_scenario("paper-tf3", bench)
     options = {"record": False, "analysis": False}
     can = run_scenario(

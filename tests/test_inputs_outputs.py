@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import HIL, HIL_ENV, ROOT, hil_process
+from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, hil_process
 
 from hil.data.recording import read_events, read_rrd
 from hil.data.trace import TRACE_COLUMNS, read_trace_csv
@@ -388,7 +388,7 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
 
     out = tmp_path / "run"
     bench = tmp_path / "bench.toml"
-    bench.write_text((ROOT / "tests" / "ci_bench.toml").read_text().replace("[can]", "[can]\nnode_id = 5"))
+    bench.write_text(CI_BENCH.read_text().replace("[can]", "[can]\nnode_id = 5"))
     r = hil("run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out), cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     db = cantools.database.load_file(out / "can.dbc")

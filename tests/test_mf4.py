@@ -12,13 +12,11 @@ import can
 import numpy as np
 import pytest
 from asammdf import MDF
-from helpers import BENCH_FILE, HIL, HIL_ENV
+from helpers import CI_BENCH, HIL, HIL_ENV
 
 from hil.config import ConfigError
 from hil.data.readers import read_data
 from hil.data.trace import COLUMNS
-
-CI_BENCH = BENCH_FILE.parent / "tests" / "ci_bench.toml"
 
 
 def hil_run(tmp_path: Path, *args: str) -> Path:

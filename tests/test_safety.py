@@ -10,7 +10,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import ROOT
+from helpers import CI_BENCH, ROOT
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -173,7 +173,7 @@ def test_fault_scenario_on_the_can_drive(tmp_path, name, kind, dropout_time):
 
     The CI bench (100 ms status timeout) and an allowance of 10 ms on detection times stand
     for the CAN path: 1 ms status period, ~2 ms latency p99, stalls of the shared machine."""
-    bench = load_bench(ROOT / "tests" / "ci_bench.toml")
+    bench = load_bench(CI_BENCH)
     bench = bench.replace(safety=dataclasses.replace(bench.safety, dropout_time=dropout_time))
     scenario = load_scenario(name, bench)
     m = run_scenario(scenario, RunOptions(out=tmp_path, drive="can", bus=f"virtual:{name}")).metrics

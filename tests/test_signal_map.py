@@ -17,7 +17,7 @@ import can
 import cantools
 import pytest
 import tomli_w
-from helpers import HIL, HIL_ENV, ROOT
+from helpers import CI_BENCH, HIL, HIL_ENV, ROOT
 
 from drivers.base import DriveTimeoutError, Fault
 from drivers.can_drive import CanDrive
@@ -31,7 +31,7 @@ MAPS = maps_dir()
 ECU = CanConfig(map="spreader-ecu", node_id=0x80)
 ECU_DBC = cantools.database.load_file(MAPS / "spreader-ecu.dbc")
 #: The bench of the real-time CAN tests (timeouts for a shared CI machine).
-BENCH = tomllib.loads((ROOT / "tests" / "ci_bench.toml").read_text())
+BENCH = tomllib.loads(CI_BENCH.read_text())
 
 
 def bench_with(path: Path, **can: object) -> Path:
