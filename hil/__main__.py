@@ -1,9 +1,10 @@
 """``python -m hil`` and the ``hil`` command: the CLI, with Ctrl-C during start-up handled.
 
-The CLI imports numpy, scipy and the registries before any command runs; a Ctrl-C in that
-second would otherwise end in a ``KeyboardInterrupt`` traceback (or, inside a compiled
-extension's initialisation, an ``ImportError`` caused by it). Commands that run something
-install their own handlers (:mod:`hil.bench.signals`).
+The CLI imports numpy, scipy and the registries before any command runs, and its commands
+import more as they need it. A ``KeyboardInterrupt`` raised inside an import can break a
+library half-way or be taken for a missing optional dependency (the Ctrl-C lost), so SIGINT's
+handler here is :func:`hil.bench.signals.interrupt`, which waits for the import to end.
+Commands that run something install their own handlers (:mod:`hil.bench.signals`).
 """
 
 import sys
@@ -12,39 +13,36 @@ import sys
 def run() -> None:
     """Start the CLI; an interrupt before a command took over is one line and status 130."""
     try:
-        _import_cli()
+        _take_stop_signals()
         from hil.cli import main
 
         main()
     except KeyboardInterrupt:
         _interrupted()
     except ImportError as exc:
-        # A Ctrl-C that lands while a compiled extension initialises (scipy's HiGHS, say) comes
-        # out as that import's failure, caused by the KeyboardInterrupt.
+        # (where a Ctrl-C did land inside a compiled extension's initialisation, it comes out
+        # as that import's failure, caused by the KeyboardInterrupt)
         if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
             _interrupted()
         raise
 
 
-def _import_cli() -> None:
-    """Import the CLI with SIGINT held back: a ``KeyboardInterrupt`` raised inside a library's
-    import can come out as an ``ImportError`` that the library takes for a missing optional
-    dependency, and the Ctrl-C is lost (seen: a run that went on to the end). Held, it is
-    acted on once the imports are done."""
+def _take_stop_signals() -> None:
+    """SIGINT and SIGTERM are the bench's stop request, whatever the parent left them as.
+
+    A child inherits ignored and blocked signals: a command started in the background of a
+    script has SIGINT ignored, and Python then ignores Ctrl-C altogether. Started so, a
+    Ctrl-C before the run was lost (seen: a ``hil sweep`` that went on to its end), though
+    the run itself takes SIGINT."""
     import signal
 
-    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        import hil.cli
+    from hil.bench.signals import interrupt
 
-        return
-    held: list[int] = []
-    signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
-    try:
-        import hil.cli  # noqa: F401
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    if held:
-        raise KeyboardInterrupt
+    signal.signal(signal.SIGINT, interrupt)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # (last: one that was held back pending is acted on now, by these handlers)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 def _interrupted() -> None:

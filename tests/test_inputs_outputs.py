@@ -445,6 +445,7 @@ def test_ctrl_c_inside_an_extension_s_initialisation_is_one_line(monkeypatch, ca
     fake = types.ModuleType("hil.cli")
     fake.__getattr__ = interrupted_import  # type: ignore[method-assign]
     monkeypatch.setitem(sys.modules, "hil.cli", fake)
+    monkeypatch.setattr("hil.__main__._take_stop_signals", lambda: None)  # (pytest's SIGINT stays)
     with pytest.raises(SystemExit) as stopped:
         run()
     assert stopped.value.code == 130

@@ -505,3 +505,75 @@ def test_values_at_and_beyond_every_bound_are_refused_or_run_inside_the_stroke(t
     assert all(lim.stroke_min < t < lim.stroke_max for t in targets)
     assert len(tr["t"]) == outcome.metrics["loop"]["steps"] + 1 and tr["u"][-1] == 0.0
     assert (out / "metrics.json").is_file()
+
+
+def _catches_sigint(pid: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for SIGINT (Linux's /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+    return False
+
+
+@pytest.mark.parametrize("inherited", ["ignored", "blocked"])
+def test_ctrl_c_is_the_stop_request_whatever_the_parent_left_it_as(tmp_path, inherited):
+    """A process inherits ignored and blocked signals: ``hil`` started in the background of a
+    script has SIGINT ignored, and Python then ignores Ctrl-C. The run took SIGINT, but a Ctrl-C
+    before it (the imports, the bench, a sweep's points) was lost and the command ran to its end
+    (seen: ``hil sweep`` under a test runner started with ``&``)."""
+
+    def leave_sigint() -> None:
+        if inherited == "ignored":
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        else:
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+
+    env = {**HIL_ENV, "HIL_CACHE_DIR": ""}  # (uncached, the run takes seconds)
+    proc = hil_process("run", "paper-tf2", "--out", "r", cwd=tmp_path, env=env, preexec_fn=leave_sigint)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and proc.poll() is None and not _catches_sigint(proc.pid):
+        time.sleep(0.005)
+    time.sleep(0.2)  # (into the imports of the CLI)
+    assert proc.poll() is None, "the run ended before the signal: nothing was tested"
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=STOP_GRACE_S + 30)
+    assert proc.returncode in (1, 130) and "Traceback" not in stderr, (proc.returncode, stderr)
+    assert len(stderr.strip().splitlines()) == 1, stderr
+
+
+#: A module whose import takes 0.6 s of Python (as scipy's do on a loaded machine).
+SLOW_MODULE = """
+import time
+start = time.monotonic()
+while time.monotonic() - start < 0.6:
+    pass
+COMPLETE = True
+"""
+#: Imports SLOW_MODULE in the phase of a run in which a signal raises, and says where it raised.
+IMPORTER = """
+import os, signal, sys, threading, time
+from hil.bench.signals import StopRunError, stop_on_signals
+threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT)).start()
+with stop_on_signals():
+    try:
+        import slow_module
+        time.sleep(5)
+        print("not stopped")
+    except StopRunError:
+        module = sys.modules.get("slow_module")
+        print("stopped after the import" if getattr(module, "COMPLETE", False) else "stopped inside it")
+"""
+
+
+def test_a_signal_that_raises_waits_until_an_import_is_over(tmp_path):
+    """A stop raised inside an import breaks the library being imported half-way (seen: a
+    ``NameError`` traceback out of ``scipy.ndimage`` when a Ctrl-C hit the analysis's lazy
+    imports), or is taken for a missing optional dependency and lost. It is raised once the
+    import is over, a few milliseconds later."""
+    (tmp_path / "slow_module.py").write_text(SLOW_MODULE)
+    r = subprocess.run(
+        [HIL[0], "-c", IMPORTER], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+        env={**HIL_ENV, "PYTHONPATH": str(tmp_path)},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "stopped after the import", r.stdout + r.stderr

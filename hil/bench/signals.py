@@ -1,10 +1,67 @@
-"""Signals: SIGINT and SIGTERM end a run through the loop's safe stop, never mid-step."""
+"""Signals: SIGINT and SIGTERM end a run through the loop's safe stop, never mid-step, and
+never inside an import.
+
+An exception raised from a handler lands wherever the main thread is. Inside an import (hil
+and its libraries import lazily: rerun, canopen, filterpy, scipy.ndimage) it breaks a library
+half-way: a module that survives the error without the names it was importing (seen: a
+``NameError`` traceback from ``scipy.ndimage``), or a compiled extension whose initialisation
+turns it into an ``ImportError`` that a library takes for a missing optional dependency (the
+stop is lost). So a handler that raises first asks :func:`importing`; if so, the signal is
+delivered again every :data:`RETRY_S` until the import is over (:func:`after_imports`).
+"""
 
 from __future__ import annotations
 
+import os
 import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from types import FrameType
+
+#: How often a signal that arrived inside an import is delivered again (s).
+RETRY_S = 0.005
+#: Signals waiting for an import to end, delivered again by the SIGALRM timer.
+_WAITING: set[int] = set()
+
+
+def importing(frame: FrameType | None) -> bool:
+    """Whether ``frame`` (a signal handler's) is inside an import: the import system's own
+    frames are on its stack."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def after_imports(signum: int, frame: FrameType | None) -> bool:
+    """In a handler about to raise: ``True`` if the main thread is inside an import, and the
+    signal will be delivered again (to whichever handler is in by then) shortly.
+
+    The retry is a ``SIGALRM`` timer, signal-safe where a thread is not. Where something else
+    owns ``SIGALRM`` (a test runner's timeout), the signal is acted on at once, as before."""
+    if not importing(frame):
+        return False
+    if signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, _deliver_again):
+        return False
+    _WAITING.add(signum)
+    signal.signal(signal.SIGALRM, _deliver_again)
+    signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+    return True
+
+
+def _deliver_again(_signum: int, _frame: FrameType | None) -> None:
+    waiting = sorted(_WAITING)
+    _WAITING.clear()
+    for signum in waiting:
+        os.kill(os.getpid(), signum)
+
+
+def interrupt(signum: int, frame: FrameType | None) -> None:
+    """SIGINT's handler outside a run: ``KeyboardInterrupt``, as Python's own, but not inside
+    an import."""
+    if not after_imports(signum, frame):
+        raise KeyboardInterrupt
 
 
 class StopRunError(BaseException):
@@ -51,12 +108,14 @@ class SignalGuard:
     def resume(self) -> None:
         self.deferred = self.polled = False
 
-    def handler(self, signum: int, frame: object) -> None:
+    def handler(self, signum: int, frame: FrameType | None) -> None:
         name = signal.Signals(signum).name
         if self.deferred:
             self.late = self.late or name
             return
         if not self.polled:
+            if after_imports(signum, frame):
+                return
             raise StopRunError(name)
         self.requested = self.requested or name
         if self.on_request is not None:
