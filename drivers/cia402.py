@@ -259,6 +259,7 @@ class Cia402Drive(DriveBase):
         self._emcy_bits = 0
         self._latest: Measurement | None = None
         self._last_fresh = 0.0
+        self._unanswered_since: float | None = None  # the first SYNC since the last TPDO1
         self._scale_position = 1.0 / config.counts_per_metre
         self._scale_current = drive.rated_current / 1000.0
         self._limit_permille = round(1000.0 * drive.max_current / drive.rated_current)
@@ -549,6 +550,7 @@ class Cia402Drive(DriveBase):
         sent, _received, data = status
         statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
         self._last_fresh = sent
+        self._unanswered_since = None
         age = max(0.0, time.monotonic() - sent)
         self._latest = Measurement(
             self._now() - age, counts * self._scale_position, permille * self._scale_current,
@@ -565,6 +567,8 @@ class Cia402Drive(DriveBase):
         else:
             data = b""
         self._sync_sent = time.monotonic()
+        if self._unanswered_since is None:
+            self._unanswered_since = self._sync_sent
         self._sync_wall = time.time()  # (frames carry wall-clock stamps)
         try:
             self._network.send_message(self._network.sync.cob_id, data)
@@ -604,11 +608,15 @@ class Cia402Drive(DriveBase):
 
     def _supervise(self, now: float) -> None:
         """Stale status and the drive's heartbeat; raises to stop the run."""
-        stale = now - self._last_fresh
-        if stale > self.can_config.status_timeout:
+        # Counted from the first SYNC left unanswered, not from the last TPDO: a synchronous
+        # drive owes nothing while the bench sends no SYNC (a stall of the bench's own, a
+        # pause between periods), and a late reply after one is not a drive gone silent.
+        since = self._unanswered_since
+        waiting = now - since if since is not None else 0.0
+        if waiting > self.can_config.status_timeout:
             raise DriveTimeoutError(
-                f"TPDO timeout: no TPDO1 from node {self.node_id} for {stale * 1e3:.1f} ms "
-                f"({self.tpdo_missed} missed SYNCs)"
+                f"TPDO timeout: no TPDO1 from node {self.node_id} for {waiting * 1e3:.1f} ms of "
+                f"SYNCs ({self.tpdo_missed} missed)"
             )
         beat = self._heartbeat_at
         if self._heartbeat_supervised and beat is not None and now - beat > self.config.heartbeat_timeout:

@@ -444,6 +444,36 @@ def test_a_tpdo_that_stops_stops_the_run() -> None:
         assert drive.tpdo_missed > 0
 
 
+class _LateOnce(Cia402Emulator):
+    """Answers the SYNC after ``late_next`` is set 5 ms late: after the bench's deadline."""
+
+    late_next = False
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.late_next:
+            self.late_next = False
+            time.sleep(0.005)
+        super()._on_sync(can_id, data, timestamp)
+
+
+def test_a_pause_of_the_bench_is_not_a_tpdo_timeout() -> None:
+    """A synchronous drive owes no TPDO while the bench sends no SYNC. The timeout counted from
+    the last TPDO, so a bench that paused beyond ``status_timeout`` (a stall under load) and
+    then met one late reply stopped on a drive that had missed nothing (seen: "no TPDO1 from
+    node 1 for 122.6 ms (2 missed SYNCs)")."""
+    with rig(emulator_class=_LateOnce) as (drive, emulator):
+        assert isinstance(emulator, _LateOnce)
+        drive.open()
+        drive.enable()
+        periods(drive, 0.0, 0.1)
+        time.sleep(CI_CAN["status_timeout"] + 0.05)  # no SYNC, no read
+        missed = drive.tpdo_missed
+        emulator.late_next = True
+        seen = periods(drive, 0.0, 0.1)
+        assert drive.tpdo_missed > missed, "the late reply was not late: nothing was tested"
+        assert len(seen) > 10
+
+
 def test_stopping_leaves_the_drive_disabled_and_pre_operational() -> None:
     with rig() as (drive, emulator):
         assert emulator is not None
