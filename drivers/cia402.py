@@ -259,7 +259,7 @@ class Cia402Drive(DriveBase):
         self._emcy_bits = 0
         self._latest: Measurement | None = None
         self._last_fresh = 0.0
-        self._unanswered_since: float | None = None  # the first SYNC since the last TPDO1
+        self._unanswered_since: float | None = None  # the first SYNC since the last TPDO1 came
         self._scale_position = 1.0 / config.counts_per_metre
         self._scale_current = drive.rated_current / 1000.0
         self._limit_permille = round(1000.0 * drive.max_current / drive.rated_current)
@@ -550,7 +550,6 @@ class Cia402Drive(DriveBase):
         sent, _received, data = status
         statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
         self._last_fresh = sent
-        self._unanswered_since = None
         age = max(0.0, time.monotonic() - sent)
         self._latest = Measurement(
             self._now() - age, counts * self._scale_position, permille * self._scale_current,
@@ -608,9 +607,9 @@ class Cia402Drive(DriveBase):
 
     def _supervise(self, now: float) -> None:
         """Stale status and the drive's heartbeat; raises to stop the run."""
-        # Counted from the first SYNC left unanswered, not from the last TPDO: a synchronous
-        # drive owes nothing while the bench sends no SYNC (a stall of the bench's own, a
-        # pause between periods), and a late reply after one is not a drive gone silent.
+        # Counted from the first SYNC since the last TPDO1 came (late or not), not from the
+        # last fresh one: a synchronous drive owes nothing while the bench sends no SYNC (a
+        # stall of the bench's own, a pause between periods), and a late reply is an answer.
         since = self._unanswered_since
         waiting = now - since if since is not None else 0.0
         if waiting > self.can_config.status_timeout:
@@ -712,6 +711,7 @@ class Cia402Drive(DriveBase):
         stamp = pdo.timestamp or 0.0
         self._status = (arrival(stamp), time.monotonic(), bytes(pdo.data))
         self.tpdo_received += 1
+        self._unanswered_since = None  # (late or not, the drive answers)
         # The answer to the last SYNC was put on the bus after it; one stamped before answers
         # an earlier SYNC, late (a sender without stamps cannot be told apart: taken).
         if not stamp or stamp >= self._sync_wall:
