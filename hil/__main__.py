@@ -36,13 +36,13 @@ def _take_stop_signals() -> None:
     the run itself takes SIGINT."""
     import signal
 
-    from hil.bench.signals import interrupt
+    from hil.bench.signals import STOP_SIGNALS, interrupt
 
     signal.signal(signal.SIGINT, interrupt)
     if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
     # (last: one that was held back pending is acted on now, by these handlers)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 def _interrupted() -> None:

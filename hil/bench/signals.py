@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
+#: The signals that ask hil to stop.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 #: How often a signal that arrived inside an import is delivered again (s).
 RETRY_S = 0.005
 #: Signals waiting for an import to end, delivered again by the SIGALRM timer.
@@ -126,9 +128,22 @@ class SignalGuard:
 def stop_on_signals() -> Iterator[SignalGuard]:
     """SIGTERM (and SIGINT) end the run through the loop's safe stop, not mid-step."""
     guard = SignalGuard()
-    previous = {s: signal.signal(s, guard.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, guard.handler) for s in STOP_SIGNALS}
     try:
         yield guard
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+@contextmanager
+def held_back() -> Iterator[None]:
+    """The stop signals held back (blocked, not ignored: kept pending) for the block, and acted
+    on after it. A process started in the block inherits the mask and unblocks them once its
+    own handler is in (a pool worker: a Ctrl-C during its start-up would kill it and break the
+    pool). Ignored instead, a Ctrl-C in that window was lost."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

@@ -32,7 +32,7 @@ from drivers.registry import Registry
 from estimators.base import BATCH_ESTIMATORS, ESTIMATORS
 from hil.bench.batch import refusal, simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
-from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
+from hil.bench.signals import STOP_SIGNALS, SignalGuard, StopRunError, held_back, stop_on_signals
 from hil.config import ConfigError
 from hil.config.sweep import Point, Sweep
 from hil.control import CONTROLLERS
@@ -51,8 +51,6 @@ MAX_CHUNK = 500
 STOP_GRACE_S = 30.0
 #: How long a Dask scheduler has to answer the client's handshake (s).
 CONNECT_TIMEOUT_S = 10.0
-#: The signals a pool worker starts with blocked (:func:`_signals_held`).
-HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class _WorkerStop:
@@ -92,9 +90,9 @@ class _WorkerStop:
 def _pool_worker_start() -> None:
     """A pool process: SIGINT and SIGTERM ask it to stop, and hand back what it finished
     (one that came while it started, held back until now, too)."""
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in STOP_SIGNALS:
         signal.signal(s, _WorkerStop.handler)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # (started under held_back)
 
 
 def _rows_until_stopped(points: list[Point], one: Callable[[Point], dict[str, Any]]) -> list[dict[str, Any]]:
@@ -375,7 +373,7 @@ def warm_pool(workers: int) -> None:
     if workers > 1 and _WARM is None:
         pool = _new_pool(workers)
         _WARM = (pool, workers)
-        with _signals_held():
+        with held_back():
             for _ in range(workers):  # (one task a process: each spawns one)
                 pool.submit(_warm_up)
 
@@ -392,19 +390,6 @@ def _warm_up() -> None:
     short = dataclasses.replace(load_scenario("paper-tf2", builtin_bench()), duration=0.02)
     options = RunOptions(controller="fast-sdre", estimator="kf", analysis=False, record=False)
     simulate_batch([short], [options])
-
-
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM held back (blocked, not ignored: kept pending) while workers are
-    started. A worker inherits the mask and unblocks them once its own handler is in, since a
-    Ctrl-C during its start-up would kill it (a broken pool); here they are acted on once the
-    workers are started. (Ignored instead, a Ctrl-C in that window was lost.)"""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _new_pool(workers: int) -> ProcessPoolExecutor:
@@ -426,9 +411,12 @@ def _pool(
 
     global _WARM
     warm, _WARM = _WARM, None
-    if warm is not None and warm[1] != workers:
-        warm[0].shutdown(wait=False, cancel_futures=True)
-    pool = warm[0] if warm is not None and warm[1] == workers else _new_pool(workers)
+    if warm is not None and warm[1] == workers:
+        pool = warm[0]
+    else:
+        if warm is not None:  # (a warm pool of another size: the workers were capped since)
+            warm[0].shutdown(wait=False, cancel_futures=True)
+        pool = _new_pool(workers)
     processes = pool._processes  # the workers' PIDs, to pass a signal on to
 
     def stop() -> None:  # in the signal handler: no locks, only signals
@@ -439,7 +427,7 @@ def _pool(
 
     guard.on_request = stop
     try:
-        with _signals_held():  # (workers not started yet start now)
+        with held_back():  # (workers not started yet start now)
             futures: list[Future[list[dict[str, Any]]]] = [pool.submit(job, c) for c in chunks]
 
         def first_done(pending: set[Any], timeout: float) -> set[Any]:

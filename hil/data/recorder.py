@@ -18,7 +18,6 @@ everything it was sent.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import importlib.abc
 import io
 import os
