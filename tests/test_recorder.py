@@ -58,8 +58,14 @@ def test_what_is_sent_is_what_rerun_reads_back(tmp_path):
     # The layout's views, each with its entities (the recording process runs without pandas,
     # which pyarrow reaches for while rerun encodes them).
     views = blueprint_views(rrd)
-    assert views["position (m)"][:3] == ["/plant/x", "/measured/x", "/estimate/x"]  # (and 3 more)
-    assert len(views["position (m)"]) == 6
+    assert views["position (m)"] == [
+        "/plant/x",
+        "/measured/x",
+        "/estimate/x",
+        "/target/x",
+        "/optimal/x",
+        "/events/markers",
+    ]
     assert views["current (A)"] == ["/plant/i", "/measured/i", "/estimate/i"]
     assert set(views) == {
         "position (m)",
