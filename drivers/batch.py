@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.kernels import PLANT_ROWS, trial_steps
+from drivers.kernels import PLANT_ROWS, drive_read, saturate, trial_steps
 from drivers.plant import (
     LEDGER_KEYS,
     EnergyLedger,
@@ -136,7 +136,6 @@ class SimulatedDrives:
                 "e1": self._e1, "e2": self._e2}  # fmt: skip
         self._plant = np.array([rows[name] for name in PLANT_ROWS])
         self._zoh = np.array([*(a for row in self.A for a in row), *self.Bu, *self.Ea])
-        self._any_braked = True
         # The sensor: each run's generator, drawn in the single drive's blocks and used from the
         # end of each block, position first, then current.
         self.noise_std = arr([s.noise_std for s in sensors])
@@ -145,65 +144,41 @@ class SimulatedDrives:
         self._flags = np.array(
             [[s.noise_std != 0.0, s.resolution != 0.0, s.measure_current] for s in sensors]
         ).reshape(n, 3)
-        self._same_flags = bool((self._flags == self._flags[:1]).all())
         self._rngs = [np.random.default_rng(s.seed) for s in sensors]
         self._noise = np.zeros((NOISE_BLOCK, n))
         self._used = np.full(n, NOISE_BLOCK)  # values of each run's block used so far
-        self._rows = np.arange(n)
 
     # The loop's calls -------------------------------------------------------------------
     def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Measured positions (m), currents (A; NaN where not measured), and the masks of the
         overcurrent and end-stop fault bits, now."""
-        if not self._same_flags or self._used[0] >= NOISE_BLOCK:  # (alike runs use their blocks alike)
+        if self.noise_due():
             for r in np.flatnonzero(self._used >= NOISE_BLOCK).tolist():
                 self._noise[:, r] = self._rngs[r].standard_normal(NOISE_BLOCK)[::-1]
                 self._used[r] = 0
-        if self._same_flags:
-            noisy, quantised, measured = self._flags[0].tolist()
-            used = int(self._used[0])  # (every run draws alike: one row of the blocks)
-            position = self.x + self.noise_std * self._noise[used] if noisy else self.x
-            if quantised:
-                position = np.rint(position / self.resolution) * self.resolution
-            used += noisy
-            current = (
-                self.i + self.current_noise_std * self._noise[min(used, NOISE_BLOCK - 1)]
-                if measured
-                else np.full(self.n, np.nan)
-            )
-            self._used += noisy + measured
-        else:
-            noisy, quantised, measured = self._flags.T
-            draw = self._noise[np.minimum(self._used, NOISE_BLOCK - 1), self._rows]
-            position = np.where(noisy, self.x + self.noise_std * draw, self.x)
-            self._used += noisy
-            position = np.where(
-                quantised,
-                np.rint(position / np.where(quantised, self.resolution, 1.0)) * self.resolution,
-                position,
-            )
-            draw = self._noise[np.minimum(self._used, NOISE_BLOCK - 1), self._rows]
-            current = np.where(measured, self.i + self.current_noise_std * draw, np.nan)
-            self._used += measured
-        overcurrent = np.abs(self.i) > self.clutch
-        end_stop = (self.x <= self.stroke_min) | (self.x >= self.stroke_max)
+        position, current = np.empty(self.n), np.empty(self.n)
+        overcurrent, end_stop = np.empty(self.n, dtype=bool), np.empty(self.n, dtype=bool)
+        drive_read(
+            self.x, self.i, self._plant, self.noise_std, self.resolution, self.current_noise_std,
+            self._flags, self._noise, self._used, position, current, overcurrent, end_stop,
+        )  # fmt: skip
         return position, current, overcurrent, end_stop
+
+    def noise_due(self) -> bool:
+        """Whether a run has used its block of noise: the next read draws the next one."""
+        return bool((self._used >= NOISE_BLOCK).any())
 
     def command(self, voltage: np.ndarray) -> None:
         """Saturated to each supply; 0 V where disabled."""
-        v_max = self.supply
-        u = np.minimum(np.maximum(voltage, -v_max), v_max)
-        self.u = np.where(self.enabled, u, 0.0) if self._any_braked else u
+        saturate(voltage, self.supply, self.enabled, self.u)  # (in place: the compiled periods hold it)
 
     def enable(self) -> None:
         self.enabled[:] = True
-        self._any_braked = False
 
     def disable(self, runs: np.ndarray) -> None:
         """Disable the drives ``runs`` (a mask): 0 V, the brake holds."""
         self.enabled &= ~runs
-        self.u = np.where(runs, 0.0, self.u)
-        self._any_braked = not self.enabled.all()
+        self.u[runs] = 0.0
 
     def energy(self, r: int) -> dict[str, float]:
         """Run ``r``'s energy balance so far (J), as :meth:`SimulatedDrive.energy`."""
@@ -215,13 +190,12 @@ class SimulatedDrives:
     def step(self) -> None:
         """Advance every drive one period under its applied voltage (as PlantIntegrator.step):
         the compiled trials (:func:`drivers.kernels.trial_steps`), the rest by each run's integrator."""
-        x, v, i, u = self.x.copy(), self.v.copy(), self.i.copy(), self.u
-        events = self._events
+        x, v, i = self.x.copy(), self.v.copy(), self.i.copy()
         count = trial_steps(
             self.x,
             self.v,
             self.i,
-            u,
+            self.u,
             self.enabled,
             self.load_force,
             self._plant,
@@ -229,22 +203,32 @@ class SimulatedDrives:
             self._coef,
             self.totals,
             self.dt,
-            events,
+            self._events,
         )
-        if count:
-            self._event_steps(events[:count].tolist(), x, v, i, u, ~self.enabled)
+        self.event_steps_of(count, x, v, i)
 
-    def _event_steps(
-        self, runs: list[int], x: np.ndarray, v: np.ndarray, i: np.ndarray, u: np.ndarray, braked: np.ndarray
-    ) -> None:
-        """The periods with an event, by each run's own integrator and ledger."""
-        self.event_steps += len(runs)
-        for r in runs:
+    def event_steps_of(self, count: int, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> None:
+        """The steps of the period that failed both trials (the first ``count`` runs of the
+        trials' list), by each run's own integrator and ledger from its state ``x, v, i`` before
+        the step."""
+        if not count:
+            return
+        self.event_steps += count
+        braked = ~self.enabled
+        for r in self._events[:count].tolist():
             ledger = self.ledgers[r]
             ledger.totals = dict(zip(LEDGER_KEYS, self.totals[:, r].tolist(), strict=True))
             state = (float(x[r]), float(v[r]), float(i[r]))
             nxt = self.integrators[r].step(
-                state, float(u[r]), load_force=float(self.load_force[r]), braked=bool(braked[r])
+                state, float(self.u[r]), load_force=float(self.load_force[r]), braked=bool(braked[r])
             )
             self.x[r], self.v[r], self.i[r] = nxt
             self.totals[:, r] = [ledger.totals[k] for k in LEDGER_KEYS]
+
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""
+        return (
+            self.x, self.v, self.i, self.u, self.enabled, self.load_force, self._plant, self._zoh,
+            self._coef, self.totals, self.noise_std, self.resolution, self.current_noise_std,
+            self._flags, self._noise, self._used, self.supply, self._events,
+        )  # fmt: skip

@@ -126,15 +126,21 @@ def kf_predict(
     decay: np.ndarray,
     braked: np.ndarray,
     since_update: np.ndarray,
+    updates: np.ndarray,
+    last: np.ndarray,
+    unsupported: np.ndarray,
 ) -> None:  # pragma: no cover - compiled (numba)
     """LinearKF.predict of every run, in place: ``x <- F x + B u + E a(v)`` with the friction
     input ``a = -Fcm(v) tanh(v / 1 mm/s) / M`` (``friction``: rows Fc, Fm, alpha, M); braked:
-    the stroke held, the current decaying."""
+    the stroke held, the current decaying. A run predicted twice without an update while its
+    gain schedule (``updates`` of ``last + 1`` rows) still runs is marked ``unsupported``."""
     for r in range(x.shape[0]):
         if braked[r]:
             v[r] = 0.0
             i[r] = i[r] * decay[r]
             continue
+        if since_update[r] > 0 and updates[r] <= last[r]:
+            unsupported[r] = True
         xr, vr, ir, ur = x[r], v[r], i[r], u[r]
         a = (
             -stribeck(friction[0, r], friction[1, r], friction[2, r], vr)
@@ -145,6 +151,83 @@ def kf_predict(
         v[r] = F[3, r] * xr + F[4, r] * vr + F[5, r] * ir + Bu[1, r] * ur + Ea[1, r] * a
         i[r] = F[6, r] * xr + F[7, r] * vr + F[8, r] * ir + Bu[2, r] * ur + Ea[2, r] * a
         since_update[r] += 1
+
+
+@numba.njit(cache=True)
+def kf_update(
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    z: np.ndarray,
+    use: np.ndarray,
+    braked: np.ndarray,
+    gains: np.ndarray,
+    offset: np.ndarray,
+    last: np.ndarray,
+    updates: np.ndarray,
+    since_update: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """LinearKF.update of every run, in place, with the gain of its schedule position (``gains``
+    rows from ``offset``; the last row once converged); braked: the position only."""
+    for r in range(x.shape[0]):
+        if not use[r]:
+            continue
+        row = offset[r] + min(updates[r], last[r])
+        y = z[r] - x[r]
+        x[r] = x[r] + gains[row, 0] * y
+        if braked[r]:
+            continue
+        v[r] = v[r] + gains[row, 1] * y
+        i[r] = i[r] + gains[row, 2] * y
+        updates[r] += 1
+        since_update[r] = 0
+
+
+@numba.njit(cache=True)
+def drive_read(
+    x: np.ndarray,
+    i: np.ndarray,
+    plant: np.ndarray,
+    noise_std: np.ndarray,
+    resolution: np.ndarray,
+    current_noise_std: np.ndarray,
+    flags: np.ndarray,
+    noise: np.ndarray,
+    used: np.ndarray,
+    position: np.ndarray,
+    current: np.ndarray,
+    overcurrent: np.ndarray,
+    end_stop: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba)
+    """SimulatedDrive.read for every run: the position with its noise (the run's next value of
+    ``noise``, a column per run) and quantisation, then the current with its noise (NaN where
+    not measured; ``flags`` per run: noisy, quantised, measures current), and the fault bits."""
+    last_value = noise.shape[0] - 1
+    for r in range(x.shape[0]):
+        overcurrent[r] = abs(i[r]) > plant[_CLUTCH, r]
+        end_stop[r] = x[r] <= plant[_SMIN, r] or x[r] >= plant[_SMAX, r]
+        p = x[r]
+        if flags[r, 0]:
+            p = x[r] + noise_std[r] * noise[used[r], r]
+            used[r] += 1
+        if flags[r, 1]:
+            p = np.rint(p / resolution[r]) * resolution[r]
+        position[r] = p
+        if flags[r, 2]:
+            current[r] = i[r] + current_noise_std[r] * noise[min(used[r], last_value), r]
+            used[r] += 1
+        else:
+            current[r] = np.nan
+
+
+@numba.njit(cache=True)
+def saturate(
+    voltage: np.ndarray, supply: np.ndarray, enabled: np.ndarray, out: np.ndarray
+) -> None:  # pragma: no cover - compiled (numba)
+    """SimulatedDrive.command for every run, into ``out``: saturated to the supply, 0 V where
+    disabled."""
+    for r in range(voltage.shape[0]):
+        out[r] = min(max(voltage[r], -supply[r]), supply[r]) if enabled[r] else 0.0
 
 
 @numba.njit(cache=True)

@@ -333,7 +333,7 @@ class LinearKFBatch:
 
     name = "kf"
 
-    def __init__(self, setups: list[EstimatorSetup]) -> None:
+    def __init__(self, setups: list[EstimatorSetup], truth: BatchTruth | None = None) -> None:
         designs = [_design(s.params, s.dt, tuple(s.P0), tuple(s.q), s.r) for s in setups]
         n = len(setups)
 
@@ -357,8 +357,7 @@ class LinearKFBatch:
             if id(d) not in offsets:
                 offsets[id(d)] = len(rows)
                 rows.extend(d._schedule)
-        table = np.array(rows)
-        self._K = (table[:, 0], table[:, 1], table[:, 2])
+        self._gains = np.array(rows).reshape(len(rows), 3)
         self._offset = np.array([offsets[id(d)] for d in designs])
         self._last = np.array([len(d._schedule) - 1 for d in designs])
         x0 = np.array([np.asarray(s.x0, dtype=float) for s in setups]).reshape(n, 3)
@@ -367,56 +366,32 @@ class LinearKFBatch:
         self._since_update = np.ones(n, dtype=int)
         self._braked = np.zeros(n, dtype=bool)
         self.unsupported = np.zeros(n, dtype=bool)
-        self._steady: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-
-    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Each run's gain now; fixed once every schedule has converged."""
-        if self._steady is not None:
-            return self._steady
-        row = self._offset + np.minimum(self._n, self._last)
-        gains = (self._K[0][row], self._K[1][row], self._K[2][row])
-        if (self._n > self._last).all():
-            self._steady = gains
-        return gains
 
     def predict(self, u: np.ndarray) -> None:
-        if self._steady is None:  # (LinearKF.steady is n > len(schedule) - 1)
-            skipped = (self._since_update > 0) & (self._n <= self._last)
-            self.unsupported |= skipped & ~self._braked
         # In place: the arrays handed out by state() are the last period's (already recorded).
         self._kernels.kf_predict(
-            self.x,
-            self.v,
-            self.i,
-            u,
-            self.F,
-            self.Bu,
-            self.Ea,
-            self._friction,
-            self.decay,
-            self._braked,
-            self._since_update,
-        )
+            self.x, self.v, self.i, u, self.F, self.Bu, self.Ea, self._friction, self.decay,
+            self._braked, self._since_update, self._n, self._last, self.unsupported,
+        )  # fmt: skip
 
     def update(self, z: np.ndarray, use: np.ndarray) -> None:
-        x, v, i = self.x, self.v, self.i
-        y = z - x
-        k0, k1, k2 = self._gains()
-        sliding = use & ~self._braked
-        if sliding.all():  # (every period of a healthy run)
-            self.x, self.v, self.i = x + k0 * y, v + k1 * y, i + k2 * y
-            self._n += 1
-            self._since_update[:] = 0
-            return
-        self.x = np.where(use, x + k0 * y, x)
-        self.v = np.where(sliding, v + k1 * y, v)
-        self.i = np.where(sliding, i + k2 * y, i)
-        self._n = np.where(sliding, self._n + 1, self._n)
-        self._since_update = np.where(sliding, 0, self._since_update)
+        self._kernels.kf_update(
+            self.x, self.v, self.i, z, use, self._braked, self._gains, self._offset, self._last,
+            self._n, self._since_update,
+        )  # fmt: skip
+
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""
+        return (
+            self.x, self.v, self.i, self.F, self.Bu, self.Ea, self._friction, self.decay,
+            self._braked, self._since_update, self._n, self._last, self.unsupported, self._gains,
+            self._offset,
+        )  # fmt: skip
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.x, self.v, self.i
 
+    # (New arrays: the period's row records the estimate from before the brake or the reset.)
     def brake(self, runs: np.ndarray) -> None:
         self._braked |= runs
         self.v = np.where(runs, 0.0, self.v)
@@ -427,7 +402,4 @@ class LinearKFBatch:
         self.i = np.where(runs, 0.0, self.i)
 
 
-@BATCH_ESTIMATORS.register("kf", "the linear KF for N runs as arrays (the sweep's batch path)")
-def linear_kf_batch(setups: list[EstimatorSetup], truth: BatchTruth) -> LinearKFBatch:
-    """The batch form of ``kf``."""
-    return LinearKFBatch(setups)
+BATCH_ESTIMATORS.register("kf", "the linear KF for N runs as arrays (the sweep's batch path)")(LinearKFBatch)

@@ -4,17 +4,23 @@ stops, the clutch, trips and the brake), and runs it cannot reproduce go through
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from hil.bench.batch import refusal, simulate_batch
-from hil.bench.runner import RunOptions, simulate_run
+from hil.bench.batch import refusal, run_compiled, simulate_batch
+from hil.bench.compiled_path import CompiledLoop
+from hil.bench.runner import RunOptions, run_scenario, simulate_run
+from hil.bench.signals import SignalGuard
+from hil.config import load_bench, load_scenario
 from hil.config.sweep import Point, load_sweep
-from hil.data.trace import INDEX
+from hil.data.trace import COLUMNS, INDEX, TraceBuffer, read_trace_csv
 
 #: Columns measured per period by the protocol loop (wall time, step times): not the model's.
 TIMING_COLUMNS = {"wall_time", "step_us", "estimator_us", "controller_us"}
@@ -168,3 +174,99 @@ duration = 2.6
     stats = compare(pts)
     assert stats.protocol == {"estimator ukf has no batch form": 2, "left the batch path's envelope": 1}
     assert stats.batched == 1
+
+
+def _folder_run(out: Path) -> tuple[dict, TraceBuffer]:
+    """A run folder's metrics (less what says when and how it ran) and its ``trace.csv``."""
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("provenance", "recording"):
+        metrics.pop(key)
+    metrics["loop"].pop("path")
+    columns = read_trace_csv(out / "trace.csv")
+    missing = np.full(len(columns["t"]), np.nan)  # (columns the file does not keep)
+    table = np.column_stack([columns.get(name, missing) for name in COLUMNS])
+    return metrics, TraceBuffer.from_table(table)
+
+
+@pytest.mark.parametrize(
+    ("scenario", "controller"),
+    [("paper-tf3", "fast-sdre"), ("passing-car", "fast-sdre"), ("paper-min-time", "friction-lqr")],
+)
+def test_a_run_on_the_compiled_path_is_the_protocol_loops_run(tmp_path, scenario, controller):
+    """``hil run --loop compiled`` against ``--loop protocol``: the folders' traces to 1e-9,
+    their metrics (analysis included) to 1e-9 relative, and each says which loop ran it."""
+    runs = {}
+    for loop in ("compiled", "protocol"):
+        options = RunOptions(controller=controller, loop=loop, record=False, out=tmp_path / loop)
+        outcome = run_scenario(load_scenario(scenario, load_bench(None)), options, compiled=CompiledLoop())
+        assert outcome.metrics["loop"]["path"] == loop
+        runs[loop] = _folder_run(tmp_path / loop)
+    assert_same(runs["compiled"], runs["protocol"], scenario)
+
+
+def test_a_compiled_batch_steps_its_ordinary_periods_in_compiled_code(tmp_path):
+    """The compiled periods against the Python period, both against the protocol loop."""
+    pts = list(load_sweep("production-spread", 3).points)
+    scenarios, opts = [p.scenario for p in pts], [options(p) for p in pts]
+    stats = compare(pts)
+    assert stats.compiled_periods > 0.9 * stats.periods and stats.event_steps > 0
+    python_only, _ = simulate_batch(scenarios, opts, compiled=False)
+    compiled, _ = simulate_batch(scenarios, opts)
+    for p, a, b in zip(pts, compiled, python_only, strict=True):
+        assert_same(a, b, f"point {p.index}")
+
+
+class _StopAfter(SignalGuard):
+    """A guard whose SIGINT arrives at the ``reads``-th look at it."""
+
+    def __init__(self, reads: int) -> None:
+        super().__init__()
+        self._reads = reads
+
+    @property  # type: ignore[override]
+    def requested(self) -> str | None:
+        self._reads -= 1
+        return "SIGINT" if self._reads < 0 else None
+
+    @requested.setter
+    def requested(self, value: str | None) -> None:
+        pass
+
+
+def test_a_signal_ends_a_compiled_run_at_a_period_with_the_safe_stop(tmp_path):
+    scenario = load_scenario("paper-tf3", load_bench(None))
+    trace = TraceBuffer(chunk_rows=1000)
+    result, _ = run_compiled(scenario, RunOptions(controller="fast-sdre"), trace, _StopAfter(3))
+    table = trace.table()
+    n_steps = round(scenario.duration / scenario.bench.loop.dt)
+    assert result.reason == "interrupted by SIGINT"
+    assert 0 < result.steps < n_steps and len(table) == result.steps + 1
+    last = table[-1]
+    assert last[INDEX["t"]] == pytest.approx(result.steps * scenario.bench.loop.dt)
+    assert last[INDEX["u"]] == 0.0 and last[INDEX["stale"]] == 1.0 and np.isnan(last[INDEX["x_meas"]])
+
+
+def test_loop_compiled_for_a_run_it_cannot_take_is_one_line(tmp_path):
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-P",
+            "-m",
+            "hil",
+            "run",
+            "fault-sensor-bias",
+            "--loop",
+            "compiled",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "error: --loop compiled: injected faults; use --loop protocol"
+    ], done.stderr
+    assert not (tmp_path / "r").exists()

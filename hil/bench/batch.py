@@ -30,6 +30,7 @@ from threadpoolctl import threadpool_limits
 
 from drivers import batch as drive_batch
 from estimators.base import BATCH_ESTIMATORS
+from hil.bench.periods import CompiledPeriods
 from hil.bench.runner import (
     RunOptions,
     RunParts,
@@ -41,6 +42,7 @@ from hil.bench.runner import (
     simulate_run,
 )
 from hil.bench.safety import BatchSupervisor, estimate_cause
+from hil.bench.signals import SignalGuard
 from hil.config import Move, Scenario
 from hil.control import BATCH_CONTROLLERS, Controller
 from hil.control.feasibility import NominalLoop
@@ -91,6 +93,48 @@ def refusal(scenario: Scenario, options: RunOptions) -> str | None:
     return drive_batch.refusal(scenario.bench.sensor)
 
 
+def compiled_refusal(scenario: Scenario, options: RunOptions) -> str | None:
+    """Why this run cannot take the compiled path of :func:`run_compiled` (``None``: it can)."""
+    reason = refusal(scenario, options)
+    if reason is None and not hasattr(BATCH_CONTROLLERS.get(options.controller), "compiled_command"):
+        reason = f"controller {options.controller} has no compiled command"
+    if reason is None and not hasattr(BATCH_ESTIMATORS.get(options.estimator), "kernel_arrays"):
+        reason = f"estimator {options.estimator} has no compiled form"
+    return reason
+
+
+def run_compiled(
+    scenario: Scenario,
+    options: RunOptions,
+    trace: TraceBuffer,
+    signals: SignalGuard | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> tuple[LoopResult, RunParts] | None:
+    """One run of ``hil run`` on the batch path, its ordinary periods compiled: the same run as
+    the protocol loop's (to 1e-9, ``tests/test_batch.py``), at a few microseconds a period.
+
+    Its rows go to ``trace`` (and its sinks) chunk by chunk once the run has been stepped, and
+    ``trace`` is closed; ``wall_s`` counts both. ``None``: a run that left what the batch path
+    reproduces (:func:`_run_group`), with nothing written: the protocol loop runs it.
+    """
+    assert compiled_refusal(scenario, options) is None, compiled_refusal(scenario, options)
+    t0 = time.perf_counter()
+    guard = signals or SignalGuard()
+    guard.poll()  # (from here a signal ends the run at the top of a period, as in the loop)
+    with threadpool_limits(limits=1):
+        (run,) = _run_group([scenario], [options], BatchStats(runs=1), guard)
+    guard.defer()
+    if run is None:
+        return None
+    computed, result, parts = run
+    try:
+        trace.extend(computed.table(), on_progress)
+        result.wall_s = time.perf_counter() - t0
+    finally:
+        trace.close()
+    return result, parts
+
+
 @dataclass
 class BatchStats:
     """How a set of runs went through the batch path.
@@ -109,6 +153,9 @@ class BatchStats:
         Time in the batch path's periods (s): ``periods / step_s`` is its throughput.
     event_steps : int
         Run-periods handed to a run's own plant integrator (stick-slip, end stops, clutch).
+    compiled_periods : int
+        Run-periods stepped in compiled code (:mod:`hil.bench.periods`), not period by
+        period in Python.
     period_ns : list of ndarray
         Each batch group's wall time per period (ns), for the benchmark.
     """
@@ -119,6 +166,7 @@ class BatchStats:
     periods: int = 0
     step_s: float = 0.0
     event_steps: int = 0
+    compiled_periods: int = 0
     period_ns: list[np.ndarray] = field(default_factory=list)
 
     def note(self, reason: str) -> None:
@@ -129,12 +177,16 @@ Result = tuple[dict[str, Any], TraceBuffer]
 
 
 def simulate_batch(
-    scenarios: Sequence[Scenario], options: Sequence[RunOptions], max_batch: int | None = None
+    scenarios: Sequence[Scenario],
+    options: Sequence[RunOptions],
+    max_batch: int | None = None,
+    compiled: bool = True,
 ) -> tuple[list[Result], BatchStats]:
     """Every run's metrics and trace, as :func:`~hil.bench.runner.simulate_run` computes them:
     on the batch path where it can, on the protocol loop where not.
 
-    ``max_batch`` caps the runs stepped together (default: what :data:`BATCH_BYTES` holds).
+    ``max_batch`` caps the runs stepped together (default: what :data:`BATCH_BYTES` holds);
+    ``compiled``: step the ordinary periods in compiled code (:mod:`hil.bench.periods`).
 
     Raises
     ------
@@ -164,14 +216,18 @@ def simulate_batch(
         for start in range(0, len(members), size):
             part = members[start : start + size]
             with threadpool_limits(limits=1):
-                done = _run_group([scenarios[r] for r in part], [options[r] for r in part], stats)
-            for r, outcome in zip(part, done, strict=True):
-                if outcome is None:
+                done = _run_group(
+                    [scenarios[r] for r in part], [options[r] for r in part], stats, compiled=compiled
+                )
+            for r, run in zip(part, done, strict=True):
+                if run is None:
                     stats.note("left the batch path's envelope")
-                    outcome = simulate_run(scenarios[r], options[r])
-                else:
-                    stats.batched += 1
-                results[r] = outcome
+                    results[r] = simulate_run(scenarios[r], options[r])
+                    continue
+                stats.batched += 1
+                trace, result, parts = run
+                metrics = run_metrics(scenarios[r], options[r], parts, trace, result, options[r].analysis)
+                results[r] = metrics, trace
     return [r for r in results if r is not None], stats
 
 
@@ -195,10 +251,20 @@ def _design(scenario: Scenario, name: str, estimator: str) -> tuple[Controller, 
     return found
 
 
+Run = tuple[TraceBuffer, LoopResult, RunParts]
+
+
 def _run_group(
-    scenarios: list[Scenario], options: list[RunOptions], stats: BatchStats
-) -> list[Result | None]:
-    """Runs with one period, length, controller and estimator, stepped together."""
+    scenarios: list[Scenario],
+    options: list[RunOptions],
+    stats: BatchStats,
+    stop: SignalGuard | None = None,
+    compiled: bool = True,
+) -> list[Run | None]:
+    """Runs with one period, length, controller and estimator, stepped together (``None``: a
+    run the batch path cannot reproduce). A signal that ``stop`` records ends them at the top
+    of the next period, as it ends the protocol loop; ``compiled``: step the ordinary periods
+    in compiled code (:mod:`hil.bench.periods`)."""
     n = len(scenarios)
     benches = [s.bench for s in scenarios]
     dt = benches[0].loop.dt
@@ -223,14 +289,30 @@ def _run_group(
     supply = np.array([b.limits.supply_voltage for b in benches])
     drives.enable()
 
-    rec = dict(zip(RECORDED, _POOL.get("by period", (len(RECORDED), n_steps + 1, n)), strict=True))
+    rec_all = _POOL.get("by period", (len(RECORDED), n_steps + 1, n))
+    rec = dict(zip(RECORDED, rec_all, strict=True))
     schedule = _Moves([list(s.moves) for s in scenarios])
     u = np.zeros(n)
     period_ns = np.empty(n_steps, dtype=np.int64)
     no_run = np.zeros(n, dtype=bool)
+    fast = compiled and CompiledPeriods.of(
+        drives, estimator, supervisor, controller, rec_all, drive_batch.NOISE_BLOCK
+    )
     perf = time.perf_counter_ns
     t_loop = time.perf_counter()
-    for k in range(n_steps):
+    k = 0
+    while k < n_steps:
+        if stop is not None and stop.requested:
+            break
+        if fast:
+            # The ordinary periods in one compiled call; their time is shared out evenly.
+            p0, k0 = perf(), k
+            k = fast.run(k, schedule.next_due, u, schedule.target)
+            if k > k0:
+                period_ns[k0:k] = (perf() - p0) // (k - k0)
+                stats.compiled_periods += (k - k0) * n
+            if k == n_steps:
+                break
         p0 = perf()
         t = k * dt
         rec["x"][k], rec["v"][k], rec["i"][k] = drives.x, drives.v, drives.i
@@ -267,33 +349,36 @@ def _run_group(
         row["stale"][k], row["u_demand"][k] = ~use, u_demand
         drives.step()
         period_ns[k] = perf() - p0
+        k += 1
+    end = k  # (n_steps, or the period a signal stopped the runs at)
     stats.step_s += time.perf_counter() - t_loop
-    stats.periods += n * n_steps
+    stats.periods += n * end
     stats.event_steps += drives.event_steps
-    stats.period_ns.append(period_ns)
+    stats.period_ns.append(period_ns[:end])
     # The safe stop's row: 0 V, the state the last period ended in, the estimate not predicted.
     drives.disable(np.ones(n, dtype=bool))
-    end = n_steps
     rec["x"][end], rec["v"][end], rec["i"][end] = drives.x, drives.v, drives.i
     rec["u"][end], rec["u_demand"][end], rec["stale"][end] = 0.0, 0.0, 1.0
     rec["x_meas"][end], rec["i_meas"][end] = np.nan, np.nan
     rec["target"][end] = [m.target if m is not None else math.nan for m in schedule.planned]
     rec["x_hat"][end], rec["v_hat"][end], rec["i_hat"][end] = estimator.state()
-    by_run = dict(zip(RECORDED, _POOL.get("by run", (len(RECORDED), n, n_steps + 1)), strict=True))
+    by_run = dict(zip(RECORDED, _POOL.get("by run", (len(RECORDED), n, end + 1)), strict=True))
     for name in RECORDED:
-        by_run[name][...] = rec[name].T  # (each run's rows contiguous, for its trace)
+        by_run[name][...] = rec[name][: end + 1].T  # (each run's rows contiguous, for its trace)
     wall_each = (time.perf_counter() - t_wall) / n
     unsupported = supervisor.unsupported | estimator.unsupported | controller.unsupported
-    out: list[Result | None] = []
+    out: list[Run | None] = []
     for r in range(n):
         if unsupported[r]:
             out.append(None)
             continue
-        trace = TraceBuffer.from_table(_table(by_run, r, n_steps, dt))
-        result = LoopResult(steps=n_steps, wall_s=wall_each, planning_us=schedule.planning_us[r])
+        trace = TraceBuffer.from_table(_table(by_run, r, end, dt))
+        result = LoopResult(steps=end, wall_s=wall_each, planning_us=schedule.planning_us[r])
         events = supervisor.events[r]
         result.faults = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in events]
-        if events:
+        if end < n_steps:
+            result.reason = f"interrupted by {stop.requested if stop is not None else 'a stop'}"
+        elif events:
             result.reason = f"safe stop: {events[0].kind} at {events[0].t:.3f} s"
         parts = RunParts(
             controller_name=designs[r][0].name,
@@ -308,7 +393,7 @@ def _run_group(
             },
             has_truth=True,
         )
-        out.append((run_metrics(scenarios[r], options[r], parts, trace, result, options[r].analysis), trace))
+        out.append((trace, result, parts))
     return out
 
 

@@ -135,18 +135,26 @@ def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]
 
 def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, float]]:
     """Virtual-time ``paper-tf3`` at 1 kHz on the accurate plant: real-time factor per run,
-    with and without the rerun recording."""
+    with and without the rerun recording, on the protocol loop and on the compiled path (its
+    first run in the process loads numba's kernels: the worst figure)."""
+    from hil.bench.compiled_path import CompiledLoop
+
     scenario = load_scenario("paper-tf3", bench)
     out: dict[str, tuple[float, float]] = {}
-    cases = {"kf": ("kf", False), "none": ("none", False), "kf + rerun": ("kf", True)}
+    cases = {
+        "kf": ("kf", False, "protocol"),
+        "none": ("none", False, "protocol"),
+        "kf + rerun": ("kf", True, "protocol"),
+        "kf + rerun, compiled path": ("kf", True, "compiled"),
+    }
     with tempfile.TemporaryDirectory() as tmp:
         factors: dict[str, list[float]] = {name: [] for name in cases}
         for _ in range(runs):
-            for name, (est, record) in cases.items():
+            for name, (est, record, loop) in cases.items():
                 options = RunOptions(
-                    estimator=est, record=record, out=Path(tmp) / est, analysis=False, force=True
+                    estimator=est, record=record, out=Path(tmp) / est, analysis=False, force=True, loop=loop
                 )
-                outcome = run_scenario(scenario, options)
+                outcome = run_scenario(scenario, options, compiled=CompiledLoop())
                 factors[name].append(scenario.duration / outcome.metrics["wall_s"])
     for name, f in factors.items():
         a = np.asarray(f)

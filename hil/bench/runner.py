@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -38,7 +38,7 @@ from hil.bench.faults import FaultInjector, FaultyController, FaultyDrive, Fault
 from hil.bench.loop import run_loop
 from hil.bench.priority import realtime_priority
 from hil.bench.safety import Supervisor
-from hil.bench.signals import StopRunError, stop_on_signals
+from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
 from hil.config import Bench, ConfigError, Scenario, model_bench
 from hil.config.scenario import DEFAULT_CONTROLLER
 from hil.control import (
@@ -94,15 +94,47 @@ class RunOptions:
     bench_origin: str = "given"
     #: Who runs the test (``--operator``; ``None``: ``$HIL_OPERATOR`` or the login name).
     operator: str | None = None
+    #: Which loop steps a run in virtual time (:mod:`hil.bench.compiled_path`): ``auto``,
+    #: ``compiled`` or ``protocol``.
+    loop: str = "auto"
 
     def details(self) -> dict[str, Any]:
         """The options that shape the run, for its provenance."""
-        keys = ("controller", "estimator", "realtime", "drive", "bus", "record", "analysis", "optimum", "mf4")
+        keys = (
+            "controller",
+            "estimator",
+            "realtime",
+            "drive",
+            "bus",
+            "record",
+            "analysis",
+            "optimum",
+            "mf4",
+            "loop",
+        )
         return {k: getattr(self, k) for k in keys}
 
 
 #: Bytes a period of each output takes (measured on paper-tf3: 219, 378 and about 130).
 BYTES_PER_ROW = {"trace.csv": 230, "run.rrd": 400, "can.asc": 150}
+
+
+class FastPath(Protocol):
+    """Another way to step a run than the protocol loop (:class:`hil.bench.compiled_path.CompiledLoop`)."""
+
+    def chosen(self, scenario: Scenario, options: RunOptions) -> bool:
+        """Whether it takes this run (raises ``ConfigError`` for one it was asked for and cannot)."""
+
+    def run(
+        self,
+        scenario: Scenario,
+        options: RunOptions,
+        trace: TraceBuffer,
+        signals: SignalGuard,
+        on_progress: Callable[[int], None] | None,
+    ) -> tuple[LoopResult, RunParts] | None:
+        """The run's result and parts, its rows in ``trace`` (closed); ``None``: a run it
+        turned out not to reproduce, with nothing written (the protocol loop runs it)."""
 
 
 @dataclass
@@ -393,9 +425,13 @@ def run_scenario(
     *,
     extra_sinks: list[TraceSink] | None = None,
     on_progress: Callable[[int], None] | None = None,
+    compiled: FastPath | None = None,
 ) -> RunOutcome:
     """Run one scenario into its run folder: ``provenance.json``, the resolved bench and
     scenario, ``trace.csv``, ``run.rrd`` (and ``can.asc``) and, last, ``metrics.json``.
+
+    ``compiled``: the compiled path, for the runs that ``options.loop`` puts on it (without
+    it, every run is the protocol loop's).
 
     Raises
     ------
@@ -449,25 +485,27 @@ def run_scenario(
                     trace.sinks.append(rec)
                 trace.sinks.extend(extra_sinks or [])
                 priority = bench.loop.priority if realtime else 0
+                fast = None
+                if compiled is not None and compiled.chosen(rig.model, options):
+                    fast = compiled.run(rig.model, options, trace, signals, on_progress)
                 with realtime_priority(priority) as scheduling:
                     # A signal ends the loop at a period boundary; none cuts the safe stop short.
-                    result = rig.run(trace, on_progress=on_progress, signals=signals)
+                    result = fast[0] if fast else rig.run(trace, on_progress=on_progress, signals=signals)
             if result.setup_error is not None:
                 raise ConfigError(f"--drive {options.drive}: {result.setup_error}")
             loop_ran = True
-            supervisor, injector = rig.supervisor, rig.injector
             scenario = rig.model
+            parts = fast[1] if fast else _parts(scenario, rig)
             if options.optimum and rig.truth is not None:
                 write_optimum(out, scenario, trace, rec)
             if options.mf4:
                 write_mf4(out, scenario, trace)
             if rec is not None:
                 try:
-                    rec.events(run_events(trace, result, supervisor.events, injector.log))
+                    rec.events(run_events(trace, result, parts.events, parts.injected))
                     rec.finish()
                 except RecordingError as exc:  # the recording's loss must not lose the metrics
                     trace.errors.append(f"recording: {exc}")
-            parts = _parts(scenario, rig)
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
                 if signals.requested:
@@ -485,6 +523,7 @@ def run_scenario(
             if trace.errors or "interrupted" in result.reason:
                 metrics["passed"], metrics["verdict"] = False, FAIL
             metrics["loop"]["scheduling"] = scheduling
+            metrics["loop"]["path"] = "compiled" if fast else "protocol"
             metrics["notes"] = list(scenario.notes)
             metrics["recording"] = str(rrd) if rrd is not None else None
             metrics["provenance"] = {

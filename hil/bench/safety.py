@@ -272,6 +272,16 @@ class BatchSupervisor:
 
         self._kernels = kernels
 
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """What :func:`hil.bench.periods.ordinary_periods` checks, in its order (held, in place)."""
+        return (
+            self.spike_gate, self.implausible_periods, self.braked, self._implausible,
+            self.rejected_samples, self.reacquired, self._ring, self._used, self._use,
+            self._reacquire, self._persistent, self.clutch, self.stall_fraction, self.stall_motion,
+            self._pushing, self._verdict, self._moved, self.ke, self.current_span, self.soft_min,
+            self.soft_max, self.envelope_clamps,
+        )  # fmt: skip
+
     def trip(
         self, t: float, runs: np.ndarray, kind: str, cause: Callable[[int], str], sensor_loss: bool = False
     ) -> None:

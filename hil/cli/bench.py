@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 import click
 
+from hil.bench.compiled_path import LOOPS
 from hil.bench.signals import StopRunError, stop_on_signals
 from hil.cli.options import (
     POSITIVE,
@@ -88,6 +89,15 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     is_flag=True,
     help="Also write trace.mf4 (MDF 4.10, units, the resolved inputs attached) and, over CAN, can.mf4.",
 )
+@click.option(
+    "--loop",
+    "loop",
+    type=click.Choice(LOOPS),
+    default="auto",
+    show_default=True,
+    help="In virtual time, step the run on the protocol loop or on the batch path's compiled periods "
+    "(the same run to 1e-9; auto: compiled from 30,000 periods on, where numba's start-up pays).",
+)
 @record_options
 @out_option("Run folder")
 @bad_input_exits_2
@@ -109,8 +119,10 @@ def run(
     operator: str | None,
     out: Path | None,
     force: bool,
+    loop: str,
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
+    from hil.bench.compiled_path import CompiledLoop
     from hil.bench.runner import RunOptions, drive_kind, run_scenario
     from hil.config import bench_origin
     from hil.data.recorder import NO_DISPLAY, has_display
@@ -145,6 +157,7 @@ def run(
         bench_file=bench.source,
         bench_origin=bench_origin(bench_file),
         operator=operator,
+        loop=loop,
     )
     kind = drive_kind(drive)
     realtime = realtime or kind.realtime
@@ -159,9 +172,11 @@ def run(
                 bar.update(k - last[0])
                 last[0] = k
 
-            outcome = _interruptible(lambda: run_scenario(scen, options, on_progress=progress))
+            outcome = _interruptible(
+                lambda: run_scenario(scen, options, on_progress=progress, compiled=CompiledLoop())
+            )
     else:
-        outcome = _interruptible(lambda: run_scenario(scen, options))
+        outcome = _interruptible(lambda: run_scenario(scen, options, compiled=CompiledLoop()))
     print_summary(outcome.metrics, outcome.out)
     if not outcome.metrics["passed"]:
         sys.exit(1)

@@ -7,11 +7,64 @@ costs about 0.2 s, which a run with another controller does not pay.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
+from numba.extending import overload
 
 from drivers.kernels import stribeck
+
+
+def run_command(
+    tables: tuple[np.ndarray, ...],
+    t: float,
+    dt: float,
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """A batch controller's command in compiled code, ``kernel(t, dt, *tables, x, v, i, out)``,
+    found by the types of its ``tables`` (:func:`register_command`). A compiled caller that took
+    the kernel as an argument could not be cached by numba; this one is."""
+    raise TypeError("run_command is called from compiled code only")
+
+
+#: The registered kernels, by the dtypes and dimensions of their tables.
+_COMMANDS: dict[tuple[tuple[str, int], ...], Callable[..., None]] = {}
+
+
+def _spec(types: Any) -> tuple[tuple[str, int], ...]:
+    return tuple((str(a.dtype), a.ndim) for a in types)
+
+
+def register_command(kernel: Callable[..., None], tables: tuple[np.ndarray, ...]) -> None:
+    """Make ``kernel`` the :func:`run_command` of tables like ``tables`` (once per kernel).
+
+    Raises
+    ------
+    ValueError
+        Another kernel has tables of the same types: give one of them another table.
+    """
+    spec = _spec(numba.typeof(a) for a in tables)
+    known = _COMMANDS.get(spec)
+    if known is kernel:
+        return
+    if known is not None:
+        raise ValueError(f"{kernel.__name__} and {known.__name__} have tables of the same types")
+    _COMMANDS[spec] = kernel
+
+    @overload(run_command)
+    def _typed(tables: Any, t: Any, dt: Any, x: Any, v: Any, i: Any, out: Any) -> Any:
+        if not isinstance(tables, numba.types.BaseTuple) or _spec(tables) != spec:
+            return None
+
+        def command(tables: Any, t: Any, dt: Any, x: Any, v: Any, i: Any, out: Any) -> None:
+            kernel(t, dt, *tables, x, v, i, out)
+
+        return command
 
 
 @numba.njit(cache=True)

@@ -84,6 +84,21 @@ class TraceBuffer:
         self._n += 1
         return self._n == self.chunk_rows
 
+    def extend(self, table: np.ndarray, on_progress: Callable[[int], None] | None = None) -> None:
+        """Append the rows of ``table`` (a run computed ahead, in virtual time), each full chunk
+        handed to the sinks and written at once, as the loop writes its chunks in virtual time;
+        ``on_progress``: called with the rows so far after each."""
+        assert self._n == 0, "a table is appended at a chunk's start"
+        for start in range(0, len(table), self.chunk_rows):
+            rows = table[start : start + self.chunk_rows]
+            self._chunk[: len(rows)] = rows
+            self._n = len(rows)
+            if self._n == self.chunk_rows:
+                self.flush()
+                if on_progress is not None:
+                    on_progress(self.rows)
+                self.drain()
+
     @property
     def rows(self) -> int:
         """Rows appended so far (flushed or not)."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from drivers.base import ANY_INTERFACE
@@ -135,6 +137,9 @@ class FastSDREBatch:
         self._t_end = np.zeros(n)
         self._active = np.zeros(n, dtype=bool)
         self._hold = np.array([c._hold for c in self.controllers]).reshape(n, 3)
+        from hil.control.compiled import register_command
+
+        register_command(*self.compiled_command())
 
     def plan(self, run: int, move: Move, x_hat: np.ndarray) -> None:
         c = self.controllers[run]
@@ -152,22 +157,15 @@ class FastSDREBatch:
 
     def command(self, t: float, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> np.ndarray:
         u = np.empty(len(x))
-        self._kernels.gain_command(
-            t,
-            self.dt,
-            self._t_end,
-            self._active,
-            self._offset,
-            self._last,
-            self._stack,
-            self._hold,
-            self._target,
-            x,
-            v,
-            i,
-            u,
-        )
+        kernel, tables = self.compiled_command()
+        kernel(t, self.dt, *tables, x, v, i, u)
         return u
+
+    def compiled_command(self) -> tuple[Any, tuple[np.ndarray, ...]]:
+        """The command's kernel, ``kernel(t, dt, *tables, x, v, i, out)``, and its tables now
+        (registered for :func:`hil.control.compiled.run_command`)."""
+        tables = (self._t_end, self._active, self._offset, self._last, self._stack, self._hold, self._target)
+        return self._kernels.gain_command, tables
 
 
 @CONTROLLERS.register(

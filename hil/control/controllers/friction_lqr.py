@@ -20,6 +20,8 @@ that :mod:`hil.control.optimum` finds for J* (where the supply does not bind).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import scipy.linalg
 
@@ -172,6 +174,7 @@ class FrictionLQRBatch:
         self._hold = np.array([c.hold_gain for c in self.controllers]).reshape(n, 3)
         self._feed = np.zeros((n, 1))  # f, or u* along a minimum-time plan (V), by period of the move
         self._path = np.zeros((n, 1, 3))  # x* along a minimum-time plan (allocated when one is)
+        compiled.register_command(*self.compiled_command())
 
     def plan(self, run: int, move: Move, x_hat: np.ndarray) -> None:
         c = self.controllers[run]
@@ -210,11 +213,18 @@ class FrictionLQRBatch:
 
     def command(self, t: float, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> np.ndarray:
         u = np.empty(len(x))
-        self._compiled.friction_lqr_command(
-            t, self.dt, self._active, self._nominal, self._t_start, self._length, self._gain_row,
-            self._gains, self._hold, self._target, self._feed, self._path, x, v, i, u,
-        )  # fmt: skip
+        kernel, tables = self.compiled_command()
+        kernel(t, self.dt, *tables, x, v, i, u)
         return u
+
+    def compiled_command(self) -> tuple[Any, tuple[np.ndarray, ...]]:
+        """The command's kernel, ``kernel(t, dt, *tables, x, v, i, out)``, and its tables now
+        (registered for :func:`hil.control.compiled.run_command`)."""
+        tables = (
+            self._active, self._nominal, self._t_start, self._length, self._gain_row, self._gains,
+            self._hold, self._target, self._feed, self._path,
+        )  # fmt: skip
+        return self._compiled.friction_lqr_command, tables
 
 
 @CONTROLLERS.register(
