@@ -36,7 +36,8 @@ def _take_stop_signals() -> None:
     the run itself takes SIGINT."""
     import signal
 
-    from hil.bench.signals import STOP_SIGNALS, interrupt
+    from hil.bench.signals import interrupt
+    from hil.stop_signals import STOP_SIGNALS
 
     signal.signal(signal.SIGINT, interrupt)
     if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:

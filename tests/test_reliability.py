@@ -8,8 +8,10 @@ faulted data. Signals are real signals sent to real processes.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
+import os
 import signal
 import subprocess
 import time
@@ -577,3 +579,68 @@ def test_a_signal_that_raises_waits_until_an_import_is_over(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "stopped after the import", r.stdout + r.stderr
+
+
+class _SignalsAtClose:
+    """A trace sink that sends this process SIGTERM as the run's outputs are finished."""
+
+    def tasks(self, rows):
+        return []
+
+    def close(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+@pytest.mark.parametrize("loop", ["protocol", "compiled"])
+def test_a_signal_while_the_outputs_are_finished_stops_the_analysis(tmp_path, loop):
+    """The signal waits for the outputs to be complete (none is cut short), then it is the stop
+    request it was: the analysis is not started and the run does not pass."""
+    from hil.bench.compiled_path import CompiledLoop
+    from hil.bench.runner import RunOptions, run_scenario
+    from hil.config import load_bench, load_scenario
+
+    scenario = load_scenario("paper-tf2", load_bench(None))
+    options = RunOptions(loop=loop, record=False, out=tmp_path / "run")
+    outcome = run_scenario(scenario, options, extra_sinks=[_SignalsAtClose()], compiled=CompiledLoop())
+    metrics = outcome.metrics
+    assert metrics["loop"]["path"] == loop
+    assert metrics["analysis"].startswith("stopped by SIGTERM") and metrics["passed"] is False
+    rows = len((tmp_path / "run" / "trace.csv").read_text().splitlines()) - 1
+    assert rows == metrics["loop"]["steps"] + 1  # every period and the safe stop's row
+
+
+class _SignalsWhenHashed:
+    """A value that sends this process SIGINT when hashed: pydantic-core hashes a literal's
+    values in its own (Rust) code as it builds the literal's serializer."""
+
+    def __hash__(self) -> int:
+        os.kill(os.getpid(), signal.SIGINT)  # (a Ctrl-C in the middle of the build)
+        return 0
+
+
+class _Signalling(float):
+    """A float whose schema is a literal of :class:`_SignalsWhenHashed`."""
+
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: typing.Any, handler: typing.Any) -> typing.Any:
+        from pydantic_core import core_schema
+
+        return core_schema.literal_schema([_SignalsWhenHashed()])
+
+
+@dataclasses.dataclass
+class _SignallingTable:
+    value: _Signalling
+
+
+def test_a_ctrl_c_while_pydantic_builds_a_schema_is_the_stop_not_its_schema_error():
+    """pydantic-core turns an exception raised while it builds a schema into a SchemaError;
+    the configuration parses with the stop signals held back, so the Ctrl-C comes after."""
+    from hil.config.toml import validate
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            validate(_SignallingTable, {"value": 1.0}, "x.toml")  # (not a SchemaError)
+    finally:
+        signal.signal(signal.SIGINT, previous)

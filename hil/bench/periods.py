@@ -166,10 +166,10 @@ class CompiledPeriods:
 
     Parameters
     ----------
-    drives, estimator, supervisor, controller
-        The batch's parts (:class:`drivers.batch.SimulatedDrives`, an estimator and a
-        controller batch form with ``kernel_arrays`` and ``compiled_command``,
-        :class:`~hil.bench.safety.BatchSupervisor`).
+    drives, estimator, supervisor, controller : objects
+        The batch's parts: :class:`drivers.batch.SimulatedDrives`, an estimator's batch form
+        with ``kernel_arrays``, :class:`~hil.bench.safety.BatchSupervisor`, and a controller's
+        batch form with ``compiled_command``.
     rec : (12, n_steps + 1, N) array
         The batch's record by period (``RECORDED``).
     block : int

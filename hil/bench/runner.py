@@ -508,10 +508,11 @@ def run_scenario(
                     trace.errors.append(f"recording: {exc}")
             signals.resume()  # the analysis may take long: a signal ends it (and only it)
             try:
-                if signals.requested:
-                    # The loop was interrupted, or the signal came in its last period: the user
-                    # asked to stop, so the analysis (up to seconds a move) is not started.
-                    raise StopRunError(signals.requested)
+                if signals.requested or signals.late:
+                    # The loop was interrupted, or the signal came in its last period or while
+                    # its outputs were finished: the user asked to stop, so the analysis (up to
+                    # seconds a move) is not started.
+                    raise StopRunError(signals.requested or signals.late or "")
                 metrics = run_metrics(scenario, options, parts, trace, result, options.analysis)
             except StopRunError as exc:
                 signals.defer()

@@ -18,8 +18,8 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-#: The signals that ask hil to stop.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+from hil.stop_signals import STOP_SIGNALS
+
 #: How often a signal that arrived inside an import is delivered again (s).
 RETRY_S = 0.005
 #: Signals waiting for an import to end, delivered again by the SIGALRM timer.
@@ -134,16 +134,3 @@ def stop_on_signals() -> Iterator[SignalGuard]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-
-
-@contextmanager
-def held_back() -> Iterator[None]:
-    """The stop signals held back (blocked, not ignored: kept pending) for the block, and acted
-    on after it. A process started in the block inherits the mask and unblocks them once its
-    own handler is in (a pool worker: a Ctrl-C during its start-up would kill it and break the
-    pool). Ignored instead, a Ctrl-C in that window was lost."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

@@ -32,12 +32,13 @@ from drivers.registry import Registry
 from estimators.base import BATCH_ESTIMATORS, ESTIMATORS
 from hil.bench.batch import refusal, simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
-from hil.bench.signals import STOP_SIGNALS, SignalGuard, StopRunError, held_back, stop_on_signals
+from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
 from hil.config import ConfigError
 from hil.config.sweep import Point, Sweep
 from hil.control import CONTROLLERS
 from hil.data.files import write_json
 from hil.data.trace import CsvSink, TraceBuffer
+from hil.stop_signals import STOP_SIGNALS, held_back
 
 CHUNKS = "chunks"
 RESULTS = "results.parquet"
