@@ -230,6 +230,8 @@ def test_perf_runs_every_benchmark_and_reports_it():
         "fast-sdre + kf period",
         "classic / fast step time",
         "paper-tf3 virtual time, kf + rerun",
+        "paper-tf3 virtual time, kf + rerun, compiled",
+        "compiled path / protocol loop",
         "jitter_p99_us",
         "overruns",
     ):

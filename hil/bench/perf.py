@@ -145,7 +145,7 @@ def simulation_benchmark(bench: Bench, runs: int) -> dict[str, tuple[float, floa
         "kf": ("kf", False, "protocol"),
         "none": ("none", False, "protocol"),
         "kf + rerun": ("kf", True, "protocol"),
-        "kf + rerun, compiled path": ("kf", True, "compiled"),
+        "kf + rerun, compiled": ("kf", True, "compiled"),
     }
     with tempfile.TemporaryDirectory() as tmp:
         factors: dict[str, list[float]] = {name: [] for name in cases}
@@ -300,8 +300,17 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
         ratio_p99 = steps["classic sdre step"][1] / steps["fast-sdre step"][1]
         click.echo(f"  classic / fast step time: {ratio_med:.0f}x at the median, {ratio_p99:.0f}x at p99")
         click.echo(f"virtual-time simulation, {sim_runs} runs each (real-time factor: median / worst 1 %):")
-        for name, (med, low) in simulation_benchmark(bench, sim_runs).items():
-            click.echo(f"  {name:<38} {med:9.0f}x / {low:7.0f}x")
+        factors = simulation_benchmark(bench, sim_runs)
+        for name, (med, low) in factors.items():
+            click.echo(f"  {name:<48} {med:6.0f}x / {low:5.0f}x")
+        ratio = (
+            factors["paper-tf3 virtual time, kf + rerun, compiled"][0]
+            / factors["paper-tf3 virtual time, kf + rerun"][0]
+        )
+        click.echo(
+            f"  compiled path / protocol loop (kf + rerun): {ratio:.1f}x at the median (its worst run is"
+            " its first in the process: numba's kernels loaded)"
+        )
     click.echo(
         f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each (fast-sdre + kf, simulated drive):"
     )
