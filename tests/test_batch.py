@@ -270,3 +270,33 @@ def test_loop_compiled_for_a_run_it_cannot_take_is_one_line(tmp_path):
         "error: --loop compiled: injected faults; use --loop protocol"
     ], done.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_a_compiled_runs_recording_holds_the_protocol_runs_series(tmp_path):
+    """Read back with rerun's own reader: the same series on the ``time`` timeline, and no
+    ``wall_time`` timeline where no period was timed (NaN timestamps there slowed the
+    recording process tenfold)."""
+    import rerun
+
+    from hil.data.recording import TIMELINE, WALL_TIMELINE, read_rrd
+
+    scenario = load_scenario("paper-tf2", load_bench(None))
+    series, timelines = {}, {}
+    for loop in ("compiled", "protocol"):
+        options = RunOptions(controller="fast-sdre", loop=loop, analysis=False, out=tmp_path / loop)
+        run_scenario(scenario, options, compiled=CompiledLoop())
+        rrd = tmp_path / loop / "run.rrd"
+        series[loop] = read_rrd(rrd)
+        chunks = rerun.chunk.RrdReader(str(rrd)).stream()
+        timelines[loop] = {name for chunk in chunks for name in chunk.timeline_names}
+    assert timelines["protocol"] >= {TIMELINE, WALL_TIMELINE}
+    assert TIMELINE in timelines["compiled"] and WALL_TIMELINE not in timelines["compiled"]
+    # (what was timed per period: the step's time is left out, the jitter is 0 in virtual time)
+    timed = {"/loop/step_time_us", "/loop/jitter_us"}
+    assert series["compiled"].keys() | timed == series["protocol"].keys() and len(series["compiled"]) >= 8
+    for entity, (t, v) in series["protocol"].items():
+        if entity in timed:
+            continue
+        tc, vc = series["compiled"][entity]
+        np.testing.assert_allclose(tc, t, atol=1e-9, err_msg=entity)
+        np.testing.assert_allclose(vc, v, rtol=1e-9, atol=1e-9, err_msg=entity)

@@ -166,6 +166,13 @@ class RerunSink:
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         # One entity per task: a send_columns call costs ~0.2 ms here, whatever its length.
         t, wall = rows[:, INDEX["t"]], rows[:, INDEX["wall_time"]]
+        if not np.isfinite(wall).all():
+            # Rows stepped ahead (the compiled path) have no wall clock: no wall_time timeline,
+            # where NaN timestamps slowed the recording process tenfold.
+            return [
+                functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]])
+                for entity, column in ENTITIES.items()
+            ]
         return [
             functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]], wall)
             for entity, column in ENTITIES.items()
