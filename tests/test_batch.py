@@ -4,6 +4,7 @@ stops, the clutch, trips and the brake), and runs it cannot reproduce go through
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -14,10 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.bench.batch import refusal, run_compiled, simulate_batch
+from hil.bench.batch import compiled_refusal, refusal, run_compiled, simulate_batch
 from hil.bench.compiled_path import CompiledLoop
 from hil.bench.runner import RunOptions, run_scenario, simulate_run
-from hil.bench.signals import SignalGuard
+from hil.bench.signals import SignalGuard, stop_on_signals
 from hil.config import load_bench, load_scenario
 from hil.config.sweep import Point, load_sweep
 from hil.data.trace import COLUMNS, INDEX, TraceBuffer, read_trace_csv
@@ -300,3 +301,34 @@ def test_a_compiled_runs_recording_holds_the_protocol_runs_series(tmp_path):
         tc, vc = series["compiled"][entity]
         np.testing.assert_allclose(tc, t, atol=1e-9, err_msg=entity)
         np.testing.assert_allclose(vc, v, rtol=1e-9, atol=1e-9, err_msg=entity)
+
+
+def test_a_run_that_leaves_the_compiled_path_is_run_on_the_protocol_loop(tmp_path):
+    """A retreat after a sensor loss is found only in the run: the compiled attempt is
+    dropped, nothing of it written, and the protocol loop runs it from the start, with its
+    own signal handling (the guard back in its before-the-loop phase)."""
+    (point,) = points(
+        tmp_path,
+        """
+scenario = "paper-tf2"
+[set]
+duration = 2.6
+"safety.on_sensor_loss" = "retreat"
+"safety.retreat_position" = 0.05
+"sensor.noise_std" = 2e-2
+"estimator.name" = "kf"
+""",
+    )
+    assert compiled_refusal(point.scenario, options(point)) is None
+    runs = {}
+    for loop in ("compiled", "protocol"):
+        run_options = dataclasses.replace(options(point), loop=loop, out=tmp_path / loop)
+        with stop_on_signals() as guard:
+            compiled = CompiledLoop()
+            assert compiled.run(point.scenario, run_options, TraceBuffer(), guard, None) is None
+            assert not guard.polled and not guard.deferred
+        outcome = run_scenario(point.scenario, run_options, compiled=CompiledLoop())
+        assert outcome.metrics["loop"]["path"] == "protocol"
+        assert outcome.metrics["safety"]["events"][0]["reaction"] == "retreat"
+        runs[loop] = _folder_run(tmp_path / loop)
+    assert_same(runs["compiled"], runs["protocol"], "retreat")

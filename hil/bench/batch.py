@@ -123,9 +123,10 @@ def run_compiled(
     guard.poll()  # (from here a signal ends the run at the top of a period, as in the loop)
     with threadpool_limits(limits=1):
         (run,) = _run_group([scenario], [options], BatchStats(runs=1), guard)
-    guard.defer()
     if run is None:
+        guard.resume()  # (the protocol loop starts from the beginning: its own phases)
         return None
+    guard.defer()
     computed, result, parts = run
     try:
         trace.extend(computed.table(), on_progress)
