@@ -1,8 +1,10 @@
-"""The signals that ask hil to stop, and holding them back over code that must not be cut.
+"""The signals that ask hil to stop, and the blocks that a stop must not cut.
 
-Below the configuration, which parses under :func:`held_back`: pydantic-core turns an exception
-raised inside the schema it is building (a ``KeyboardInterrupt`` from a Ctrl-C) into a
-``SchemaError``, a traceback instead of the stop; held back, the signal is acted on after it.
+Below the configuration, which parses under :func:`stops_after`: pydantic-core swallows an
+exception raised inside a callback of its own (a ``KeyboardInterrupt`` from a Ctrl-C, raised
+by a handler that ran while pydantic-core hashed a value), or turns it into a ``SchemaError``,
+a traceback instead of the stop. Inside the block the handlers keep the signal, and it is
+raised again at the block's end.
 """
 
 from __future__ import annotations
@@ -13,6 +15,37 @@ from contextlib import contextmanager
 
 #: The signals that ask hil to stop.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_depth = 0  # (blocks of stops_after entered and not left)
+_waiting: set[int] = set()
+
+
+@contextmanager
+def stops_after() -> Iterator[None]:
+    """A stop signal whose handler would raise inside the block is raised again at its end.
+
+    Not a signal mask: a mask is per thread, and a process-directed signal goes to a thread
+    that does not block it, while Python runs the handler in the main thread, wherever it is.
+    """
+    global _depth
+    _depth += 1
+    try:
+        yield
+    finally:
+        _depth -= 1
+        if not _depth and _waiting:
+            waiting = sorted(_waiting)
+            _waiting.clear()
+            for signum in waiting:
+                signal.raise_signal(signum)
+
+
+def kept_for_later(signum: int) -> bool:
+    """In a handler about to raise: ``True`` inside :func:`stops_after`, which raises the
+    signal again at its end."""
+    if _depth:
+        _waiting.add(signum)
+        return True
+    return False
 
 
 @contextmanager

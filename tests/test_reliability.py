@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import subprocess
+import threading
 import time
 import tomllib
 import typing
@@ -634,13 +635,20 @@ class _SignallingTable:
 
 
 def test_a_ctrl_c_while_pydantic_builds_a_schema_is_the_stop_not_its_schema_error():
-    """pydantic-core turns an exception raised while it builds a schema into a SchemaError;
-    the configuration parses with the stop signals held back, so the Ctrl-C comes after."""
+    """pydantic-core swallows an exception raised inside its own callbacks (here: the hash of
+    a literal's value, as the schema is built); hil's handler keeps the Ctrl-C until the
+    configuration's parsing is over, and then it is the stop. Another thread is running, as in
+    a sweep whose pool starts while the sweep is read: a process-directed signal may reach it."""
+    from hil.bench.signals import interrupt
     from hil.config.toml import validate
 
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    done = threading.Event()
+    other = threading.Thread(target=done.wait, daemon=True)
+    other.start()
+    previous = signal.signal(signal.SIGINT, interrupt)
     try:
         with pytest.raises(KeyboardInterrupt):
-            validate(_SignallingTable, {"value": 1.0}, "x.toml")  # (not a SchemaError)
+            validate(_SignallingTable, {"value": 1.0}, "x.toml")  # (not a ConfigError)
     finally:
         signal.signal(signal.SIGINT, previous)
+        done.set()

@@ -30,7 +30,7 @@ from threadpoolctl import threadpool_limits
 
 from drivers import batch as drive_batch
 from estimators.base import BATCH_ESTIMATORS
-from hil.bench.periods import CompiledPeriods
+from hil.bench.periods import RECORDED, CompiledPeriods
 from hil.bench.runner import (
     RunOptions,
     RunParts,
@@ -49,8 +49,6 @@ from hil.control.feasibility import NominalLoop
 from hil.data.outcome import LoopResult
 from hil.data.trace import COLUMNS, INDEX, TraceBuffer
 
-#: Columns the batch records per period (the others are constant or timing).
-RECORDED = ("x", "v", "i", "u", "target", "x_meas", "i_meas", "x_hat", "v_hat", "i_hat", "stale", "u_demand")
 #: Memory for a batch's recorded columns; larger groups are split (bytes).
 BATCH_BYTES = 512 * 2**20
 

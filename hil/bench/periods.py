@@ -37,8 +37,10 @@ from drivers.kernels import (
 )
 from hil.control.compiled import run_command
 
-#: Rows of the record that the kernel writes (the batch path's ``RECORDED``, in its order).
-_X, _V, _I, _U, _TARGET, _X_MEAS, _I_MEAS, _X_HAT, _V_HAT, _I_HAT, _STALE, _U_DEMAND = range(12)
+#: Columns the batch path records per period (the others are constant or timing), in the
+#: order of its record's rows.
+RECORDED = ("x", "v", "i", "u", "target", "x_meas", "i_meas", "x_hat", "v_hat", "i_hat", "stale", "u_demand")
+_X, _V, _I, _U, _TARGET, _X_MEAS, _I_MEAS, _X_HAT, _V_HAT, _I_HAT, _STALE, _U_DEMAND = range(len(RECORDED))
 #: Rows of the float work space: the plant's state before its step (for the runs left to their
 #: integrators), the estimate and the stall window's slot before the period, the period's
 #: sample, current, demand and command.

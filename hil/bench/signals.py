@@ -7,7 +7,9 @@ half-way: a module that survives the error without the names it was importing (s
 ``NameError`` traceback from ``scipy.ndimage``), or a compiled extension whose initialisation
 turns it into an ``ImportError`` that a library takes for a missing optional dependency (the
 stop is lost). So a handler that raises first asks :func:`importing`; if so, the signal is
-delivered again every :data:`RETRY_S` until the import is over (:func:`after_imports`).
+delivered again every :data:`RETRY_S` until the import is over (:func:`acted_on_later`).
+Inside the configuration's parsing, which pydantic-core's callbacks would swallow it in, the
+signal is raised again at the parsing's end (:func:`hil.stop_signals.stops_after`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-from hil.stop_signals import STOP_SIGNALS
+from hil.stop_signals import STOP_SIGNALS, kept_for_later
 
 #: How often a signal that arrived inside an import is delivered again (s).
 RETRY_S = 0.005
@@ -36,12 +38,16 @@ def importing(frame: FrameType | None) -> bool:
     return False
 
 
-def after_imports(signum: int, frame: FrameType | None) -> bool:
-    """In a handler about to raise: ``True`` if the main thread is inside an import, and the
-    signal will be delivered again (to whichever handler is in by then) shortly.
+def acted_on_later(signum: int, frame: FrameType | None) -> bool:
+    """In a handler about to raise: ``True`` if the signal is acted on later. Inside a block of
+    :func:`hil.stop_signals.stops_after` (the configuration's parsing) it is raised again at
+    the block's end; inside an import it is delivered again (to whichever handler is in by
+    then) shortly.
 
     The retry is a ``SIGALRM`` timer, signal-safe where a thread is not. Where something else
     owns ``SIGALRM`` (a test runner's timeout), the signal is acted on at once, as before."""
+    if kept_for_later(signum):
+        return True
     if not importing(frame):
         return False
     if signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, _deliver_again):
@@ -62,7 +68,7 @@ def _deliver_again(_signum: int, _frame: FrameType | None) -> None:
 def interrupt(signum: int, frame: FrameType | None) -> None:
     """SIGINT's handler outside a run: ``KeyboardInterrupt``, as Python's own, but not inside
     an import."""
-    if not after_imports(signum, frame):
+    if not acted_on_later(signum, frame):
         raise KeyboardInterrupt
 
 
@@ -116,7 +122,7 @@ class SignalGuard:
             self.late = self.late or name
             return
         if not self.polled:
-            if after_imports(signum, frame):
+            if acted_on_later(signum, frame):
                 return
             raise StopRunError(name)
         self.requested = self.requested or name

@@ -21,7 +21,7 @@ from pydantic import Field, TypeAdapter, ValidationError
 
 from drivers.registry import Registry, UnknownNameError
 from drivers.units import FieldError
-from hil.stop_signals import held_back
+from hil.stop_signals import stops_after
 
 T = TypeVar("T")
 
@@ -92,7 +92,7 @@ def validate(
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: {prefix or '(top level)'}: must be a table")
     try:
-        with held_back():  # (a Ctrl-C inside pydantic-core would come out as its SchemaError)
+        with stops_after():  # (pydantic-core swallows a Ctrl-C raised inside its callbacks)
             return cast(T, _adapter(schema).validate_python(data, context=dict(context or {})))
     except ValidationError as exc:
         raise ConfigError(describe(exc, schema, file, prefix)) from None
