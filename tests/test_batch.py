@@ -155,18 +155,22 @@ def test_events_trips_and_the_brake_agree(tmp_path, edit, kind):
         assert batch[0][1].table()[-2, INDEX["u"]] == 0.0  # braked: 0 V to the end
 
 
+#: paper-tf2, shortened, that retreats on a sensor loss (a sweep file's head).
+RETREATING = """scenario = "paper-tf2"
+[set]
+duration = 2.6
+"safety.on_sensor_loss" = "retreat"
+"safety.retreat_position" = 0.05
+"""
+
+
 def test_runs_the_batch_path_cannot_reproduce_go_through_the_loop(tmp_path):
     """An estimator without a batch form and a retreat (found only in the run) end up on the
     protocol loop, with the same results as if run there alone."""
     pts = points(
         tmp_path,
-        """
-scenario = "paper-tf2"
-[set]
-duration = 2.6
-"safety.on_sensor_loss" = "retreat"
-"safety.retreat_position" = 0.05
-[grid]
+        RETREATING
+        + """[grid]
 "estimator.name" = ["ukf", "none"]
 "sensor.noise_std" = [10e-6, 2e-2]
 """,
@@ -275,8 +279,8 @@ def test_loop_compiled_for_a_run_it_cannot_take_is_one_line(tmp_path):
 
 def test_a_compiled_runs_recording_holds_the_protocol_runs_series(tmp_path):
     """Read back with rerun's own reader: the same series on the ``time`` timeline, and no
-    ``wall_time`` timeline where no period was timed (NaN timestamps there slowed the
-    recording process tenfold)."""
+    ``wall_time`` timeline where no period was timed (NaN timestamps there cost the recording
+    process seconds and lost series)."""
     import rerun
 
     from hil.data.recording import TIMELINE, WALL_TIMELINE, read_rrd
@@ -309,13 +313,8 @@ def test_a_run_that_leaves_the_compiled_path_is_run_on_the_protocol_loop(tmp_pat
     own signal handling (the guard back in its before-the-loop phase)."""
     (point,) = points(
         tmp_path,
-        """
-scenario = "paper-tf2"
-[set]
-duration = 2.6
-"safety.on_sensor_loss" = "retreat"
-"safety.retreat_position" = 0.05
-"sensor.noise_std" = 2e-2
+        RETREATING
+        + """"sensor.noise_std" = 2e-2
 "estimator.name" = "kf"
 """,
     )

@@ -166,15 +166,11 @@ class RerunSink:
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         # One entity per task: a send_columns call costs ~0.2 ms here, whatever its length.
         t, wall = rows[:, INDEX["t"]], rows[:, INDEX["wall_time"]]
-        if not np.isfinite(wall).all():
-            # Rows stepped ahead (the compiled path) have no wall clock: no wall_time timeline,
-            # where NaN timestamps slowed the recording process tenfold.
-            return [
-                functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]])
-                for entity, column in ENTITIES.items()
-            ]
+        # Rows stepped ahead (the compiled path) have no wall clock: no wall_time timeline
+        # (NaN timestamps there cost the recording process seconds and lost series).
+        timed = wall if np.isfinite(wall).all() else None
         return [
-            functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]], wall)
+            functools.partial(log_series, self.rec, entity, t, rows[:, INDEX[column]], timed)
             for entity, column in ENTITIES.items()
         ]
 
