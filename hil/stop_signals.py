@@ -16,7 +16,21 @@ from contextlib import contextmanager
 #: The signals that ask hil to stop.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _depth = 0  # (blocks of stops_after entered and not left)
+#: Signals a handler kept for later (inside :func:`stops_after`, or an import).
 _waiting: set[int] = set()
+
+
+def keep(signum: int) -> None:
+    """Keep ``signum`` for :func:`deliver_kept`."""
+    _waiting.add(signum)
+
+
+def deliver_kept() -> None:
+    """Raise again the signals kept so far (their handlers run now)."""
+    waiting = sorted(_waiting)
+    _waiting.clear()
+    for signum in waiting:
+        signal.raise_signal(signum)
 
 
 @contextmanager
@@ -32,20 +46,16 @@ def stops_after() -> Iterator[None]:
         yield
     finally:
         _depth -= 1
-        if not _depth and _waiting:
-            waiting = sorted(_waiting)
-            _waiting.clear()
-            for signum in waiting:
-                signal.raise_signal(signum)
+        if not _depth:
+            deliver_kept()
 
 
 def kept_for_later(signum: int) -> bool:
     """In a handler about to raise: ``True`` inside :func:`stops_after`, which raises the
     signal again at its end."""
     if _depth:
-        _waiting.add(signum)
-        return True
-    return False
+        keep(signum)
+    return bool(_depth)
 
 
 @contextmanager

@@ -113,9 +113,9 @@ def run_compiled(
 
     Its rows go to ``trace`` (and its sinks) chunk by chunk once the run has been stepped, and
     ``trace`` is closed; ``wall_s`` counts both. ``None``: a run that left what the batch path
-    reproduces (:func:`_run_group`), with nothing written: the protocol loop runs it.
+    reproduces (:func:`_run_group`), with nothing written: the protocol loop runs it. The run
+    is one that :func:`compiled_refusal` passes.
     """
-    assert compiled_refusal(scenario, options) is None, compiled_refusal(scenario, options)
     t0 = time.perf_counter()
     guard = signals or SignalGuard()
     guard.poll()  # (from here a signal ends the run at the top of a period, as in the loop)
@@ -294,8 +294,10 @@ def _run_group(
     u = np.zeros(n)
     period_ns = np.empty(n_steps, dtype=np.int64)
     no_run = np.zeros(n, dtype=bool)
-    fast = compiled and CompiledPeriods.of(
-        drives, estimator, supervisor, controller, rec_all, drive_batch.NOISE_BLOCK
+    fast = (
+        CompiledPeriods.of(drives, estimator, supervisor, controller, rec_all, drive_batch.NOISE_BLOCK)
+        if compiled
+        else None
     )
     perf = time.perf_counter_ns
     t_loop = time.perf_counter()

@@ -45,8 +45,9 @@ _X, _V, _I, _U, _TARGET, _X_MEAS, _I_MEAS, _X_HAT, _V_HAT, _I_HAT, _STALE, _U_DE
 #: integrators), the estimate and the stall window's slot before the period, the period's
 #: sample, current, demand and command.
 FLOAT_ROWS = 11
-#: Rows of the integer work space: the counters a period that stops half-way puts back.
-INT_ROWS = 8
+#: Rows of the integer work space: the counters a period that stops half-way puts back (the
+#: stall window's fill is row 5).
+INT_ROWS, _RING_USED = 8, 5
 
 
 @numba.njit(cache=True)
@@ -86,6 +87,8 @@ def ordinary_periods(
     window = ring.shape[0]
     z, current, u_demand, u_new, slot = work[6], work[7], work[8], work[9], work[10]
     overcurrent, end_stop = bits[0], bits[1]
+    # The counters a period changes before its last check (all int64, in ``saved``'s rows).
+    counters = (noise_used, since, updates, implausible, rejected, ring_used, pushing, clamps)
     while k < n_steps:
         t = k * dt
         if t + 1e-12 >= next_due:
@@ -94,18 +97,8 @@ def ordinary_periods(
             if braked[r] or noise_used[r] >= block:
                 return k, 0
         for r in range(n):  # what a period that stops half-way puts back
-            saved[0, r], saved[1, r], saved[2, r], saved[3, r] = (
-                noise_used[r],
-                since[r],
-                updates[r],
-                implausible[r],
-            )
-            saved[4, r], saved[5, r], saved[6, r], saved[7, r] = (
-                rejected[r],
-                ring_used[r],
-                pushing[r],
-                clamps[r],
-            )
+            for j in range(INT_ROWS):
+                saved[j, r] = counters[j][r]
             work[3, r], work[4, r], work[5, r] = xh[r], vh[r], ih[r]
             slot[r] = ring[ring_used[r] % window, r]
         drive_read(
@@ -133,19 +126,9 @@ def ordinary_periods(
             stop = envelope(u_demand, vh, xh, supply, ke, span, soft_min, soft_max, braked, clamps, u_new)
         if stop:  # Python takes this period, from its start
             for r in range(n):
-                ring[saved[5, r] % window, r] = slot[r]
-                noise_used[r], since[r], updates[r], implausible[r] = (
-                    saved[0, r],
-                    saved[1, r],
-                    saved[2, r],
-                    saved[3, r],
-                )
-                rejected[r], ring_used[r], pushing[r], clamps[r] = (
-                    saved[4, r],
-                    saved[5, r],
-                    saved[6, r],
-                    saved[7, r],
-                )
+                ring[saved[_RING_USED, r] % window, r] = slot[r]
+                for j in range(INT_ROWS):
+                    counters[j][r] = saved[j, r]
                 xh[r], vh[r], ih[r] = work[3, r], work[4, r], work[5, r]
             return k, 0
         saturate(u_new, supply, enabled, u_applied)

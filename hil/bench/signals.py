@@ -14,18 +14,15 @@ signal is raised again at the parsing's end (:func:`hil.stop_signals.stops_after
 
 from __future__ import annotations
 
-import os
 import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-from hil.stop_signals import STOP_SIGNALS, kept_for_later
+from hil.stop_signals import STOP_SIGNALS, deliver_kept, keep, kept_for_later
 
 #: How often a signal that arrived inside an import is delivered again (s).
 RETRY_S = 0.005
-#: Signals waiting for an import to end, delivered again by the SIGALRM timer.
-_WAITING: set[int] = set()
 
 
 def importing(frame: FrameType | None) -> bool:
@@ -52,17 +49,14 @@ def acted_on_later(signum: int, frame: FrameType | None) -> bool:
         return False
     if signal.getsignal(signal.SIGALRM) not in (signal.SIG_DFL, _deliver_again):
         return False
-    _WAITING.add(signum)
+    keep(signum)
     signal.signal(signal.SIGALRM, _deliver_again)
     signal.setitimer(signal.ITIMER_REAL, RETRY_S)
     return True
 
 
 def _deliver_again(_signum: int, _frame: FrameType | None) -> None:
-    waiting = sorted(_WAITING)
-    _WAITING.clear()
-    for signum in waiting:
-        os.kill(os.getpid(), signum)
+    deliver_kept()
 
 
 def interrupt(signum: int, frame: FrameType | None) -> None:
