@@ -24,13 +24,16 @@ which speed would cross zero ends the crossing at ``v = 0`` and lets the switch 
 next sub-step. Steps that touch a non-smooth event (sticking, a zero crossing, an end stop,
 the slip clutch) are redone in ``substeps`` sub-steps, so the event is located to within
 ``dt / substeps``. There is no chattering and no step-size collapse: the cost is at most
-``substeps`` matrix-vector products per control period.
+``substeps`` matrix-vector products per control period, and one matrix exponential for each
+fractional step at an event (a breakaway, a stop at a zero crossing), which gives the step and
+its energy integrals together (:func:`held_step`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from typing import Annotated, ClassVar
 
@@ -167,19 +170,51 @@ def friction_sdc(p: PlantParams, x: np.ndarray, v_min: float = 1e-3) -> np.ndarr
     return A2
 
 
+def held_input_matrix(p: PlantParams) -> np.ndarray:
+    """``Ab`` (5, 5): the linear part of eq. (5) on ``z = [x, v, i, u, a]``, with the voltage
+    ``u`` (V) and an acceleration ``a`` (m/s^2) held (``u' = a' = 0``)."""
+    A1, B = linear_matrices(p)
+    Ab = np.zeros((5, 5))
+    Ab[:3, :3] = A1
+    Ab[:3, 3] = B[:, 0]
+    Ab[1, 4] = 1.0
+    return Ab
+
+
 def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of the linear part over a step ``h`` (s).
 
     Returns ``(Ad, Bd, Ed)`` with ``x+ = Ad x + Bd u + Ed a`` for a voltage ``u`` and an
     acceleration ``a`` (m/s^2) held constant over the step.
     """
-    A1, B = linear_matrices(p)
-    aug = np.zeros((5, 5))
-    aug[:3, :3] = A1
-    aug[:3, 3:4] = B
-    aug[1, 4] = 1.0
-    E = scipy.linalg.expm(aug * h)
+    E = scipy.linalg.expm(held_input_matrix(p) * h)
     return np.ascontiguousarray(E[:3, :3]), E[:3, 3].copy(), E[:3, 4].copy()  # (contiguous: for numba)
+
+
+def held_step(
+    p: PlantParams, h: float, z: tuple[float, float, float, float, float]
+) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """One step of length ``h`` (s) from ``z = (x, v, i, u, a)``, exact, with the integrals of
+    :data:`ENERGY_TERMS` over it (J), from one 10 x 10 ``expm``: Van Loan's
+    ``expm([[-Ab, z z^T], [0, Ab^T]] h) = [[., F12], [0, F22]]`` gives ``e^(Ab h) = F22^T`` and
+    the Gramian ``G = integral_0^h z(t) z(t)^T dt = F22^T F12``; each term is an entry of G.
+
+    For the fractional steps at events, whose length is new each time: the weights of
+    :func:`energy_weights` there cost five such exponentials, and the step's own ZOH a sixth.
+    """
+    Ab = held_input_matrix(p)
+    zz = np.asarray(z)
+    big = np.zeros((10, 10))
+    big[:5, :5] = -Ab
+    big[:5, 5:] = np.outer(zz, zz)
+    big[5:, 5:] = Ab.T
+    F = scipy.linalg.expm(big * h)
+    E = F[5:, 5:].T
+    G = E @ F[:5, 5:]
+    v, i, u, a = 1, 2, 3, 4  # indices in z, as in energy_weights_of
+    x_end, v_end, i_end = (E[:3] @ zz).tolist()
+    terms = (G[u, i], p.R * G[i, i], (p.ke - p.kf) * G[v, i], p.beta * G[v, v], -p.M * G[a, v])
+    return (x_end, v_end, i_end), tuple(float(t) for t in terms)
 
 
 #: The energy integrals of a step, as quadratic forms of ``z = [x, v, i, u, a]`` (u and the
@@ -209,11 +244,7 @@ def energy_weights_of(plants: Sequence[PlantParams], h: float) -> np.ndarray:
 
     big = np.zeros((len(plants), len(ENERGY_TERMS), 10, 10))
     for r, p in enumerate(plants):
-        A1, B = linear_matrices(p)
-        Ab = np.zeros((5, 5))
-        Ab[:3, :3] = A1
-        Ab[:3, 3] = B[:, 0]
-        Ab[1, 4] = 1.0
+        Ab = held_input_matrix(p)
         forms = [sym(u, i, 1.0), sym(i, i, p.R), sym(v, i, p.ke - p.kf), sym(v, v, p.beta), sym(a, v, -p.M)]
         for n, C in enumerate(forms):
             big[r, n, :5, :5] = -Ab.T
@@ -246,6 +277,7 @@ class EnergyLedger:
         self._steps = steps
         # Before the loop: ~1 ms each, unless given (a batch computes them for all its plants at once).
         self._weights = weights if weights is not None else {h: energy_weights(p, h) for h in steps}
+        self._held: dict[float, list[tuple[float, ...]]] | None = None  # (see hold)
 
     def replant(self, p: PlantParams) -> None:
         """The plant changed (a fault): integrate its energies from now on."""
@@ -258,22 +290,45 @@ class EnergyLedger:
         z: tuple[float, float, float, float, float],
         end: tuple[float, float, float],
         load: float,
+        terms: tuple[float, ...] | None = None,
     ) -> None:
         """A step of length ``h`` from ``z = (x, v, i, u, a)`` to the state ``end``, exact.
 
         The weights of the period and the sub-step are made beforehand; a fractional step at an
-        event (a breakaway, a stop at zero: a few per move) gets its own matrix exponential
-        (~70 us). The trapezoid rule there left residuals of 1e-5 J a move (the current's time
-        constant, L/R = 0.25 ms, is shorter than such a step can be).
+        event (a breakaway, a stop at zero: a few per move) brings its ``terms``, integrated
+        with the step itself (:func:`held_step`). The trapezoid rule there left residuals of
+        1e-5 J a move (the current's time constant, L/R = 0.25 ms, is shorter than such a step
+        can be).
         """
-        W = self._weights.get(h)
-        if W is None:
-            W = energy_weights(self.p, h)
-        zz = np.asarray(z)
-        values = (W @ zz) @ zz
-        for name, value in zip(ENERGY_TERMS, values, strict=True):
-            self.totals[name] += float(value)
         self.totals["load"] += load * (end[0] - z[0])
+        if terms is None:
+            W = self._weights.get(h)
+            if W is not None and self._held is not None:
+                self._held.setdefault(h, []).append(z)
+                return
+            if W is None:
+                W = energy_weights(self.p, h)
+            zz = np.asarray(z)
+            terms = ((W @ zz) @ zz).tolist()
+        self._add(terms)
+
+    def _add(self, terms: Sequence[float]) -> None:
+        for name, value in zip(ENERGY_TERMS, terms, strict=True):
+            self.totals[name] += value
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """Within: the smooth steps of a precomputed length are summed at the end, in one
+        product of their ``z`` with the weights (a period's ~20 sub-steps at an event: a
+        product each cost more than the sub-step itself)."""
+        self._held = {}
+        try:
+            yield
+        finally:
+            held, self._held = self._held, None
+            for h, zs in held.items():
+                Z = np.array(zs)
+                self._add(np.einsum("nij,ki,kj->n", self._weights[h], Z, Z).tolist())
 
     def stuck(self, h: float, i0: float, u: float) -> None:
         """A step of length ``h`` at rest: ``L i' = u - R i`` in closed form."""
@@ -310,16 +365,20 @@ class EnergyLedger:
 
 
 class _Step:
-    """One precomputed ZOH step as plain floats: a 3x3 product in Python beats numpy here."""
+    """One ZOH step: precomputed as plain floats (a 3x3 product in Python beats numpy here), or
+    ``fractional`` (a step of its own length at an event), whose sliding part
+    :func:`held_step` integrates when it is taken."""
 
-    __slots__ = ("A", "Bu", "Ea", "decay", "gain", "h")
+    __slots__ = ("A", "Bu", "Ea", "decay", "fractional", "gain", "h")
 
-    def __init__(self, p: PlantParams, h: float) -> None:
+    def __init__(self, p: PlantParams, h: float, fractional: bool = False) -> None:
         self.h = h
-        Ad, Bd, Ed = zoh_matrices(p, h)
-        self.A = tuple(tuple(float(a) for a in row) for row in Ad)
-        self.Bu = tuple(float(b) for b in Bd)
-        self.Ea = tuple(float(e) for e in Ed)
+        self.fractional = fractional
+        if not fractional:
+            Ad, Bd, Ed = zoh_matrices(p, h)
+            self.A = tuple(tuple(float(a) for a in row) for row in Ad)
+            self.Bu = tuple(float(b) for b in Bd)
+            self.Ea = tuple(float(e) for e in Ed)
         # Stuck mass (v = 0): the current alone, L i' = u - R i.
         self.decay = math.exp(-p.R * h / p.L)
         self.gain = (1.0 - self.decay) / p.R
@@ -373,8 +432,9 @@ class PlantIntegrator:
         )
         if trial is not None:
             return trial
-        for _ in range(self.substeps):
-            x = self._event_step(self._sub, x, u, load_force, braked)
+        with self.ledger.hold() if self.ledger is not None else contextlib.nullcontext():
+            for _ in range(self.substeps):
+                x = self._event_step(self._sub, x, u, load_force, braked)
         return x
 
     def _stuck_step(
@@ -457,7 +517,8 @@ class PlantIntegrator:
             a = u / p.R
             i_tau = a + (i - a) * math.exp(-p.R * tau / p.L)
             heading = math.copysign(1.0, (a - i) * p.kf)  # the way the drive force grows
-            return self._event_step(_Step(p, s.h - tau), (pos, 0.0, i_tau), u, load_force, False, heading)
+            rest = _Step(p, s.h - tau, fractional=True)
+            return self._event_step(rest, (pos, 0.0, i_tau), u, load_force, False, heading)
         if breakaway:
             direction, v = breakaway, 0.0
         elif abs(v) <= V_STICK:
@@ -469,20 +530,20 @@ class PlantIntegrator:
             direction = math.copysign(1.0, v)
         clutch_slip = p.kf * (i - i_tx)  # force the clutch does not transmit (N)
         accel = -(stribeck_force(p, v) * direction + load_force + clutch_slip) / p.M
-        pos_n, v_n, i_n = self._propagate(s, (pos, v, i), u, accel)
+        z = (pos, v, i, u, accel)
+        (pos_n, v_n, i_n), terms = self._slide(s, z)
         if v_n * direction < 0.0:
             # Friction cannot reverse the motion: stop at the zero crossing (located by linear
             # interpolation of v) and let the switch decide the rest of the sub-step.
             theta = v / (v - v_n) if v else 1.0
             if theta < 1.0 and s.h * (1.0 - theta) >= 1e-9:
-                part = _Step(p, theta * s.h)
-                pos_c, v_c, i_c = self._propagate(part, (pos, v, i), u, accel)
+                part = _Step(p, theta * s.h, fractional=True)
+                (pos_c, v_c, i_c), part_terms = self._slide(part, z)
                 if ledger is not None:
-                    ledger.smooth(part.h, (pos, v, i, u, accel), (pos_c, v_c, i_c), load_force)
+                    ledger.smooth(part.h, z, (pos_c, v_c, i_c), load_force, part_terms)
                     ledger.impact(v_c, 0.0)
-                return self._event_step(
-                    _Step(p, (1.0 - theta) * s.h), (pos_c, 0.0, i_c), u, load_force, braked
-                )
+                rest = _Step(p, (1.0 - theta) * s.h, fractional=True)
+                return self._event_step(rest, (pos_c, 0.0, i_c), u, load_force, braked)
             v_stop = 0.0
         else:
             v_stop = v_n
@@ -492,9 +553,19 @@ class PlantIntegrator:
         elif pos_n >= lim.stroke_max:
             pos_n, v_end = lim.stroke_max, min(v_stop, 0.0)
         if ledger is not None:
-            ledger.smooth(s.h, (pos, v, i, u, accel), unstopped, load_force)
+            ledger.smooth(s.h, z, unstopped, load_force, terms)
             ledger.impact(v_n, v_end)
         return (pos_n, v_end, i_n)
+
+    def _slide(
+        self, s: _Step, z: tuple[float, float, float, float, float]
+    ) -> tuple[tuple[float, float, float], tuple[float, ...] | None]:
+        """The sliding step ``s`` from ``z = (x, v, i, u, a)``: its end and, for a fractional
+        step, its energy terms (``None``: the ledger's weights of ``s.h``). (A fractional step
+        ends where it does with or without a ledger: accounting never moves the plant.)"""
+        if s.fractional:
+            return held_step(self.p, s.h, z)
+        return self._propagate(s, z[:3], z[3], z[4]), None
 
     def _breakaway_time(self, i0: float, u: float, load_force: float, h: float) -> float | None:
         """When, within ``h``, the stuck current ``i(t) = u/R + (i0 - u/R) exp(-R t / L)``

@@ -9,26 +9,48 @@ import scipy.linalg
 from reference import open_loop_step
 from scipy.integrate import quad
 
-from drivers.plant import ENERGY_TERMS, PlantParams, energy_weights, linear_matrices
+from drivers.plant import ENERGY_TERMS, PlantParams, energy_weights, held_step, linear_matrices
 from hil.bench.runner import RunOptions, run_scenario
 from hil.config import load_bench, load_scenario, scenario_names
 
 
-def test_step_integrals_match_quadrature():
-    p = PlantParams()
+def _held_trajectory(p: PlantParams):
+    """z(t) = expm(Ab t) z0 for z = [x, v, i, u, a] with u and a held, built from A1 and B."""
     A1, B = linear_matrices(p)
     Ab = np.zeros((5, 5))
     Ab[:3, :3], Ab[:3, 3], Ab[1, 4] = A1, B[:, 0], 1.0
-    z0 = np.array([0.05, -0.02, 1.3, -24.0, 0.04])
-    W = energy_weights(p, 1e-3)
+    return lambda z0, t: scipy.linalg.expm(Ab * t) @ z0
+
+
+def _quadrature_terms(p: PlantParams, z0: np.ndarray, h: float) -> list[float]:
+    """The integrals of ENERGY_TERMS over [0, h], by adaptive quadrature of the trajectory."""
+    z = _held_trajectory(p)
 
     def terms(t: float) -> np.ndarray:
-        _x, v, i, u, a = scipy.linalg.expm(Ab * t) @ z0
+        _x, v, i, u, a = z(z0, t)
         return np.array([u * i, p.R * i * i, (p.ke - p.kf) * v * i, p.beta * v * v, -p.M * a * v])
 
-    for n, name in enumerate(ENERGY_TERMS):
-        reference = quad(lambda t, n=n: terms(t)[n], 0.0, 1e-3, epsabs=1e-16, epsrel=1e-12)[0]
-        assert (W[n] @ z0) @ z0 == pytest.approx(reference, rel=1e-9, abs=1e-18), name
+    return [quad(lambda t, n=n: terms(t)[n], 0.0, h, epsabs=1e-16, epsrel=1e-12)[0] for n in range(5)]
+
+
+def test_step_integrals_match_quadrature():
+    p = PlantParams()
+    z0 = np.array([0.05, -0.02, 1.3, -24.0, 0.04])
+    W = energy_weights(p, 1e-3)
+    for n, reference in enumerate(_quadrature_terms(p, z0, 1e-3)):
+        assert (W[n] @ z0) @ z0 == pytest.approx(reference, rel=1e-9, abs=1e-18), ENERGY_TERMS[n]
+
+
+@pytest.mark.parametrize("h", [1e-3, 3.7e-5, 2e-7])
+def test_a_fractional_step_and_its_integrals_match_the_trajectory_and_quadrature(h):
+    """held_step, the one exponential of an event's fractional step: its end against expm of
+    the held-input matrix, its energy terms against quadrature of that trajectory."""
+    p = PlantParams(M=0.3, R=8.0, L=3e-3, kf=0.05)
+    z0 = np.array([0.07, 0.03, -0.8, 12.0, -0.02])
+    end, terms = held_step(p, h, tuple(z0))
+    assert end == pytest.approx(_held_trajectory(p)(z0, h)[:3], rel=1e-12, abs=1e-15)
+    for n, reference in enumerate(_quadrature_terms(p, z0, h)):
+        assert terms[n] == pytest.approx(reference, rel=1e-9, abs=1e-20), ENERGY_TERMS[n]
 
 
 def test_open_loop_energy_matches_a_fine_step_solution(tmp_path):

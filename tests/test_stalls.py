@@ -4,6 +4,7 @@ knows the brake holds. Tolerances come from the loop's own configuration and cou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import time
@@ -144,3 +145,51 @@ def test_explicit_criteria_do_not_excuse_an_unexpected_fault(tmp_path):
     failed = {c["name"] for c in m["measurements"] if not c["passed"]}
     assert failed == {"run reaches its end", "unexpected faults"}
     assert not m["passed"]
+
+
+def test_the_garbage_collector_runs_in_a_periods_slack_never_inside_a_step(tmp_path, monkeypatch):
+    """A controller whose command leaves cyclic garbage (50 cycles a period): the collector
+    is due every ~14 periods, and each collection starts between a command and the next tick."""
+    import gc
+
+    from drivers.simulated import SimulatedDrive
+    from hil.bench.clock import RealTimeClock
+    from hil.control.controllers.fast_sdre import FastSDRE
+
+    in_step = [False]  # from a tick to the drive's command
+    started: list[bool] = []  # for each collection: inside a step?
+    wait_tick, command, fast_command = RealTimeClock.wait_tick, SimulatedDrive.command, FastSDRE.command
+
+    def ticking(self, k):
+        lateness = wait_tick(self, k)
+        in_step[0] = True
+        return lateness
+
+    def commanding(self, u):
+        in_step[0] = False
+        return command(self, u)
+
+    def leaving_cycles(self, t, x_hat):
+        for _ in range(50):
+            cycle: list = []
+            cycle.append(cycle)
+        return fast_command(self, t, x_hat)
+
+    def watch(phase, info):
+        if phase == "start":
+            started.append(in_step[0])
+
+    monkeypatch.setattr(RealTimeClock, "wait_tick", ticking)
+    monkeypatch.setattr(SimulatedDrive, "command", commanding)
+    monkeypatch.setattr(FastSDRE, "command", leaving_cycles)
+    scenario = dataclasses.replace(load_scenario("paper-tf2", load_bench()), duration=0.5)
+    gc.callbacks.append(watch)
+    try:
+        options = RunOptions(realtime=True, out=tmp_path, record=False, analysis=False)
+        m = run_scenario(scenario, options).metrics
+    finally:
+        gc.callbacks.remove(watch)
+    assert gc.isenabled()  # (the collector is back after the loop)
+    periods = m["loop"]["steps"]
+    assert len(started) >= periods * 50 // (gc.get_threshold()[0] * 2), (len(started), periods)
+    assert not any(started), f"{sum(started)} of {len(started)} collections started inside a step"

@@ -9,11 +9,15 @@ One period ``k`` at ``t_k = k dt``::
 Whatever ends the run (its end, an exception, Ctrl-C, SIGTERM), the ``finally`` commands
 0 V, disables the drive (its brake holds) and records that final 0 V command as the last
 row before the sinks close.
+
+In real time, Python's cyclic garbage collector runs only in a period's slack
+(:class:`SlackCollector`), never inside a step.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import time
 import traceback
@@ -72,6 +76,7 @@ def run_loop(
     braked = False
     retreating = False
     signals = signals or SignalGuard()
+    garbage = SlackCollector(slack)
     try:
         try:  # a drive that cannot start is bad set-up (one line, no run), not a failed run
             drive.open()
@@ -81,6 +86,7 @@ def run_loop(
             result.setup_error = str(exc)
             raise
         estimator = make_estimator(first_measurement)
+        garbage.pause()
         clock.start()
         signals.poll(clock.interrupt)
         while k < n_steps:
@@ -172,6 +178,7 @@ def run_loop(
                     trace.drain()  # virtual time: no deadline, write the chunk now
             if slack is not None:
                 trace.drain(slack)  # real time: recording only in the period's slack
+                garbage.collect()
     except StopRunError as exc:
         result.reason = f"interrupted by {exc}"
     except KeyboardInterrupt:
@@ -184,6 +191,7 @@ def run_loop(
         result.faults.append(result.reason)
         result.error = traceback.format_exc()
     finally:
+        garbage.resume()
         signals.defer()
         # The periods that ran are those recorded (a stop may land before or after a row).
         result.steps = trace.rows
@@ -197,6 +205,56 @@ def run_loop(
         first = supervisor.events[0]
         result.reason = f"safe stop: {first.kind} at {first.t:.3f} s"
     return result
+
+
+class SlackCollector:
+    """Python's cyclic garbage collector in a real-time loop's slack, not inside its steps.
+
+    The collector runs whenever enough objects have been allocated, wherever that is, a step
+    included (about 25 us here). In a 1 kHz run it took 0.15 ms for its youngest generation
+    about every 0.7 s, and 1.2-1.8 ms, an overrun, for the next about every 7 s (it scans what
+    survived since it last ran, the run's set-up included). Here it is paused for the loop after
+    ``gc.freeze()`` (the objects that exist then are left out of every collection: the next
+    generation took 0.16-0.39 ms), and it collects the young generations in a period whose
+    slack is at least ``margin`` (s), when the thresholds say a collection is due.
+
+    Parameters
+    ----------
+    slack : callable or None
+        The clock's seconds to the next tick; ``None`` (virtual time): the collector as it is.
+    margin : float
+        The least slack (s) in which a collection starts.
+    """
+
+    def __init__(self, slack: Callable[[], float] | None, margin: float = 300e-6) -> None:
+        self._slack = slack
+        self._margin = margin
+        self._paused = self._froze = False
+
+    def pause(self) -> None:
+        """From here, collections happen only in :meth:`collect`."""
+        if self._slack is not None and gc.isenabled():
+            self._froze = gc.get_freeze_count() == 0  # (what another froze stays frozen)
+            if self._froze:
+                gc.freeze()
+            gc.disable()
+            self._paused = True
+
+    def collect(self) -> None:
+        """A collection of the generations that are due, if the period's slack allows it."""
+        if not self._paused or self._slack is None:
+            return
+        count, threshold = gc.get_count(), gc.get_threshold()
+        if count[0] > threshold[0] and self._slack() >= self._margin:
+            gc.collect(1 if count[1] >= threshold[1] else 0)
+
+    def resume(self) -> None:
+        """The collector as it was (the loop's end, however it ends)."""
+        if self._paused:
+            self._paused = False
+            gc.enable()
+            if self._froze:
+                gc.unfreeze()
 
 
 def _safe_stop(
