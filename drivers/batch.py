@@ -12,10 +12,12 @@ same expressions in the same order). Only the two common cases are vectorised:
   no end stop, no clutch slip);
 - **stuck**: a mass at rest, or braked, that stays put for the whole period.
 
-A period that fails both trials (a breakaway, a stop at zero, an end stop, the clutch) is handed
-to that run's integrator, which locates the event with its sub-steps exactly as the single
-drive does. The energy ledger follows the same split: array totals on the vectorised steps, the
-run's own :class:`~drivers.plant.EnergyLedger` on the others, summed in the same order.
+A period that fails both trials (a breakaway, a stop at zero, an end stop, the clutch) goes
+through its events in compiled code too (:func:`drivers.kernels.event_steps`): the twin of
+``PlantIntegrator``'s sub-steps, with the same expressions in the same order, the integrator's
+own sub-step matrices, and for each fractional step the same exponential
+(:func:`~drivers.plant.held_step_values`, called from numba's object mode). Its energies go to
+the same array totals; the runs' own :class:`~drivers.plant.EnergyLedger` reports them.
 
 The sensor draws its noise from the same generator, in the same blocks and the same order as
 the single drive, so run ``j`` of a batch sees the same samples as the same run on its own.
@@ -30,7 +32,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.kernels import PLANT_ROWS, drive_read, saturate, trial_steps
+from drivers.kernels import EVENT_ROWS, PLANT_ROWS, drive_read, event_steps, saturate, trial_steps
 from drivers.plant import (
     LEDGER_KEYS,
     EnergyLedger,
@@ -38,6 +40,8 @@ from drivers.plant import (
     PlantIntegrator,
     PlantParams,
     energy_weights_of,
+    held_coefficients,
+    held_input_matrix,
 )
 from drivers.simulated import SensorConfig
 
@@ -45,6 +49,16 @@ from drivers.simulated import SensorConfig
 NOISE_BLOCK = 2000
 # The monomials of z = (v, i, u, a) (position does not enter the energy integrals).
 _PAIRS = tuple((j, k) for j in range(1, 5) for k in range(j, 5))
+
+
+def _monomial_weights(W: np.ndarray) -> np.ndarray:
+    """Energy weights ``W`` (N, terms, 5, 5) as coefficients of the monomials of ``(v, i, u, a)``,
+    ``(terms, pairs, N)``, for the kernels."""
+    return np.ascontiguousarray(
+        np.stack(
+            [W[:, :, j, k] + W[:, :, k, j] if j != k else W[:, :, j, j] for j, k in _PAIRS], axis=2
+        ).transpose(1, 2, 0)
+    )
 
 
 def refusal(sensor: SensorConfig) -> str | None:
@@ -112,13 +126,9 @@ class SimulatedDrives:
         self.enabled = np.zeros(n, dtype=bool)
         self.load_force = np.zeros(n)
         # Energy: the period's weights as coefficients of the monomials of (v, i, u, a); the
-        # sub-step's for the runs' own ledgers.
+        # runs' own ledgers report the totals.
         W = energy_weights_of(params, dt)
-        self._coef = np.ascontiguousarray(
-            np.stack(
-                [W[:, :, j, k] + W[:, :, k, j] if j != k else W[:, :, j, j] for j, k in _PAIRS], axis=2
-            ).transpose(1, 2, 0)
-        )  # (terms, pairs, N)
+        self._coef = _monomial_weights(W)
         sub = {h: energy_weights_of(params, dt / h) for h in sorted(set(substeps))}
         self.ledgers = [
             EnergyLedger(p, tuple(x0[r]), (dt, dt / s), {dt: W[r], dt / s: sub[s][r]})
@@ -127,8 +137,24 @@ class SimulatedDrives:
         self.totals = np.zeros((len(LEDGER_KEYS), n))
         for g, ledger in zip(self.integrators, self.ledgers, strict=True):
             g.ledger = ledger
-        self.event_steps = 0  # periods handed to the runs' own integrators
+        self.event_steps = 0  # periods stepped through their events
         self._events = np.zeros(n, dtype=np.int64)
+        # What the event steps read besides (drivers.kernels.event_steps): the sub-step's ZOH
+        # and energy weights, the plant's held-input matrix for the fractional steps.
+        subs = [g.sub_step for g in self.integrators]
+        event_rows = {"L": arr([p.L for p in params]), "h": arr([s.h for s in subs]),
+                      "decay": arr([s.decay for s in subs]), "gain": arr([s.gain for s in subs]),
+                      "substeps": arr(list(substeps))}  # fmt: skip
+        self._event_plant = np.array([event_rows[name] for name in EVENT_ROWS])
+        self._sub_zoh = np.array(
+            [*(arr([s.A[r][c] for s in subs]) for r in range(3) for c in range(3)),
+             *(arr([s.Bu[r] for s in subs]) for r in range(3)),
+             *(arr([s.Ea[r] for s in subs]) for r in range(3))]
+        )  # fmt: skip
+        W_sub = np.array([sub[s][r] for r, s in enumerate(substeps)])
+        self._sub_coef = _monomial_weights(W_sub)
+        self._held_ab = np.array([held_input_matrix(p) for p in params])
+        self._held_coefficients = np.array([held_coefficients(p) for p in params]).T.copy()
         # What the kernel reads, packed by row: the plant and its envelope, and the ZOH step.
         rows = {"M": self.M, "kf": self.kf, "Fc": self.Fc, "Fm": self.Fm, "alpha": self.alpha,
                 "R": self.R, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
@@ -209,21 +235,16 @@ class SimulatedDrives:
 
     def event_steps_of(self, count: int, x: np.ndarray, v: np.ndarray, i: np.ndarray) -> None:
         """The steps of the period that failed both trials (the first ``count`` runs of the
-        trials' list), by each run's own integrator and ledger from its state ``x, v, i`` before
-        the step."""
+        trials' list) through their events, from their state ``x, v, i`` before the step, as
+        each run's own integrator takes them (:func:`drivers.kernels.event_steps`)."""
         if not count:
             return
         self.event_steps += count
-        braked = ~self.enabled
-        for r in self._events[:count].tolist():
-            ledger = self.ledgers[r]
-            ledger.totals = dict(zip(LEDGER_KEYS, self.totals[:, r].tolist(), strict=True))
-            state = (float(x[r]), float(v[r]), float(i[r]))
-            nxt = self.integrators[r].step(
-                state, float(self.u[r]), load_force=float(self.load_force[r]), braked=bool(braked[r])
-            )
-            self.x[r], self.v[r], self.i[r] = nxt
-            self.totals[:, r] = [ledger.totals[k] for k in LEDGER_KEYS]
+        event_steps(
+            count, self._events, x, v, i, self.x, self.v, self.i, self.u, self.enabled,
+            self.load_force, self._plant, self._event_plant, self._sub_zoh, self._sub_coef,
+            self._held_ab, self._held_coefficients, self.totals,
+        )  # fmt: skip
 
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:
         """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""

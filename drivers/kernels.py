@@ -15,7 +15,7 @@ import math
 import numba
 import numpy as np
 
-from drivers.plant import ENERGY_TERMS, LEDGER_KEYS, V_STICK, stribeck_magnitude
+from drivers.plant import ENERGY_TERMS, LEDGER_KEYS, V_STICK, held_step_values, stribeck_magnitude
 
 #: Rows of the plant array that :func:`trial_steps` reads (one column per run).
 PLANT_ROWS = (
@@ -40,6 +40,49 @@ _LOAD = LEDGER_KEYS.index("load")
 _DELIVERED, _COPPER = ENERGY_TERMS.index("delivered"), ENERGY_TERMS.index("copper")
 #: The plant's friction law, compiled from its one definition (for every compiled user).
 stribeck = numba.njit(cache=True)(stribeck_magnitude)
+
+
+@numba.njit(cache=True)
+def _propagate(
+    zoh: np.ndarray, r: int, x: float, v: float, i: float, u: float, a: float
+) -> tuple[float, float, float]:
+    """PlantIntegrator._propagate with run ``r``'s step (``zoh``: A by rows, then Bu, Ea)."""
+    return (
+        zoh[0, r] * x + zoh[1, r] * v + zoh[2, r] * i + zoh[9, r] * u + zoh[12, r] * a,
+        zoh[3, r] * x + zoh[4, r] * v + zoh[5, r] * i + zoh[10, r] * u + zoh[13, r] * a,
+        zoh[6, r] * x + zoh[7, r] * v + zoh[8, r] * i + zoh[11, r] * u + zoh[14, r] * a,
+    )
+
+
+@numba.njit(cache=True)
+def _add_quadratic(
+    totals: np.ndarray, r: int, coef: np.ndarray, v: float, i: float, u: float, a: float
+) -> None:
+    """EnergyLedger.smooth of a step of precomputed weights (``coef``: of the monomials of
+    ``(v, i, u, a)``), added to run ``r``'s totals."""
+    z = (v, i, u, a)
+    for t in range(coef.shape[0]):
+        value = 0.0
+        p = 0
+        for j in range(4):
+            for k in range(j, 4):
+                value += coef[t, p, r] * z[j] * z[k]
+                p += 1
+        totals[t, r] += value
+
+
+@numba.njit(cache=True)
+def _stuck_energy(
+    totals: np.ndarray, r: int, R: float, T: float, e1: float, e2: float, h: float, i0: float, u: float
+) -> None:
+    """EnergyLedger.stuck of run ``r``: ``L i' = u - R i`` over ``h`` in closed form (``T = L/R``,
+    ``e1, e2 = -expm1(-h/T), -expm1(-2h/T)``)."""
+    a = u / R
+    d = i0 - a
+    int_i = a * h + d * T * e1
+    int_i2 = a * a * h + 2 * a * d * T * e1 + d * d * T / 2 * e2
+    totals[_DELIVERED, r] += u * int_i
+    totals[_COPPER, r] += R * int_i2
 
 
 @numba.njit(cache=True)
@@ -78,39 +121,197 @@ def trial_steps(
                     if abs(force) > plant[_FM, r] and not held:
                         stays = False
             if stays:
-                R, T, e1 = plant[_R, r], plant[_TAU, r], plant[_E1, r]
-                a = ur / R
-                d = ir - a
-                int_i = a * dt + d * T * e1
-                int_i2 = a * a * dt + 2 * a * d * T * e1 + d * d * T / 2 * plant[_E2, r]
                 totals[_IMPACT, r] += 0.5 * plant[_M, r] * (vr * vr - 0.0 * 0.0)
-                totals[_DELIVERED, r] += ur * int_i
-                totals[_COPPER, r] += R * int_i2
+                _stuck_energy(
+                    totals, r, plant[_R, r], plant[_TAU, r], plant[_E1, r], plant[_E2, r], dt, ir, ur
+                )
                 v[r] = 0.0
                 i[r] = i_next
                 continue
         elif abs(ir) <= clutch:
             friction = stribeck(plant[_FC, r], plant[_FM, r], plant[_ALPHA, r], vr)
             accel = -(friction * math.copysign(1.0, vr) + lr) / plant[_M, r]
-            nx = zoh[0, r] * xr + zoh[1, r] * vr + zoh[2, r] * ir + zoh[9, r] * ur + zoh[12, r] * accel
-            nv = zoh[3, r] * xr + zoh[4, r] * vr + zoh[5, r] * ir + zoh[10, r] * ur + zoh[13, r] * accel
-            ni = zoh[6, r] * xr + zoh[7, r] * vr + zoh[8, r] * ir + zoh[11, r] * ur + zoh[14, r] * accel
+            nx, nv, ni = _propagate(zoh, r, xr, vr, ir, ur, accel)
             if nv * vr > 0.0 and abs(ni) <= clutch and plant[_SMIN, r] < nx < plant[_SMAX, r]:
-                z = (vr, ir, ur, accel)
-                for t in range(coef.shape[0]):
-                    value = 0.0
-                    p = 0
-                    for j in range(4):
-                        for k in range(j, 4):
-                            value += coef[t, p, r] * z[j] * z[k]
-                            p += 1
-                    totals[t, r] += value
+                _add_quadratic(totals, r, coef, vr, ir, ur, accel)
                 totals[_LOAD, r] += lr * (nx - xr)
                 x[r], v[r], i[r] = nx, nv, ni
                 continue
         events[count] = r
         count += 1
     return count
+
+
+#: Rows of the event steps' own plant array (:func:`event_steps`), one column per run.
+EVENT_ROWS = ("L", "h", "decay", "gain", "substeps")
+_L, _H, _SUB_DECAY, _SUB_GAIN, _SUBSTEPS = range(len(EVENT_ROWS))
+
+
+@numba.njit(cache=True)
+def _held(ab: np.ndarray, coefficients: np.ndarray, h: float, z: np.ndarray) -> np.ndarray:
+    # A fractional step's one exponential: scipy's expm, in the object mode (the same call as
+    # PlantIntegrator's, so the same numbers).
+    with numba.objmode(out="float64[::1]"):
+        out = held_step_values(ab, coefficients, h, z)
+    return out
+
+
+@numba.njit(cache=True)
+def _event_stuck_energy(
+    totals: np.ndarray, r: int, R: float, L: float, h: float, i0: float, u: float
+) -> None:
+    """:func:`_stuck_energy` over a (sub-)step of any length ``h``."""
+    T = L / R
+    _stuck_energy(totals, r, R, T, -math.expm1(-h / T), -math.expm1(-2 * h / T), h, i0, u)
+
+
+@numba.njit(cache=True)
+def _breakaway_time(plant: np.ndarray, r: int, L: float, i0: float, u: float, load: float, h: float) -> float:
+    """PlantIntegrator._breakaway_time of run ``r`` (-1: none within ``h``)."""
+    kf, Fm, R = plant[_KF, r], plant[_FM, r], plant[_R, r]
+    a = u / R
+    best = -1.0
+    for sign in (1.0, -1.0):
+        i_star = (load + sign * Fm) / kf if kf else math.inf
+        if abs(i_star) > plant[_CLUTCH, r] or i0 == a:
+            continue
+        ratio = (i_star - a) / (i0 - a)
+        if 0.0 < ratio <= 1.0:
+            t = -L / R * math.log(ratio)
+            if t <= h and (best < 0.0 or t < best):
+                best = t
+    return best
+
+
+@numba.njit(cache=True)
+def _event_sub_step(
+    r: int,
+    pos: float,
+    v: float,
+    i: float,
+    u: float,
+    load: float,
+    braked: bool,
+    plant: np.ndarray,
+    event_plant: np.ndarray,
+    sub_zoh: np.ndarray,
+    sub_coef: np.ndarray,
+    held_ab: np.ndarray,
+    held_coefficients: np.ndarray,
+    totals: np.ndarray,
+) -> tuple[float, float, float]:
+    """PlantIntegrator._event_step of run ``r`` over one sub-step, with its ledger: its
+    recursion (a breakaway, the rest of a sub-step after a stop at zero) as a loop over what is
+    left of the sub-step (``fractional``: a length of its own, integrated by :func:`_held`)."""
+    M, kf, Fm, clutch = plant[_M, r], plant[_KF, r], plant[_FM, r], plant[_CLUTCH, r]
+    smin, smax, R, L = plant[_SMIN, r], plant[_SMAX, r], plant[_R, r], event_plant[_L, r]
+    h = event_plant[_H, r]
+    fractional = False
+    breakaway = 0.0
+    z, held = np.empty(5), np.empty(8)
+    while True:
+        if fractional:
+            decay = math.exp(-R * h / L)
+            gain = (1.0 - decay) / R
+        else:
+            decay, gain = event_plant[_SUB_DECAY, r], event_plant[_SUB_GAIN, r]
+        i_tx = min(max(i, -clutch), clutch)
+        drive_force = kf * i_tx - load
+        at_min = pos <= smin and drive_force <= 0.0
+        at_max = pos >= smax and drive_force >= 0.0
+        if braked or at_min or at_max:
+            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            _event_stuck_energy(totals, r, R, L, h, i, u)
+            return pos, 0.0, decay * i + gain * u
+        if not breakaway and abs(v) <= V_STICK and abs(drive_force) <= Fm:
+            tau = _breakaway_time(plant, r, L, i, u, load, h)
+            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            _event_stuck_energy(totals, r, R, L, h if tau < 0.0 else tau, i, u)
+            if tau < 0.0:
+                return pos, 0.0, decay * i + gain * u
+            a = u / R
+            i_tau = a + (i - a) * math.exp(-R * tau / L)
+            breakaway = math.copysign(1.0, (a - i) * kf)
+            h, fractional, v, i = h - tau, True, 0.0, i_tau
+            continue
+        if breakaway:
+            direction, v = breakaway, 0.0
+        elif abs(v) <= V_STICK:
+            direction = math.copysign(1.0, drive_force)
+            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            v = 0.0
+        else:
+            direction = math.copysign(1.0, v)
+        clutch_slip = kf * (i - i_tx)
+        accel = -(stribeck(plant[_FC, r], Fm, plant[_ALPHA, r], v) * direction + load + clutch_slip) / M
+        z[0], z[1], z[2], z[3], z[4] = pos, v, i, u, accel
+        if fractional:
+            held = _held(held_ab[r], held_coefficients[:, r], h, z)
+            pos_n, v_n, i_n = held[0], held[1], held[2]
+        else:
+            pos_n, v_n, i_n = _propagate(sub_zoh, r, pos, v, i, u, accel)
+        if v_n * direction < 0.0:
+            theta = v / (v - v_n) if v else 1.0
+            if theta < 1.0 and h * (1.0 - theta) >= 1e-9:
+                part = _held(held_ab[r], held_coefficients[:, r], theta * h, z)
+                totals[_LOAD, r] += load * (part[0] - pos)
+                for t in range(5):
+                    totals[t, r] += part[3 + t]
+                totals[_IMPACT, r] += 0.5 * M * (part[1] * part[1] - 0.0 * 0.0)
+                h, fractional, breakaway = (1.0 - theta) * h, True, 0.0
+                pos, v, i = part[0], 0.0, part[2]
+                continue
+            v_stop = 0.0
+        else:
+            v_stop = v_n
+        v_end = v_stop
+        totals[_LOAD, r] += load * (pos_n - pos)  # (the path before an end stop)
+        if fractional:
+            for t in range(5):
+                totals[t, r] += held[3 + t]
+        else:
+            _add_quadratic(totals, r, sub_coef, v, i, u, accel)
+        if pos_n <= smin:
+            pos_n, v_end = smin, max(v_stop, 0.0)
+        elif pos_n >= smax:
+            pos_n, v_end = smax, min(v_stop, 0.0)
+        totals[_IMPACT, r] += 0.5 * M * (v_n * v_n - v_end * v_end)
+        return pos_n, v_end, i_n
+
+
+@numba.njit(cache=True)
+def event_steps(
+    count: int,
+    events: np.ndarray,
+    x0: np.ndarray,
+    v0: np.ndarray,
+    i0: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    i: np.ndarray,
+    u: np.ndarray,
+    enabled: np.ndarray,
+    load: np.ndarray,
+    plant: np.ndarray,
+    event_plant: np.ndarray,
+    sub_zoh: np.ndarray,
+    sub_coef: np.ndarray,
+    held_ab: np.ndarray,
+    held_coefficients: np.ndarray,
+    totals: np.ndarray,
+) -> None:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
+    """PlantIntegrator.step of the runs whose full-period trials failed (the first ``count``
+    of ``events``), from their state before the step (``x0, v0, i0``): the period in its
+    sub-steps, each through the events (:func:`_event_sub_step`), with the energies."""
+    for n in range(count):
+        r = events[n]
+        pos, vr, ir = x0[r], v0[r], i0[r]
+        for _ in range(int(event_plant[_SUBSTEPS, r])):
+            pos, vr, ir = _event_sub_step(
+                r, pos, vr, ir, u[r], load[r], not enabled[r], plant, event_plant, sub_zoh,
+                sub_coef, held_ab, held_coefficients, totals,
+            )  # fmt: skip
+        x[r], v[r], i[r] = pos, vr, ir
 
 
 @numba.njit(cache=True)

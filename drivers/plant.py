@@ -195,26 +195,39 @@ def held_step(
     p: PlantParams, h: float, z: tuple[float, float, float, float, float]
 ) -> tuple[tuple[float, float, float], tuple[float, ...]]:
     """One step of length ``h`` (s) from ``z = (x, v, i, u, a)``, exact, with the integrals of
-    :data:`ENERGY_TERMS` over it (J), from one 10 x 10 ``expm``: Van Loan's
-    ``expm([[-Ab, z z^T], [0, Ab^T]] h) = [[., F12], [0, F22]]`` gives ``e^(Ab h) = F22^T`` and
-    the Gramian ``G = integral_0^h z(t) z(t)^T dt = F22^T F12``; each term is an entry of G.
+    :data:`ENERGY_TERMS` over it (J): :func:`held_step_values` of the plant."""
+    values = held_step_values(held_input_matrix(p), held_coefficients(p), h, np.asarray(z)).tolist()
+    return (values[0], values[1], values[2]), tuple(values[3:])
 
-    For the fractional steps at events, whose length is new each time: the weights of
-    :func:`energy_weights` there cost five such exponentials, and the step's own ZOH a sixth.
+
+def held_coefficients(p: PlantParams) -> np.ndarray:
+    """The factors of :data:`ENERGY_TERMS` after the Gramian's entries: ``R, ke - kf, beta, M``."""
+    return np.array([p.R, p.ke - p.kf, p.beta, p.M])
+
+
+def held_step_values(Ab: np.ndarray, coefficients: np.ndarray, h: float, z: np.ndarray) -> np.ndarray:
+    """:func:`held_step` of the arrays of a plant (``Ab``: :func:`held_input_matrix`;
+    ``coefficients``: :func:`held_coefficients`): the end ``(x, v, i)`` then the five terms.
+
+    From one 10 x 10 ``expm``: Van Loan's ``expm([[-Ab, z z^T], [0, Ab^T]] h) = [[., F12],
+    [0, F22]]`` gives ``e^(Ab h) = F22^T`` and the Gramian ``G = integral_0^h z(t) z(t)^T dt =
+    F22^T F12``; each term is an entry of G. For the fractional steps at events, whose length
+    is new each time: the weights of :func:`energy_weights` there cost five such exponentials,
+    and the step's own ZOH a sixth. The batch path's compiled event steps call it too.
     """
-    Ab = held_input_matrix(p)
-    zz = np.asarray(z)
     big = np.zeros((10, 10))
     big[:5, :5] = -Ab
-    big[:5, 5:] = np.outer(zz, zz)
+    big[:5, 5:] = np.outer(z, z)
     big[5:, 5:] = Ab.T
     F = scipy.linalg.expm(big * h)
     E = F[5:, 5:].T
     G = E @ F[:5, 5:]
     v, i, u, a = 1, 2, 3, 4  # indices in z, as in energy_weights_of
-    x_end, v_end, i_end = (E[:3] @ zz).tolist()
-    terms = (G[u, i], p.R * G[i, i], (p.ke - p.kf) * G[v, i], p.beta * G[v, v], -p.M * G[a, v])
-    return (x_end, v_end, i_end), tuple(float(t) for t in terms)
+    R, screw, beta, M = coefficients
+    out = np.empty(8)
+    out[:3] = E[:3] @ z
+    out[3:] = (G[u, i], R * G[i, i], screw * G[v, i], beta * G[v, v], -M * G[a, v])
+    return out
 
 
 #: The energy integrals of a step, as quadratic forms of ``z = [x, v, i, u, a]`` (u and the
@@ -412,6 +425,11 @@ class PlantIntegrator:
     def period_step(self) -> _Step:
         """The precomputed full-period step (what a batch of drives vectorises)."""
         return self._full
+
+    @property
+    def sub_step(self) -> _Step:
+        """The precomputed sub-step around events (what the batch's event steps take)."""
+        return self._sub
 
     def step(
         self,

@@ -164,6 +164,48 @@ duration = 2.6
 """
 
 
+def test_compiled_event_steps_are_the_integrators_steps_from_states_at_every_kind_of_event():
+    """drivers.kernels.event_steps (through SimulatedDrives) against PlantIntegrator.step with
+    its ledger, one period from 4,000 drawn states on drawn plants: stuck near breakaway, sliding
+    into a stop at zero, at and beyond the end stops, past the clutch, braked."""
+    from drivers.batch import SimulatedDrives
+    from drivers.plant import LEDGER_KEYS, EnergyLedger, Limits, PlantIntegrator, PlantParams
+    from drivers.simulated import SensorConfig
+
+    rng = np.random.default_rng(7)
+    n, dt = 4000, 1e-3
+    params = [
+        PlantParams(M=rng.uniform(0.1, 0.5), kf=rng.uniform(0.01, 0.05), beta=rng.uniform(0.2, 3.0),
+                    Fc=0.005, Fm=rng.uniform(0.005, 0.05), alpha=rng.uniform(0.5, 50.0))
+        for _ in range(n)
+    ]  # fmt: skip
+    limits = [
+        Limits(stroke_min=0.0, stroke_max=0.1, clutch_current=rng.choice([1.0, 15.0])) for _ in range(n)
+    ]
+    substeps = rng.choice([5, 20], n).tolist()
+    position = rng.choice([0.0, 0.05, 0.1, -1e-6, 0.1 + 1e-6], n)
+    speed = rng.choice([0.0, 1e-8, -1e-4, 2e-4, 0.05, -0.05], n) * rng.uniform(0.5, 1.5, n)
+    current = rng.normal(0.0, 1.5, n)
+    state = np.column_stack([position, speed, current])
+    voltage = rng.choice([0.0, 3.0, -24.0, 24.0], n) * rng.uniform(0.0, 1.0, n)
+    braked = rng.uniform(size=n) < 0.1
+    drives = SimulatedDrives(params, limits, [SensorConfig()] * n, dt, state, substeps)
+    drives.enable()
+    drives.disable(braked)
+    drives.u[:] = np.where(braked, 0.0, voltage)
+    drives.step()
+    assert drives.event_steps > n // 4  # (most kinds of event are drawn often)
+    for r in range(n):
+        ledger = EnergyLedger(params[r], tuple(state[r]), (dt, dt / substeps[r]))
+        plant = PlantIntegrator(params[r], limits[r], dt, substeps[r])
+        plant.ledger = ledger
+        expected = plant.step(tuple(state[r]), float(drives.u[r]), braked=bool(braked[r]))
+        got = (drives.x[r], drives.v[r], drives.i[r])
+        assert got == pytest.approx(expected, rel=1e-12, abs=1e-15), r
+        totals = [ledger.totals[k] for k in LEDGER_KEYS]
+        assert drives.totals[:, r] == pytest.approx(totals, rel=1e-9, abs=1e-15), r
+
+
 def test_runs_the_batch_path_cannot_reproduce_go_through_the_loop(tmp_path):
     """An estimator without a batch form and a retreat (found only in the run) end up on the
     protocol loop, with the same results as if run there alone."""

@@ -12,7 +12,8 @@ It stops, and Python takes the period, wherever a period is not ordinary:
 - inside it: a sample is rejected, a plant check or the envelope trips, an estimate is not
   finite. What the period changed so far is put back, and Python runs it from its start;
 - after it: a run's plant met an event (stick-slip, an end stop, the clutch). The period is
-  complete but for that run's step, which its own integrator takes.
+  complete but for that run's step, which the compiled event steps take
+  (:func:`drivers.kernels.event_steps`).
 
 Nothing here is a second implementation: the kernels are the ones the Python period calls.
 ``tests/test_batch.py`` compares the two to 1e-9, and both with the protocol loop.
@@ -41,8 +42,8 @@ from hil.control.compiled import run_command
 #: order of its record's rows.
 RECORDED = ("x", "v", "i", "u", "target", "x_meas", "i_meas", "x_hat", "v_hat", "i_hat", "stale", "u_demand")
 _X, _V, _I, _U, _TARGET, _X_MEAS, _I_MEAS, _X_HAT, _V_HAT, _I_HAT, _STALE, _U_DEMAND = range(len(RECORDED))
-#: Rows of the float work space: the plant's state before its step (for the runs left to their
-#: integrators), the estimate and the stall window's slot before the period, the period's
+#: Rows of the float work space: the plant's state before its step (for the runs left to the
+#: event steps), the estimate and the stall window's slot before the period, the period's
 #: sample, current, demand and command.
 FLOAT_ROWS = 11
 #: Rows of the integer work space: the counters a period that stops half-way puts back (the
@@ -69,7 +70,7 @@ def ordinary_periods(
     bits: np.ndarray,
 ) -> tuple[int, int]:  # pragma: no cover - compiled (numba); tested against the Python period
     """Step the ordinary periods from ``k``; return the period Python takes next and how many
-    runs' plant steps of the period before it are left to their integrators (listed first in
+    runs' plant steps of the period before it are left to the event steps (listed first in
     the drive's ``events``; their state before the step in ``work`` rows 0-2).
 
     ``drive``, ``kf``, ``checks``: the arrays of the drives, the estimator and the supervisor
