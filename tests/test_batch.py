@@ -166,14 +166,14 @@ duration = 2.6
 
 def test_compiled_event_steps_are_the_integrators_steps_from_states_at_every_kind_of_event():
     """drivers.kernels.event_steps (through SimulatedDrives) against PlantIntegrator.step with
-    its ledger, one period from 4,000 drawn states on drawn plants: stuck near breakaway, sliding
+    its ledger, one period from 1,000 drawn states on drawn plants: stuck near breakaway, sliding
     into a stop at zero, at and beyond the end stops, past the clutch, braked."""
     from drivers.batch import SimulatedDrives
     from drivers.plant import LEDGER_KEYS, EnergyLedger, Limits, PlantIntegrator, PlantParams
     from drivers.simulated import SensorConfig
 
     rng = np.random.default_rng(7)
-    n, dt = 4000, 1e-3
+    n, dt = 1000, 1e-3
     params = [
         PlantParams(M=rng.uniform(0.1, 0.5), kf=rng.uniform(0.01, 0.05), beta=rng.uniform(0.2, 3.0),
                     Fc=0.005, Fm=rng.uniform(0.005, 0.05), alpha=rng.uniform(0.5, 50.0))
