@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +59,17 @@ def _monomial_weights(W: np.ndarray) -> np.ndarray:
         np.stack(
             [W[:, :, j, k] + W[:, :, k, j] if j != k else W[:, :, j, j] for j, k in _PAIRS], axis=2
         ).transpose(1, 2, 0)
+    )
+
+
+def _zoh_rows(steps: Sequence[Any]) -> np.ndarray:
+    """The runs' ZOH steps (``PlantIntegrator``'s) as the kernels read them: 15 rows, ``A`` by
+    rows, then ``Bu``, then ``Ea``, a column per run."""
+    return np.array(
+        [[s.A[r][c] for s in steps] for r in range(3) for c in range(3)]
+        + [[s.Bu[r] for s in steps] for r in range(3)]
+        + [[s.Ea[r] for s in steps] for r in range(3)],
+        dtype=float,
     )
 
 
@@ -111,9 +123,6 @@ class SimulatedDrives:
         self.clutch = arr([lim.clutch_current for lim in limits])
         self.supply = arr([lim.supply_voltage for lim in limits])
         steps = [g.period_step for g in self.integrators]
-        self.A = [[arr([s.A[r][c] for s in steps]) for c in range(3)] for r in range(3)]
-        self.Bu = [arr([s.Bu[r] for s in steps]) for r in range(3)]
-        self.Ea = [arr([s.Ea[r] for s in steps]) for r in range(3)]
         self.decay, self.gain = arr([s.decay for s in steps]), arr([s.gain for s in steps])
         # The stuck step's closed-form integrals (EnergyLedger.stuck), per run.
         tau = arr([p.L / p.R for p in params])
@@ -139,29 +148,28 @@ class SimulatedDrives:
             g.ledger = ledger
         self.event_steps = 0  # periods stepped through their events
         self._events = np.zeros(n, dtype=np.int64)
-        # What the event steps read besides (drivers.kernels.event_steps): the sub-step's ZOH
-        # and energy weights, the plant's held-input matrix for the fractional steps.
-        subs = [g.sub_step for g in self.integrators]
-        event_rows = {"L": arr([p.L for p in params]), "h": arr([s.h for s in subs]),
-                      "decay": arr([s.decay for s in subs]), "gain": arr([s.gain for s in subs]),
-                      "substeps": arr(list(substeps))}  # fmt: skip
-        self._event_plant = np.array([event_rows[name] for name in EVENT_ROWS])
-        self._sub_zoh = np.array(
-            [*(arr([s.A[r][c] for s in subs]) for r in range(3) for c in range(3)),
-             *(arr([s.Bu[r] for s in subs]) for r in range(3)),
-             *(arr([s.Ea[r] for s in subs]) for r in range(3))]
-        )  # fmt: skip
-        W_sub = np.array([sub[s][r] for r, s in enumerate(substeps)])
-        self._sub_coef = _monomial_weights(W_sub)
-        self._held_ab = np.array([held_input_matrix(p) for p in params])
-        self._held_coefficients = np.array([held_coefficients(p) for p in params]).T.copy()
         # What the kernel reads, packed by row: the plant and its envelope, and the ZOH step.
         rows = {"M": self.M, "kf": self.kf, "Fc": self.Fc, "Fm": self.Fm, "alpha": self.alpha,
                 "R": self.R, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
                 "clutch": self.clutch, "decay": self.decay, "gain": self.gain, "tau": self._T,
                 "e1": self._e1, "e2": self._e2}  # fmt: skip
         self._plant = np.array([rows[name] for name in PLANT_ROWS])
-        self._zoh = np.array([*(a for row in self.A for a in row), *self.Bu, *self.Ea])
+        self._zoh = _zoh_rows(steps)
+        # What the event steps read besides (drivers.kernels.event_steps): the sub-step's ZOH
+        # and energy weights, the plant's held-input matrix for the fractional steps.
+        subs = [g.sub_step for g in self.integrators]
+        event_rows = {"L": arr([p.L for p in params]), "h": arr([s.h for s in subs]),
+                      "decay": arr([s.decay for s in subs]), "gain": arr([s.gain for s in subs]),
+                      "substeps": arr(list(substeps))}  # fmt: skip
+        W_sub = np.array([sub[s][r] for r, s in enumerate(substeps)])
+        self._event_model = (
+            self._plant,
+            np.array([event_rows[name] for name in EVENT_ROWS]),
+            _zoh_rows(subs),
+            _monomial_weights(W_sub),
+            np.array([held_input_matrix(p) for p in params]),
+            np.array([held_coefficients(p) for p in params]).T.copy(),
+        )
         # The sensor: each run's generator, drawn in the single drive's blocks and used from the
         # end of each block, position first, then current.
         self.noise_std = arr([s.noise_std for s in sensors])
@@ -240,11 +248,8 @@ class SimulatedDrives:
         if not count:
             return
         self.event_steps += count
-        event_steps(
-            count, self._events, x, v, i, self.x, self.v, self.i, self.u, self.enabled,
-            self.load_force, self._plant, self._event_plant, self._sub_zoh, self._sub_coef,
-            self._held_ab, self._held_coefficients, self.totals,
-        )  # fmt: skip
+        drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
+        event_steps(count, self._events, (x, v, i), drives, self._event_model, self.totals)
 
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:
         """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""

@@ -11,6 +11,7 @@ batch path: numba's own import costs about 0.2 s, which ``hil run`` does not pay
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numba
 import numpy as np
@@ -192,17 +193,14 @@ def _event_sub_step(
     u: float,
     load: float,
     braked: bool,
-    plant: np.ndarray,
-    event_plant: np.ndarray,
-    sub_zoh: np.ndarray,
-    sub_coef: np.ndarray,
-    held_ab: np.ndarray,
-    held_coefficients: np.ndarray,
+    model: Any,
     totals: np.ndarray,
 ) -> tuple[float, float, float]:
     """PlantIntegrator._event_step of run ``r`` over one sub-step, with its ledger: its
     recursion (a breakaway, the rest of a sub-step after a stop at zero) as a loop over what is
-    left of the sub-step (``fractional``: a length of its own, integrated by :func:`_held`)."""
+    left of the sub-step (``fractional``: a length of its own, integrated by :func:`_held`).
+    ``model``: the arrays of :func:`event_steps`."""
+    plant, event_plant, sub_zoh, sub_coef, held_ab, held_coefficients = model
     M, kf, Fm, clutch = plant[_M, r], plant[_KF, r], plant[_FM, r], plant[_CLUTCH, r]
     smin, smax, R, L = plant[_SMIN, r], plant[_SMAX, r], plant[_R, r], event_plant[_L, r]
     h = event_plant[_H, r]
@@ -281,36 +279,24 @@ def _event_sub_step(
 
 @numba.njit(cache=True)
 def event_steps(
-    count: int,
-    events: np.ndarray,
-    x0: np.ndarray,
-    v0: np.ndarray,
-    i0: np.ndarray,
-    x: np.ndarray,
-    v: np.ndarray,
-    i: np.ndarray,
-    u: np.ndarray,
-    enabled: np.ndarray,
-    load: np.ndarray,
-    plant: np.ndarray,
-    event_plant: np.ndarray,
-    sub_zoh: np.ndarray,
-    sub_coef: np.ndarray,
-    held_ab: np.ndarray,
-    held_coefficients: np.ndarray,
-    totals: np.ndarray,
+    count: int, events: np.ndarray, before: Any, drives: Any, model: Any, totals: np.ndarray
 ) -> None:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
     """PlantIntegrator.step of the runs whose full-period trials failed (the first ``count``
-    of ``events``), from their state before the step (``x0, v0, i0``): the period in its
-    sub-steps, each through the events (:func:`_event_sub_step`), with the energies."""
+    of ``events``), from their state before the step (``before``: the arrays ``x, v, i``): the
+    period in its sub-steps, each through the events (:func:`_event_sub_step`), with the
+    energies. ``drives``: the arrays ``x, v, i`` (stepped in place), ``u, enabled, load`` (as
+    :func:`trial_steps`'); ``model``: the arrays ``(plant, event_plant, sub_zoh, sub_coef, held_ab,
+    held_coefficients)``: :data:`PLANT_ROWS`, :data:`EVENT_ROWS`, the sub-step's ZOH and
+    energy weights (as :func:`trial_steps`' ``zoh`` and ``coef``), and each run's
+    held-input matrix and energy factors (``drivers.plant.held_step_values``)."""
+    x0, v0, i0 = before
+    x, v, i, u, enabled, load = drives
+    event_plant = model[1]
     for n in range(count):
         r = events[n]
         pos, vr, ir = x0[r], v0[r], i0[r]
         for _ in range(int(event_plant[_SUBSTEPS, r])):
-            pos, vr, ir = _event_sub_step(
-                r, pos, vr, ir, u[r], load[r], not enabled[r], plant, event_plant, sub_zoh,
-                sub_coef, held_ab, held_coefficients, totals,
-            )  # fmt: skip
+            pos, vr, ir = _event_sub_step(r, pos, vr, ir, u[r], load[r], not enabled[r], model, totals)
         x[r], v[r], i[r] = pos, vr, ir
 
 
