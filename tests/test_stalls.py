@@ -193,3 +193,28 @@ def test_the_garbage_collector_runs_in_a_periods_slack_never_inside_a_step(tmp_p
     periods = m["loop"]["steps"]
     assert len(started) >= periods * 50 // (gc.get_threshold()[0] * 2), (len(started), periods)
     assert not any(started), f"{sum(started)} of {len(started)} collections started inside a step"
+
+
+def test_a_collection_overdue_runs_even_in_a_loop_that_never_has_the_slack():
+    """SlackCollector with no slack left in any period: the young generation still stays
+    bounded (OVERDUE times its threshold), and the collector is back as it was after."""
+    import gc
+
+    from hil.bench.loop import OVERDUE, SlackCollector
+
+    garbage = SlackCollector(lambda: 0.0)
+    threshold = gc.get_threshold()[0]
+    peak = 0
+    garbage.pause()
+    try:
+        assert not gc.isenabled()
+        for _ in range(400):  # periods, each leaving 100 cycles
+            for _ in range(100):
+                cycle: list = []
+                cycle.append(cycle)
+            garbage.collect()
+            peak = max(peak, gc.get_count()[0])
+    finally:
+        garbage.resume()
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert peak <= OVERDUE * threshold + 100 + 50, peak  # (+ a period's cycles, + what else allocates)

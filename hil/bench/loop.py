@@ -207,6 +207,10 @@ def run_loop(
     return result
 
 
+#: A collection this many times past its threshold runs at the end of the period, slack or not.
+OVERDUE = 10
+
+
 class SlackCollector:
     """Python's cyclic garbage collector in a real-time loop's slack, not inside its steps.
 
@@ -216,7 +220,8 @@ class SlackCollector:
     survived since it last ran, the run's set-up included). Here it is paused for the loop after
     ``gc.freeze()`` (the objects that exist then are left out of every collection: the next
     generation took 0.16-0.39 ms), and it collects the young generations in a period whose
-    slack is at least ``margin`` (s), when the thresholds say a collection is due.
+    slack is at least ``margin`` (s), when the thresholds say a collection is due, or at the end
+    of any period once it is :data:`OVERDUE`.
 
     Parameters
     ----------
@@ -245,7 +250,10 @@ class SlackCollector:
         if not self._paused or self._slack is None:
             return
         count, threshold = gc.get_count(), gc.get_threshold()
-        if count[0] > threshold[0] and self._slack() >= self._margin:
+        due = count[0] > threshold[0]
+        # (overdue: a loop that never has the slack still collects, before its young generation,
+        # and so the collection, grows without bound)
+        if due and (self._slack() >= self._margin or count[0] > OVERDUE * threshold[0]):
             gc.collect(1 if count[1] >= threshold[1] else 0)
 
     def resume(self) -> None:
