@@ -134,18 +134,12 @@ class SimulatedDrives:
         self.u = np.zeros(n)
         self.enabled = np.zeros(n, dtype=bool)
         self.load_force = np.zeros(n)
-        # Energy: the period's weights as coefficients of the monomials of (v, i, u, a); the
-        # runs' own ledgers report the totals.
-        W = energy_weights_of(params, dt)
-        self._coef = _monomial_weights(W)
+        # Energy: the period's weights as coefficients of the monomials of (v, i, u, a), into
+        # array totals (the kernels integrate every step); the runs' own ledgers report them.
+        self._coef = _monomial_weights(energy_weights_of(params, dt))
         sub = {h: energy_weights_of(params, dt / h) for h in sorted(set(substeps))}
-        self.ledgers = [
-            EnergyLedger(p, tuple(x0[r]), (dt, dt / s), {dt: W[r], dt / s: sub[s][r]})
-            for r, (p, s) in enumerate(zip(params, substeps, strict=True))
-        ]
+        self.ledgers = [EnergyLedger(p, tuple(x0[r]), weights={}) for r, p in enumerate(params)]
         self.totals = np.zeros((len(LEDGER_KEYS), n))
-        for g, ledger in zip(self.integrators, self.ledgers, strict=True):
-            g.ledger = ledger
         self.event_steps = 0  # periods stepped through their events
         self._events = np.zeros(n, dtype=np.int64)
         # What the kernel reads, packed by row: the plant and its envelope, and the ZOH step.

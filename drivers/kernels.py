@@ -73,6 +73,19 @@ def _add_quadratic(
 
 
 @numba.njit(cache=True)
+def _impact(totals: np.ndarray, r: int, M: float, v_before: float, v_after: float) -> None:
+    """EnergyLedger.impact of run ``r``: speed taken away at once."""
+    totals[_IMPACT, r] += 0.5 * M * (v_before * v_before - v_after * v_after)
+
+
+@numba.njit(cache=True)
+def _add_terms(totals: np.ndarray, r: int, values: np.ndarray) -> None:
+    """The energy terms of a fractional step (:func:`_held`'s ``values[3:]``) to run ``r``'s totals."""
+    for t in range(5):
+        totals[t, r] += values[3 + t]
+
+
+@numba.njit(cache=True)
 def _stuck_energy(
     totals: np.ndarray, r: int, R: float, T: float, e1: float, e2: float, h: float, i0: float, u: float
 ) -> None:
@@ -122,7 +135,7 @@ def trial_steps(
                     if abs(force) > plant[_FM, r] and not held:
                         stays = False
             if stays:
-                totals[_IMPACT, r] += 0.5 * plant[_M, r] * (vr * vr - 0.0 * 0.0)
+                _impact(totals, r, plant[_M, r], vr, 0.0)
                 _stuck_energy(
                     totals, r, plant[_R, r], plant[_TAU, r], plant[_E1, r], plant[_E2, r], dt, ir, ur
                 )
@@ -195,18 +208,19 @@ def _event_sub_step(
     braked: bool,
     model: Any,
     totals: np.ndarray,
+    z: np.ndarray,
 ) -> tuple[float, float, float]:
     """PlantIntegrator._event_step of run ``r`` over one sub-step, with its ledger: its
     recursion (a breakaway, the rest of a sub-step after a stop at zero) as a loop over what is
     left of the sub-step (``fractional``: a length of its own, integrated by :func:`_held`).
-    ``model``: the arrays of :func:`event_steps`."""
+    ``model``: the arrays of :func:`event_steps`; ``z``: work space for ``(x, v, i, u, a)``."""
     plant, event_plant, sub_zoh, sub_coef, held_ab, held_coefficients = model
     M, kf, Fm, clutch = plant[_M, r], plant[_KF, r], plant[_FM, r], plant[_CLUTCH, r]
     smin, smax, R, L = plant[_SMIN, r], plant[_SMAX, r], plant[_R, r], event_plant[_L, r]
     h = event_plant[_H, r]
     fractional = False
     breakaway = 0.0
-    z, held = np.empty(5), np.empty(8)
+    held = z  # (its type; each fractional step sets it)
     while True:
         if fractional:
             decay = math.exp(-R * h / L)
@@ -218,12 +232,12 @@ def _event_sub_step(
         at_min = pos <= smin and drive_force <= 0.0
         at_max = pos >= smax and drive_force >= 0.0
         if braked or at_min or at_max:
-            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            _impact(totals, r, M, v, 0.0)
             _event_stuck_energy(totals, r, R, L, h, i, u)
             return pos, 0.0, decay * i + gain * u
         if not breakaway and abs(v) <= V_STICK and abs(drive_force) <= Fm:
             tau = _breakaway_time(plant, r, L, i, u, load, h)
-            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            _impact(totals, r, M, v, 0.0)
             _event_stuck_energy(totals, r, R, L, h if tau < 0.0 else tau, i, u)
             if tau < 0.0:
                 return pos, 0.0, decay * i + gain * u
@@ -236,7 +250,7 @@ def _event_sub_step(
             direction, v = breakaway, 0.0
         elif abs(v) <= V_STICK:
             direction = math.copysign(1.0, drive_force)
-            totals[_IMPACT, r] += 0.5 * M * (v * v - 0.0 * 0.0)
+            _impact(totals, r, M, v, 0.0)
             v = 0.0
         else:
             direction = math.copysign(1.0, v)
@@ -253,9 +267,8 @@ def _event_sub_step(
             if theta < 1.0 and h * (1.0 - theta) >= 1e-9:
                 part = _held(held_ab[r], held_coefficients[:, r], theta * h, z)
                 totals[_LOAD, r] += load * (part[0] - pos)
-                for t in range(5):
-                    totals[t, r] += part[3 + t]
-                totals[_IMPACT, r] += 0.5 * M * (part[1] * part[1] - 0.0 * 0.0)
+                _add_terms(totals, r, part)
+                _impact(totals, r, M, part[1], 0.0)
                 h, fractional, breakaway = (1.0 - theta) * h, True, 0.0
                 pos, v, i = part[0], 0.0, part[2]
                 continue
@@ -265,15 +278,14 @@ def _event_sub_step(
         v_end = v_stop
         totals[_LOAD, r] += load * (pos_n - pos)  # (the path before an end stop)
         if fractional:
-            for t in range(5):
-                totals[t, r] += held[3 + t]
+            _add_terms(totals, r, held)
         else:
             _add_quadratic(totals, r, sub_coef, v, i, u, accel)
         if pos_n <= smin:
             pos_n, v_end = smin, max(v_stop, 0.0)
         elif pos_n >= smax:
             pos_n, v_end = smax, min(v_stop, 0.0)
-        totals[_IMPACT, r] += 0.5 * M * (v_n * v_n - v_end * v_end)
+        _impact(totals, r, M, v_n, v_end)
         return pos_n, v_end, i_n
 
 
@@ -292,11 +304,12 @@ def event_steps(
     x0, v0, i0 = before
     x, v, i, u, enabled, load = drives
     event_plant = model[1]
+    z = np.empty(5)
     for n in range(count):
         r = events[n]
         pos, vr, ir = x0[r], v0[r], i0[r]
         for _ in range(int(event_plant[_SUBSTEPS, r])):
-            pos, vr, ir = _event_sub_step(r, pos, vr, ir, u[r], load[r], not enabled[r], model, totals)
+            pos, vr, ir = _event_sub_step(r, pos, vr, ir, u[r], load[r], not enabled[r], model, totals, z)
         x[r], v[r], i[r] = pos, vr, ir
 
 

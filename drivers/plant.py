@@ -26,7 +26,7 @@ the slip clutch) are redone in ``substeps`` sub-steps, so the event is located t
 ``dt / substeps``. There is no chattering and no step-size collapse: the cost is at most
 ``substeps`` matrix-vector products per control period, and one matrix exponential for each
 fractional step at an event (a breakaway, a stop at a zero crossing), which gives the step and
-its energy integrals together (:func:`held_step`).
+its energy integrals together (:func:`held_step_values`).
 """
 
 from __future__ import annotations
@@ -191,23 +191,15 @@ def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.n
     return np.ascontiguousarray(E[:3, :3]), E[:3, 3].copy(), E[:3, 4].copy()  # (contiguous: for numba)
 
 
-def held_step(
-    p: PlantParams, h: float, z: tuple[float, float, float, float, float]
-) -> tuple[tuple[float, float, float], tuple[float, ...]]:
-    """One step of length ``h`` (s) from ``z = (x, v, i, u, a)``, exact, with the integrals of
-    :data:`ENERGY_TERMS` over it (J): :func:`held_step_values` of the plant."""
-    values = held_step_values(held_input_matrix(p), held_coefficients(p), h, np.asarray(z)).tolist()
-    return (values[0], values[1], values[2]), tuple(values[3:])
-
-
 def held_coefficients(p: PlantParams) -> np.ndarray:
     """The factors of :data:`ENERGY_TERMS` after the Gramian's entries: ``R, ke - kf, beta, M``."""
     return np.array([p.R, p.ke - p.kf, p.beta, p.M])
 
 
 def held_step_values(Ab: np.ndarray, coefficients: np.ndarray, h: float, z: np.ndarray) -> np.ndarray:
-    """:func:`held_step` of the arrays of a plant (``Ab``: :func:`held_input_matrix`;
-    ``coefficients``: :func:`held_coefficients`): the end ``(x, v, i)`` then the five terms.
+    """One step of length ``h`` (s) from ``z = (x, v, i, u, a)``, exact, with the integrals of
+    :data:`ENERGY_TERMS` over it (J), for the plant of ``Ab`` (:func:`held_input_matrix`) and
+    ``coefficients`` (:func:`held_coefficients`): the end ``(x, v, i)`` then the five terms.
 
     From one 10 x 10 ``expm``: Van Loan's ``expm([[-Ab, z z^T], [0, Ab^T]] h) = [[., F12],
     [0, F22]]`` gives ``e^(Ab h) = F22^T`` and the Gramian ``G = integral_0^h z(t) z(t)^T dt =
@@ -303,26 +295,23 @@ class EnergyLedger:
         z: tuple[float, float, float, float, float],
         end: tuple[float, float, float],
         load: float,
-        terms: tuple[float, ...] | None = None,
+        terms: Sequence[float] | None = None,
     ) -> None:
         """A step of length ``h`` from ``z = (x, v, i, u, a)`` to the state ``end``, exact.
 
         The weights of the period and the sub-step are made beforehand; a fractional step at an
         event (a breakaway, a stop at zero: a few per move) brings its ``terms``, integrated
-        with the step itself (:func:`held_step`). The trapezoid rule there left residuals of
+        with the step itself (:func:`held_step_values`). The trapezoid rule there left residuals of
         1e-5 J a move (the current's time constant, L/R = 0.25 ms, is shorter than such a step
         can be).
         """
         self.totals["load"] += load * (end[0] - z[0])
         if terms is None:
-            W = self._weights.get(h)
-            if W is not None and self._held is not None:
+            if self._held is not None:
                 self._held.setdefault(h, []).append(z)
                 return
-            if W is None:
-                W = energy_weights(self.p, h)
             zz = np.asarray(z)
-            terms = ((W @ zz) @ zz).tolist()
+            terms = ((self._weights[h] @ zz) @ zz).tolist()
         self._add(terms)
 
     def _add(self, terms: Sequence[float]) -> None:
@@ -380,7 +369,7 @@ class EnergyLedger:
 class _Step:
     """One ZOH step: precomputed as plain floats (a 3x3 product in Python beats numpy here), or
     ``fractional`` (a step of its own length at an event), whose sliding part
-    :func:`held_step` integrates when it is taken."""
+    :func:`held_step_values` integrates when it is taken."""
 
     __slots__ = ("A", "Bu", "Ea", "decay", "fractional", "gain", "h")
 
@@ -418,6 +407,7 @@ class PlantIntegrator:
         self.dt = dt
         self.substeps = substeps
         self._full = _Step(params, dt)
+        self._held_input = (held_input_matrix(params), held_coefficients(params))  # (fractional steps)
         self._sub = _Step(params, dt / substeps)
         self.ledger: EnergyLedger | None = None  # set to account for energy (costs ~5 us a step)
 
@@ -577,12 +567,13 @@ class PlantIntegrator:
 
     def _slide(
         self, s: _Step, z: tuple[float, float, float, float, float]
-    ) -> tuple[tuple[float, float, float], tuple[float, ...] | None]:
+    ) -> tuple[tuple[float, float, float], list[float] | None]:
         """The sliding step ``s`` from ``z = (x, v, i, u, a)``: its end and, for a fractional
         step, its energy terms (``None``: the ledger's weights of ``s.h``). (A fractional step
         ends where it does with or without a ledger: accounting never moves the plant.)"""
         if s.fractional:
-            return held_step(self.p, s.h, z)
+            values = held_step_values(*self._held_input, s.h, np.asarray(z)).tolist()
+            return (values[0], values[1], values[2]), values[3:]
         return self._propagate(s, z[:3], z[3], z[4]), None
 
     def _breakaway_time(self, i0: float, u: float, load_force: float, h: float) -> float | None:

@@ -9,7 +9,15 @@ import scipy.linalg
 from reference import open_loop_step
 from scipy.integrate import quad
 
-from drivers.plant import ENERGY_TERMS, PlantParams, energy_weights, held_step, linear_matrices
+from drivers.plant import (
+    ENERGY_TERMS,
+    PlantParams,
+    energy_weights,
+    held_coefficients,
+    held_input_matrix,
+    held_step_values,
+    linear_matrices,
+)
 from hil.bench.runner import RunOptions, run_scenario
 from hil.config import load_bench, load_scenario, scenario_names
 
@@ -43,11 +51,12 @@ def test_step_integrals_match_quadrature():
 
 @pytest.mark.parametrize("h", [1e-3, 3.7e-5, 2e-7])
 def test_a_fractional_step_and_its_integrals_match_the_trajectory_and_quadrature(h):
-    """held_step, the one exponential of an event's fractional step: its end against expm of
-    the held-input matrix, its energy terms against quadrature of that trajectory."""
+    """held_step_values, the one exponential of an event's fractional step: its end against
+    expm of the held-input matrix, its energy terms against quadrature of that trajectory."""
     p = PlantParams(M=0.3, R=8.0, L=3e-3, kf=0.05)
     z0 = np.array([0.07, 0.03, -0.8, 12.0, -0.02])
-    end, terms = held_step(p, h, tuple(z0))
+    values = held_step_values(held_input_matrix(p), held_coefficients(p), h, z0)
+    end, terms = values[:3], values[3:]
     assert end == pytest.approx(_held_trajectory(p)(z0, h)[:3], rel=1e-12, abs=1e-15)
     for n, reference in enumerate(_quadrature_terms(p, z0, h)):
         assert terms[n] == pytest.approx(reference, rel=1e-9, abs=1e-20), ENERGY_TERMS[n]

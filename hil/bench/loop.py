@@ -235,6 +235,7 @@ class SlackCollector:
         self._slack = slack
         self._margin = margin
         self._paused = self._froze = False
+        self._threshold = gc.get_threshold()
 
     def pause(self) -> None:
         """From here, collections happen only in :meth:`collect`."""
@@ -243,13 +244,14 @@ class SlackCollector:
             if self._froze:
                 gc.freeze()
             gc.disable()
+            self._threshold = gc.get_threshold()
             self._paused = True
 
     def collect(self) -> None:
         """A collection of the generations that are due, if the period's slack allows it."""
         if not self._paused or self._slack is None:
             return
-        count, threshold = gc.get_count(), gc.get_threshold()
+        count, threshold = gc.get_count(), self._threshold
         due = count[0] > threshold[0]
         # (overdue: a loop that never has the slack still collects, before its young generation,
         # and so the collection, grows without bound)
