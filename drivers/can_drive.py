@@ -2,7 +2,8 @@
 
 Commands go out once per control period (``command``); status frames are consumed as they
 arrive by a python-can ``Notifier`` in its own thread, never by a blocking receive in the
-loop. ``read`` returns the latest valid status and its age; a status older than
+loop. ``read`` returns the latest valid status and its age, from its reception stamp (a status
+that waited in the notifier's queue is as old as it is); a status older than
 ``status_timeout`` stops the run (:class:`~drivers.base.DriveError`). Every frame sent and
 received is logged to an ``.asc`` file, decodable with ``actuator.dbc``.
 """
@@ -38,6 +39,7 @@ from drivers.can_protocol import (
     CanConfig,
     CanLog,
     Receiver,
+    arrival,
     latency_figures,
     node_database,
     open_bus,
@@ -195,8 +197,10 @@ class CanDrive(DriveBase):
 
     # Notifier thread ---------------------------------------------------------------------
     def _on_message(self, msg: can.Message) -> None:
-        t_rx = time.monotonic()
-        t_sample = self._now()
+        # When the frame was on the bus (its reception stamp), not when this thread got round to
+        # it: a status that waited in the queue through a stall is read as old as it is.
+        t_rx = arrival(msg.timestamp)
+        t_sample = self._now() - (time.monotonic() - t_rx)
         self._write_log(msg, rx=True)
         if msg.is_error_frame:
             self.bus_errors.append("error frame")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -13,7 +14,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from helpers import CI_BENCH, HIL_ENV, hil_process
+from helpers import CI_BENCH, HIL_ENV, hil_process, passed_in_real_time
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -193,22 +194,9 @@ def test_a_status_read_again_is_the_same_sample_with_the_same_time():
     A time worked back from the sample's age at each read moved by the microseconds between two
     clock reads, so about half the repeats passed as new samples: on a loaded machine whose
     notifier thread fell behind, a run tripped sensor-implausible on its own stale position."""
-    from drivers.plant import Limits, PlantParams
-    from drivers.simulated import SensorConfig
-
-    config = CanConfig(bus=f"virtual:repeat-{time.monotonic_ns()}", watchdog_timeout=0.1, status_timeout=0.1)
-    emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
-    thread.start()
-    assert ready.wait(5)
-    t0 = time.monotonic()
-    drive = CanDrive(config, lambda: time.monotonic() - t0)
-    try:
-        drive.open()
+    with emulated_drive() as (drive, stop_emulator):
         fresh = drive.read()
-        stop.set()  # the drive goes silent: every read from now on repeats its last status
-        thread.join(5)
+        stop_emulator()  # the drive goes silent: every read from now on repeats its last status
         last = drive.read()
         repeats = []
         for _ in range(5):
@@ -218,8 +206,61 @@ def test_a_status_read_again_is_the_same_sample_with_the_same_time():
         assert {m.t for m in repeats} == {last.t}
         ages = [m.age for m in (last, *repeats)]
         assert ages == sorted(ages) and ages[-1] >= ages[0] + 0.02  # its age grows, its time does not
+
+
+def test_a_status_that_waited_in_the_queue_is_read_as_old_as_it_is():
+    """Statuses are stamped when they were on the bus, not when the notifier thread got round to
+    them: after a stall of this process its queue holds statuses tens of milliseconds old, which
+    were read as fresh (age 0, sampled now) while the loop took them for the position of now."""
+    with emulated_drive() as (drive, _):
+        assert drive._notifier is not None
+        held, ages = threading.Event(), []
+
+        def probe(msg: can.Message) -> None:  # after the drive's own listener, in its thread
+            if not held.is_set():
+                held.set()
+                time.sleep(0.03)  # the notifier thread held up: 30 statuses queue behind
+                return
+            before = time.time() - msg.timestamp
+            m = drive.read()  # (the status just taken in)
+            ages.append((before, m.age, time.time() - msg.timestamp, drive._now() - m.t))
+
+        drive._notifier.add_listener(probe)
+        time.sleep(0.1)
+        drive._notifier.remove_listener(probe)
+        time.sleep(0.01)  # (a call of it under way ends before the drive closes)
+    assert len(ages) > 30
+    for before, age, after, since_sampled in ages:
+        assert before - 1e-4 <= age <= after + 1e-4  # the status's age on the bus
+        assert since_sampled >= age - 1e-4  # and its time, on the loop's clock, is when it was sent
+    assert max(age for _, age, _, _ in ages[:5]) > 0.02  # the first of the queue: 30 ms old
+
+
+@contextlib.contextmanager
+def emulated_drive():
+    """A CanDrive, opened, and an emulator serving it in a thread (and a call to stop that)."""
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(bus=f"virtual:queue-{time.monotonic_ns()}", watchdog_timeout=0.1, status_timeout=0.1)
+    emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
+    thread.start()
+    assert ready.wait(5)
+
+    def stop_emulator() -> None:
+        stop.set()
+        thread.join(5)
+
+    t0 = time.monotonic()
+    drive = CanDrive(config, lambda: time.monotonic() - t0)
+    try:
+        drive.open()
+        yield drive, stop_emulator
     finally:
         drive.close()
+        stop_emulator()
 
 
 def test_no_drive_on_the_bus_is_a_clear_drive_error():
@@ -249,14 +290,12 @@ def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
     try:
         bench = run_over_can("paper-tf2", remote_bus, out)
         stdout, stderr = bench.communicate(timeout=60)
-        assert bench.returncode == 0, stdout + stderr  # the summary says why
     finally:
         stop_process(emulator)
     _, emu_err = emulator.communicate(timeout=10)
     assert emulator.returncode == 0 and "stopped:" in emu_err
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["drive"] == "can" and m["end_reason"] == "completed"
-    assert m["final_position_error_m"] < 0.2e-3
+    m = passed_in_real_time(out, bench.returncode, stdout + stderr, final_error_max=0.2e-3)
+    assert m["drive"] == "can"
     can_m = m["can"]
     assert can_m["frames_lost"] == 0 and can_m["rejected"] == {}
     loop = m["loop"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import configparser
 import contextlib
 import dataclasses
-import json
 import os
 import subprocess
 import threading
@@ -26,7 +25,7 @@ import canopen
 import numpy as np
 import pytest
 from canopen.profiles.p402 import State402
-from helpers import BENCH_FILE, CI_BENCH, HIL, HIL_ENV
+from helpers import BENCH_FILE, CI_BENCH, HIL, HIL_ENV, passed_in_real_time
 from test_drive_contract import CI_CAN, X0, DriveContract
 
 from drivers import state402
@@ -494,9 +493,7 @@ def test_a_run_logs_a_can_file_that_canopen_decodes_from_the_eds_alone(tmp_path:
     dictionary: the PDO mapping from the SDO writes in the log, TPDO1's position from it."""
     out = tmp_path / "run"
     r = hil_run(CI_BENCH, unique_bus(), out, tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["final_position_error_m"] < 0.5e-3
+    metrics = passed_in_real_time(out, r.returncode, r.stdout + r.stderr, final_error_max=0.5e-3)
     assert metrics["can"]["tpdo_lost"] == 0 and metrics["command_interface"] == "current"
     od = canopen.import_od(str(PACKAGED), 1)
     mapping: dict[int, list[int]] = {}
@@ -538,9 +535,7 @@ def test_the_paper_move_across_processes(tmp_path: Path, remote_bus: str) -> Non
         r = hil_run(CI_BENCH, remote_bus, out, tmp_path)
     finally:
         stop_process(emulator)
-    assert r.returncode == 0, r.stdout + r.stderr
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["final_position_error_m"] < 0.5e-3
+    m = passed_in_real_time(out, r.returncode, r.stdout + r.stderr, final_error_max=0.5e-3)
     assert m["can"]["tpdo_lost"] == 0
     assert m["can"]["sync_to_tpdo_us"]["p50"] is not None
     tr = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1, usecols=(0, 4))

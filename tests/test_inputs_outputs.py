@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, hil_process
+from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, hil_process, passed_in_real_time
 
 from hil.data.recording import read_events, read_rrd
 from hil.data.trace import TRACE_COLUMNS, read_trace_csv
@@ -390,7 +390,7 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     bench = tmp_path / "bench.toml"
     bench.write_text(CI_BENCH.read_text().replace("[can]", "[can]\nnode_id = 5"))
     r = hil("run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out), cwd=tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
+    passed_in_real_time(out, r.returncode, r.stdout + r.stderr)
     db = cantools.database.load_file(out / "can.dbc")
     stamps, commands = [], []
     for msg in can.LogReader(str(out / "can.asc")):

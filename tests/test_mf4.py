@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 from asammdf import MDF
-from helpers import CI_BENCH, HIL, HIL_ENV
+from helpers import CI_BENCH, HIL, HIL_ENV, passed_in_real_time
 
 from hil.config import ConfigError
 from hil.data.readers import read_data
@@ -25,7 +25,7 @@ def hil_run(tmp_path: Path, *args: str) -> Path:
         [*HIL, "run", "paper-tf2", "--mf4", "--out", str(out), *args],
         capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path,
     )  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
+    passed_in_real_time(out, r.returncode, r.stdout + r.stderr)  # (a CAN run is in real time)
     return out
 
 

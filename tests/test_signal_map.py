@@ -17,7 +17,7 @@ import can
 import cantools
 import pytest
 import tomli_w
-from helpers import CI_BENCH, HIL, HIL_ENV, ROOT
+from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, passed_in_real_time
 
 from drivers.base import DriveTimeoutError, Fault
 from drivers.can_drive import CanDrive
@@ -209,7 +209,7 @@ def test_the_paper_move_over_the_j1939_map_and_its_log_decodes_with_the_dbc_alon
     out = tmp_path / "run"
     r = subprocess.run([*HIL, "run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out)],
                        cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
+    passed_in_real_time(out, r.returncode, r.stdout + r.stderr)
     db = cantools.database.load_file(out / "can.dbc")  # the run's DBC, IDs as on the bus
     names: dict[str, int] = {}
     positions = []
@@ -237,7 +237,7 @@ def test_a_map_inline_in_the_bench_file_runs_and_its_resolved_bench_repeats_it(t
     ):
         r = subprocess.run([*HIL, "run", *args, "--drive", "can", "--out", out], cwd=tmp_path,
                            capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
-        assert r.returncode == 0, r.stdout + r.stderr
+        passed_in_real_time(tmp_path / out, r.returncode, r.stdout + r.stderr)
         assert cantools.database.load_file(tmp_path / out / "can.dbc").get_message_by_name("ACT_CMD")
     resolved = tomllib.loads((tmp_path / "run" / "bench.resolved.toml").read_text())
     assert resolved["can"]["map"]["command"]["voltage"] == "ACT_VoltReq"
@@ -305,7 +305,7 @@ def test_a_current_set_point_map_commands_a_current_drive(tmp_path):
         str(out),
     ]
     r = subprocess.run([*HIL, *args], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path)
-    assert r.returncode == 0, r.stdout + r.stderr
+    passed_in_real_time(out, r.returncode, r.stdout + r.stderr)
     assert "max |i*|" in r.stdout and "final position error" in r.stdout
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import hil_process, wait_for_rows
+from helpers import hil_process, passed_in_real_time, wait_for_rows
 
 from hil.bench.runner import RunOptions, run_scenario
 from hil.config import load_bench, load_scenario
@@ -65,6 +65,36 @@ def test_a_stall_below_the_limit_is_skipped_counted_and_harmless(tmp_path):
     # 33 mm/s would be 20 um off).
     around = slice(jumps[0] - 3, jumps[0] + 4)
     assert np.max(np.abs(tr["x_hat"][around] - tr["x"][around])) < 10e-6
+
+
+@pytest.mark.no_bus
+@pytest.mark.parametrize(
+    ("stall_at", "peak_current_max", "refused"),
+    [(2.95, 15.0, None), (1.0, 15.0, "without a stall before it"), (2.95, 0.1, "peak current")],
+    ids=["stall-before-t_f", "stall-long-before", "another-criterion-fails"],
+)
+def test_a_real_time_tests_final_error_is_excused_by_a_stall_just_before_t_f_only(
+    tmp_path, stall_at, peak_current_max, refused
+):
+    """The real-time tests' verdict (``helpers.passed_in_real_time``), on runs that miss a final
+    error nothing reaches: excused by the loop's own record of a stall within ``max_stall_s``
+    before t_f, and by nothing else."""
+    path = tmp_path / "stall.toml"
+    text = STALL_SCENARIO.format(stall=0.02, max_stall=0.1).replace("t = 1.0\n", f"t = {stall_at}\n")
+    path.write_text(
+        text.replace(
+            "final_error_max = 0.5e-3", f"final_error_max = 1e-9\npeak_current_max = {peak_current_max}"
+        )
+    )
+    out = tmp_path / "run"
+    m = run_scenario(load_scenario(str(path), load_bench()), RunOptions(out=out, record=False)).metrics
+    assert not m["passed"] and m["loop"]["skipped_periods"] == 19
+    verdict = (out, 1, json.dumps(m["measurements"]))
+    if refused is None:
+        assert passed_in_real_time(*verdict)["end_reason"] == "completed"
+    else:
+        with pytest.raises(AssertionError, match=refused):
+            passed_in_real_time(*verdict)
 
 
 def test_a_stall_past_max_stall_s_is_a_safe_stop_that_names_the_loop(tmp_path):
