@@ -134,9 +134,11 @@ class SimulatedDrives:
         self.u = np.zeros(n)
         self.enabled = np.zeros(n, dtype=bool)
         self.load_force = np.zeros(n)
-        # Energy: the period's weights as coefficients of the monomials of (v, i, u, a), into
-        # array totals (the kernels integrate every step); the runs' own ledgers report them.
+        # Energy: the period's weights as coefficients of the monomials of (v, i, u, a), applied
+        # to the sums of the smooth periods' monomials when reported, and array totals of the
+        # rest (the kernels integrate every step); the runs' own ledgers report them.
         self._coef = _monomial_weights(energy_weights_of(params, dt))
+        self._moments = np.zeros((len(_PAIRS), n))
         sub = {h: energy_weights_of(params, dt / h) for h in sorted(set(substeps))}
         self.ledgers = [EnergyLedger(p, tuple(x0[r]), weights={}) for r, p in enumerate(params)]
         self.totals = np.zeros((len(LEDGER_KEYS), n))
@@ -211,8 +213,15 @@ class SimulatedDrives:
     def energy(self, r: int) -> dict[str, float]:
         """Run ``r``'s energy balance so far (J), as :meth:`SimulatedDrive.energy`."""
         ledger = self.ledgers[r]
-        ledger.totals = dict(zip(LEDGER_KEYS, self.totals[:, r].tolist(), strict=True))
+        ledger.totals = dict(zip(LEDGER_KEYS, self.totals_of(r).tolist(), strict=True))
         return ledger.report((float(self.x[r]), float(self.v[r]), float(self.i[r])))
+
+    def totals_of(self, r: int) -> np.ndarray:
+        """Run ``r``'s ledger totals (J, in :data:`~drivers.plant.LEDGER_KEYS`' order): the
+        array totals and the smooth periods' weights times their monomials' sums."""
+        totals = self.totals[:, r].copy()
+        totals[: self._coef.shape[0]] += self._coef[:, :, r] @ self._moments[:, r]
+        return totals
 
     # One period -------------------------------------------------------------------------
     def step(self) -> None:
@@ -228,7 +237,7 @@ class SimulatedDrives:
             self.load_force,
             self._plant,
             self._zoh,
-            self._coef,
+            self._moments,
             self.totals,
             self.dt,
             self._events,
@@ -249,6 +258,6 @@ class SimulatedDrives:
         """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""
         return (
             self.x, self.v, self.i, self.u, self.enabled, self.load_force, self._plant, self._zoh,
-            self._coef, self.totals, self.noise_std, self.resolution, self.current_noise_std,
+            self._moments, self.totals, self.noise_std, self.resolution, self.current_noise_std,
             self._flags, self._noise, self._used, self.supply, self._events,
         )  # fmt: skip

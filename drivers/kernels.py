@@ -73,6 +73,19 @@ def _add_quadratic(
 
 
 @numba.njit(cache=True)
+def _add_monomials(moments: np.ndarray, r: int, v: float, i: float, u: float, a: float) -> None:
+    """The monomials of ``(v, i, u, a)``, in :func:`_add_quadratic`'s order, added to run ``r``'s
+    sums: a period's energy is its weights times them, so many periods' is the weights times
+    their sums (10 additions a period instead of 50 products, and a fifth of the memory)."""
+    z = (v, i, u, a)
+    p = 0
+    for j in range(4):
+        for k in range(j, 4):
+            moments[p, r] += z[j] * z[k]
+            p += 1
+
+
+@numba.njit(cache=True)
 def _impact(totals: np.ndarray, r: int, M: float, v_before: float, v_after: float) -> None:
     """EnergyLedger.impact of run ``r``: speed taken away at once."""
     totals[_IMPACT, r] += 0.5 * M * (v_before * v_before - v_after * v_after)
@@ -109,15 +122,17 @@ def trial_steps(
     load: np.ndarray,
     plant: np.ndarray,
     zoh: np.ndarray,
-    coef: np.ndarray,
+    moments: np.ndarray,
     totals: np.ndarray,
     dt: float,
     events: np.ndarray,
 ) -> int:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
     """PlantIntegrator's full-period trials for every run, in place: ``_stuck_step`` (at rest
     or braked, staying put) and ``_smooth_step`` (sliding, touching no event), with the same
-    expressions in the same order, and their energy (EnergyLedger.impact/stuck/smooth). Runs
-    that pass neither are listed in ``events``; returns how many."""
+    expressions in the same order, and their energy (EnergyLedger.impact/stuck into ``totals``;
+    EnergyLedger.smooth as the sums of its monomials, ``moments``, which the period's weights,
+    the same every period, turn into energy when it is reported). Runs that pass neither are
+    listed in ``events``; returns how many."""
     count = 0
     for r in range(x.shape[0]):
         xr, vr, ir, ur, lr = x[r], v[r], i[r], u[r], load[r]
@@ -147,7 +162,7 @@ def trial_steps(
             accel = -(friction * math.copysign(1.0, vr) + lr) / plant[_M, r]
             nx, nv, ni = _propagate(zoh, r, xr, vr, ir, ur, accel)
             if nv * vr > 0.0 and abs(ni) <= clutch and plant[_SMIN, r] < nx < plant[_SMAX, r]:
-                _add_quadratic(totals, r, coef, vr, ir, ur, accel)
+                _add_monomials(moments, r, vr, ir, ur, accel)
                 totals[_LOAD, r] += lr * (nx - xr)
                 x[r], v[r], i[r] = nx, nv, ni
                 continue

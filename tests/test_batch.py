@@ -203,7 +203,7 @@ def test_compiled_event_steps_are_the_integrators_steps_from_states_at_every_kin
         got = (drives.x[r], drives.v[r], drives.i[r])
         assert got == pytest.approx(expected, rel=1e-12, abs=1e-15), r
         totals = [ledger.totals[k] for k in LEDGER_KEYS]
-        assert drives.totals[:, r] == pytest.approx(totals, rel=1e-9, abs=1e-15), r
+        assert drives.totals_of(r) == pytest.approx(totals, rel=1e-9, abs=1e-15), r
 
 
 def test_runs_the_batch_path_cannot_reproduce_go_through_the_loop(tmp_path):

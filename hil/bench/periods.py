@@ -78,7 +78,7 @@ def ordinary_periods(
     command (:func:`hil.control.compiled.run_command`). ``u``: the loop's command of each run
     (V), in and out. ``work`` (float, :data:`FLOAT_ROWS`), ``saved`` (int, :data:`INT_ROWS`) and
     ``bits`` (bool, 2): work space of a column per run."""
-    (x, v, i, u_applied, enabled, load, plant, zoh, coef, totals, noise_std, resolution,
+    (x, v, i, u_applied, enabled, load, plant, zoh, moments, totals, noise_std, resolution,
      current_noise_std, flags, noise, noise_used, supply, events) = drive  # fmt: skip
     xh, vh, ih, F, Bu, Ea, friction, decay, kf_braked, since, updates, last, unsupported, gains, offset = kf
     (gate, limit, braked, implausible, rejected, reacquired, ring, ring_used, use, reacquire,
@@ -141,7 +141,7 @@ def ordinary_periods(
             rec[_I_HAT, k, r], rec[_STALE, k, r], rec[_U_DEMAND, k, r] = ih[r], 0.0, u_demand[r]
             work[0, r], work[1, r], work[2, r] = x[r], v[r], i[r]
         k += 1
-        count = trial_steps(x, v, i, u_applied, enabled, load, plant, zoh, coef, totals, dt, events)
+        count = trial_steps(x, v, i, u_applied, enabled, load, plant, zoh, moments, totals, dt, events)
         if count:
             return k, count
     return k, 0
