@@ -118,3 +118,30 @@ def test_a_bound_is_computed_once_whatever_its_guess(cache_dir, monkeypatch):
     monkeypatch.setenv("HIL_CACHE_DIR", "")  # (searched from the guess)
     assert bound.minimum_time(*args, guess=guess).time_s == first.time_s
     assert searches == [None, guess]
+
+
+def test_fast_sdres_riccati_table_is_solved_once_and_read_back_equal(cache_dir, monkeypatch):
+    """The backward DRE solve of a fast-SDRE design (~40 ms of a ``hil run``) is stored: a
+    second design of the same plant reads it, and its gains are those of the solve itself."""
+    from hil.config import load_bench
+    from hil.control import make_controller
+    from hil.control.controllers import fast_sdre
+
+    original, solves = fast_sdre.dre_backward, []
+
+    def solve(*args):
+        solves.append(args)
+        return original(*args)
+
+    monkeypatch.setattr(fast_sdre, "dre_backward", solve)
+    bench = load_bench()
+
+    def design():
+        return make_controller("fast-sdre", bench.plant, bench.controller, bench.loop.dt, 3.0, bench.limits)
+
+    first, second = design(), design()
+    assert len(solves) == 1 and len(list((cache_dir / "riccati").glob("*.pickle"))) == 1
+    K_final = first.terminal_condition(np.zeros(3))
+    direct = original(first.sdc.A1, first.G, first.weights.Q, K_final, 3.0, bench.loop.dt)
+    expected = np.einsum("j,tjk->tk", first.Rinv_BT[0], direct)
+    np.testing.assert_array_equal(np.array(second.gain_table(K_final, 3.0)), expected)

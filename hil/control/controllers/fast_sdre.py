@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import ANY_INTERFACE
+from drivers.cache import cached
 from drivers.plant import Limits, PlantParams
 from hil.config import ControllerConfig, Move, Weights
 from hil.control.base import BATCH_CONTROLLERS, CONTROLLERS, Controller, SDCModel, actuator_sdc, linear_sdc
@@ -63,7 +64,8 @@ class FastSDRE:
         self.gain_table(self.terminal_condition(np.zeros(3)), horizon)
 
     def gain_table(self, K_final: np.ndarray, horizon: float) -> list[tuple[float, float, float]]:
-        """Gains ``R^-1 B^T K1`` by time-to-go, from one backward DRE solve (cached).
+        """Gains ``R^-1 B^T K1`` by time-to-go, from one backward DRE solve (cached, in the
+        process and on disk: :func:`drivers.cache.cached`).
 
         Rows are plain tuples: indexing them in the loop is several times cheaper than numpy.
         """
@@ -73,7 +75,9 @@ class FastSDRE:
             if rows is not None:
                 # Longer and longer t_f (a feasibility scan): double the table, not one solve each.
                 horizon = max(horizon, 2.0 * (len(rows) - 1) * self.dt)
-            K = dre_backward(self.sdc.A1, self.G, self.weights.Q, K_final, horizon, self.dt)
+            # On disk too: the backward solve is ~40 ms of a 3 s move's ``hil run``.
+            inputs = (self.sdc.A1, self.G, self.weights.Q, np.asarray(K_final, dtype=float), horizon, self.dt)
+            K = cached("riccati", inputs, lambda: dre_backward(*inputs))
             rows = [(a, b, c) for a, b, c in np.einsum("j,tjk->tk", self.Rinv_BT[0], K).tolist()]
             self._tables[key] = rows
         return rows
