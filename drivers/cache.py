@@ -3,7 +3,8 @@
 A run's analysis (the physical bound's LPs, the fastest-feasible scan of nominal moves, ``J*``
 by its fixed point of QPs) costs about a second a move, ten times the loop it analyses, and a
 bench re-runs the same move again and again; a KF's gain schedule is filterpy's covariance
-recursion, and filterpy's import alone costs a run 0.45 s. Each result is a function of its
+recursion, and filterpy's import alone costs a run 0.45 s; the fast SDRE's backward Riccati
+solve costs ~40 ms. Each result is a function of its
 inputs and of this code: the key is a hash of those inputs and of every source file of ``hil``,
 ``drivers`` and ``estimators``, so an edit to the code, installed or in a checkout, is a new
 key. A first run computes and stores; later ones read. (numba's ``cache=True`` does the same
