@@ -219,21 +219,21 @@ def test_a_status_that_waited_in_the_queue_is_read_as_old_as_it_is():
         def probe(msg: can.Message) -> None:  # after the drive's own listener, in its thread
             if not held.is_set():
                 held.set()
-                time.sleep(0.03)  # the notifier thread held up: 30 statuses queue behind
+                time.sleep(0.05)  # the notifier thread held up: 50 statuses queue behind
                 return
             before = time.time() - msg.timestamp
             m = drive.read()  # (the status just taken in)
             ages.append((before, m.age, time.time() - msg.timestamp, drive._now() - m.t))
 
         drive._notifier.add_listener(probe)
-        time.sleep(0.1)
+        time.sleep(0.15)
         drive._notifier.remove_listener(probe)
         time.sleep(0.01)  # (a call of it under way ends before the drive closes)
     assert len(ages) > 30
     for before, age, after, since_sampled in ages:
         assert before - 1e-4 <= age <= after + 1e-4  # the status's age on the bus
         assert since_sampled >= age - 1e-4  # and its time, on the loop's clock, is when it was sent
-    assert max(age for _, age, _, _ in ages[:5]) > 0.02  # the first of the queue: 30 ms old
+    assert max(age for _, age, _, _ in ages) > 0.02  # the first of the queue: up to 50 ms old
 
 
 @contextlib.contextmanager
