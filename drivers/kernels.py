@@ -56,33 +56,34 @@ def _propagate(
 
 
 @numba.njit(cache=True)
+def _monomials(v: float, i: float, u: float, a: float) -> tuple[float, ...]:
+    """The products ``z_j z_k`` (``j <= k``) of ``z = (v, i, u, a)``, in the order of the energy
+    weights' coefficients (``drivers.batch._monomial_weights``)."""
+    return (v * v, v * i, v * u, v * a, i * i, i * u, i * a, u * u, u * a, a * a)
+
+
+@numba.njit(cache=True)
 def _add_quadratic(
     totals: np.ndarray, r: int, coef: np.ndarray, v: float, i: float, u: float, a: float
 ) -> None:
     """EnergyLedger.smooth of a step of precomputed weights (``coef``: of the monomials of
     ``(v, i, u, a)``), added to run ``r``'s totals."""
-    z = (v, i, u, a)
+    m = _monomials(v, i, u, a)
     for t in range(coef.shape[0]):
         value = 0.0
-        p = 0
-        for j in range(4):
-            for k in range(j, 4):
-                value += coef[t, p, r] * z[j] * z[k]
-                p += 1
+        for p in range(10):
+            value += coef[t, p, r] * m[p]
         totals[t, r] += value
 
 
 @numba.njit(cache=True)
 def _add_monomials(moments: np.ndarray, r: int, v: float, i: float, u: float, a: float) -> None:
-    """The monomials of ``(v, i, u, a)``, in :func:`_add_quadratic`'s order, added to run ``r``'s
-    sums: a period's energy is its weights times them, so many periods' is the weights times
-    their sums (10 additions a period instead of 50 products, and a fifth of the memory)."""
-    z = (v, i, u, a)
-    p = 0
-    for j in range(4):
-        for k in range(j, 4):
-            moments[p, r] += z[j] * z[k]
-            p += 1
+    """The monomials of ``(v, i, u, a)`` added to run ``r``'s sums: a period's energy is its
+    weights times them, so many periods' is the weights times their sums (10 additions a
+    period instead of 50 products, and a fifth of the memory)."""
+    m = _monomials(v, i, u, a)
+    for p in range(10):
+        moments[p, r] += m[p]
 
 
 @numba.njit(cache=True)
@@ -313,9 +314,9 @@ def event_steps(
     period in its sub-steps, each through the events (:func:`_event_sub_step`), with the
     energies. ``drives``: the arrays ``x, v, i`` (stepped in place), ``u, enabled, load`` (as
     :func:`trial_steps`'); ``model``: the arrays ``(plant, event_plant, sub_zoh, sub_coef, held_ab,
-    held_coefficients)``: :data:`PLANT_ROWS`, :data:`EVENT_ROWS`, the sub-step's ZOH and
-    energy weights (as :func:`trial_steps`' ``zoh`` and ``coef``), and each run's
-    held-input matrix and energy factors (``drivers.plant.held_step_values``)."""
+    held_coefficients)``: :data:`PLANT_ROWS`, :data:`EVENT_ROWS`, the sub-step's ZOH (as
+    :func:`trial_steps`' ``zoh``) and energy weights (as :func:`_add_quadratic`'s ``coef``),
+    and each run's held-input matrix and energy factors (``drivers.plant.held_step_values``)."""
     x0, v0, i0 = before
     x, v, i, u, enabled, load = drives
     event_plant = model[1]

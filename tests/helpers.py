@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 #: The packaged default bench, as a file of the checkout (the same as the installed one).
 BENCH_FILE = ROOT / "bench.toml"
@@ -67,8 +69,6 @@ def passed_in_real_time(
     time; a stall there holds the last command while the finite-time controller's gain is at its
     highest, and what is left at t_f is the stall's. Every other measurement must pass.
     """
-    import numpy as np
-
     assert returncode in (0, 1), output
     m = json.loads((out / "metrics.json").read_text())
     assert m["end_reason"] == "completed", output

@@ -235,7 +235,7 @@ class SlackCollector:
         self._slack = slack
         self._margin = margin
         self._paused = self._froze = False
-        self._threshold = gc.get_threshold()
+        self._threshold = gc.get_threshold()  # (read once: collect runs every period)
 
     def pause(self) -> None:
         """From here, collections happen only in :meth:`collect`."""
@@ -244,7 +244,6 @@ class SlackCollector:
             if self._froze:
                 gc.freeze()
             gc.disable()
-            self._threshold = gc.get_threshold()
             self._paused = True
 
     def collect(self) -> None:
