@@ -15,6 +15,7 @@ from pathlib import Path
 
 import can
 import cantools
+import numpy as np
 import pytest
 import tomli_w
 from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, passed_in_real_time
@@ -221,7 +222,12 @@ def test_the_paper_move_over_the_j1939_map_and_its_log_decodes_with_the_dbc_alon
             positions.append(values["ACT_Pos"] * 1e-3)
     assert names["ACT_CMD"] > 1500 and names["ACT_STAT"] > 1500
     assert min(positions) > -0.01 and max(positions) < 0.15
-    assert abs(positions[-1]) < 0.5e-3  # it arrived at the target, 0
+    # Every position the bench measured is one the DBC alone decodes from the log (to its
+    # 0.01 mm scale). (Whether the move arrived is the run's own final error at t_f, above: the
+    # log's last status is from after t_f, where the stroke rests where a stall before t_f left it.)
+    measured = np.genfromtxt(out / "trace.csv", delimiter=",", names=True)["x_meas"]
+    measured = measured[np.isfinite(measured)]
+    assert len(measured) > 100 and {round(z / 1e-5) for z in measured} <= {round(p / 1e-5) for p in positions}
 
 
 def test_a_map_inline_in_the_bench_file_runs_and_its_resolved_bench_repeats_it(tmp_path):
