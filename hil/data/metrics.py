@@ -256,6 +256,7 @@ def compute_metrics(
     jit = _percentiles(col["jitter_us"][body])
     est_p = _percentiles(col["estimator_us"][body])
     ctl_p = _percentiles(col["controller_us"][body])
+    optimal_cost = _total(moves, "optimal_cost_j")
     metrics: dict[str, Any] = {
         "scenario": scenario.name,
         "controller": controller_name,
@@ -277,10 +278,10 @@ def compute_metrics(
         "energy": energy,
         "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
         # J* of every move (analysis), and the run's J against it (moves whose J* exists).
-        "optimal_cost_j": _total(moves, "optimal_cost_j"),
+        "optimal_cost_j": optimal_cost,
         "cost_ratio": (
-            sum(m["cost_j"] for m in moves if m.get("cost_ratio")) / _total(moves, "optimal_cost_j")
-            if has_truth and _total(moves, "optimal_cost_j")
+            sum(m["cost_j"] for m in moves if m.get("cost_ratio")) / optimal_cost
+            if has_truth and optimal_cost
             else None
         ),
         "tf_feasible": (
