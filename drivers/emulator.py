@@ -38,6 +38,10 @@ class EmulatorStats:
     watchdog_trips: int = 0
 
 
+#: The busy-wait before each status of an emulator in its own process (``hil emulate``), s.
+OWN_PROCESS_SPIN = 2e-4
+
+
 class DriveEmulator:
     """Serve a :class:`~drivers.simulated.SimulatedDrive` on a bus, in real time.
 
@@ -53,6 +57,12 @@ class DriveEmulator:
         Plant sub-steps around events.
     drive : DriveConfig, optional
         The current loop and limit, for a map whose set-point is a current.
+    spin : float
+        How long before each status it busy-waits (s), to send it on time: for an emulator in
+        a process of its own (:data:`OWN_PROCESS_SPIN`). In a thread of the bench's process
+        (the default, 0) a spin holds the interpreter's lock that the bench's loop waits for
+        at its tick, for up to the switch interval (5 ms): on a J1939 map that made the loop
+        skip more than half of its periods.
 
     Raises
     ------
@@ -69,8 +79,10 @@ class DriveEmulator:
         x0: tuple[float, float, float] = (0.0, 0.0, 0.0),
         substeps: int = 20,
         drive: DriveConfig | None = None,
+        spin: float = 0.0,
     ) -> None:
         self.config = config
+        self.spin = spin
         self._t0 = time.monotonic()
         self.map = signal_map_of(config)
         # A map with a current set-point is a drive that closes its own current loop.
@@ -149,8 +161,8 @@ class DriveEmulator:
                 k += 1
                 deadline = self._t0 + k * period
                 remaining = deadline - time.monotonic()
-                if remaining > 2e-4:
-                    time.sleep(remaining - 2e-4)
+                if remaining > self.spin:
+                    time.sleep(remaining - self.spin)
                 while time.monotonic() < deadline:
                     pass
                 self._watchdog()

@@ -41,7 +41,7 @@ import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, cached_property, lru_cache
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -146,11 +146,31 @@ class MessageMap:
     checksum: Checksum | None = None
     constants: dict[str, float] = field(default_factory=dict)
 
-    @property
+    @cached_property
     def counter_modulus(self) -> int:
         """The counter's period: 2 to the counter signal's bit length."""
         assert self.counter is not None
-        return int(2 ** self.message.get_signal_by_name(self.counter).length)
+        return _modulus(self.message, self.counter)
+
+    # (Worked out once: a frame is encoded every period, in the loop's step or a notifier.)
+    @cached_property
+    def defaults(self) -> dict[str, float]:
+        """Each signal's value before a frame sets it: 0 where its range allows, else its
+        minimum; the constants; the checksum's 0."""
+        values = {s.name: _zero(s) for s in self.message.signals}
+        values.update(self.constants)
+        if self.checksum is not None:
+            values[self.checksum.signal] = 0
+        return values
+
+    @cached_property
+    def bounds(self) -> dict[str, tuple[str, float, float, float]]:
+        """``quantity -> (signal, SI factor, low, high)`` of the SI quantities, the range in DBC
+        units (:func:`signal_range`)."""
+        return {
+            q: (self.signals[q], factor, *signal_range(self.message, self.signals[q]))
+            for q, factor in self.factors.items()
+        }
 
 
 @dataclass(frozen=True)
@@ -194,6 +214,12 @@ class SignalMap:
     fault_code: FaultCodes | None = None
     fault_bits: dict[str, Fault] = field(default_factory=dict)
 
+    @cached_property
+    def _echo_modulus(self) -> int:
+        """The modulus of the status's echo of the command counter (0: the map has none)."""
+        echo = self.status.signals.get("command_counter")
+        return _modulus(self.status.message, echo) if echo is not None else 0
+
     @property
     def setpoint(self) -> Literal["voltage", "current"]:
         """What the command sets: a voltage (V), or a current (A) to a drive's own current loop."""
@@ -229,10 +255,7 @@ class SignalMap:
             return False
         if self.ids != "j1939":
             return bool(msg.arbitration_id == frame_id)
-        got = cantools.j1939.frame_id_unpack(msg.arbitration_id)
-        want = cantools.j1939.frame_id_unpack(frame_id)
-        pgn = cantools.j1939.pgn_from_frame_id
-        return bool(got.source_address == want.source_address and pgn(msg.arbitration_id) == pgn(frame_id))
+        return _same_j1939_source_and_pgn(msg.arbitration_id, frame_id)
 
     # Frames -----------------------------------------------------------------------------------
     def encode(
@@ -245,19 +268,14 @@ class SignalMap:
     ) -> can.Message:
         """A frame of ``part``: SI ``quantities`` converted and limited to their signals' ranges,
         ``raw`` signal values, the constants, the counter (modulo its width) and the checksum."""
-        message = part.message
-        values: dict[str, float] = {s.name: _zero(s) for s in message.signals}
-        values.update(part.constants)
+        values = dict(part.defaults)
         values.update(raw)
         for quantity, si in quantities.items():
-            name = part.signals[quantity]
-            low, high = signal_range(message, name)
-            values[name] = min(max(si / part.factors[quantity], low), high)
+            name, factor, low, high = part.bounds[quantity]
+            values[name] = min(max(si / factor, low), high)
         if part.counter is not None:
             values[part.counter] = counter % part.counter_modulus
-        if part.checksum is not None:
-            values[part.checksum.signal] = 0
-        data = bytearray(message.encode(values, strict=False))
+        data = bytearray(part.message.encode(values, strict=False))
         if part.checksum is not None:
             data[part.checksum.byte] = part.checksum.compute(bytes(data))
         return can.Message(arbitration_id=frame_id, data=bytes(data), is_extended_id=self.extended)
@@ -295,22 +313,21 @@ class SignalMap:
     ) -> can.Message:
         """A status frame (the emulator's)."""
         raw: dict[str, float] = {}
+        active = faults.value  # (the bits as an int: a Flag's & costs a microsecond here)
         if self.state is not None:
             state = self.state
-            raw[state.signal] = state.fault[0] if faults & LATCHED else (
+            raw[state.signal] = state.fault[0] if active & LATCHED.value else (
                 state.enabled[0] if enabled else state.disabled
             )  # fmt: skip
         else:
             raw[self.status.signals["enabled"]] = int(enabled)
         if self.fault_code is not None:
             code = self.fault_code
-            raw[code.signal] = next((v for v, bit in code.codes.items() if faults & bit), code.none)
+            raw[code.signal] = next((v for v, bit in code.codes.items() if active & bit.value), code.none)
         for name, bit in self.fault_bits.items():
-            raw[name] = int(bool(faults & bit))
-        if "command_counter" in self.status.signals:
-            raw[self.status.signals["command_counter"]] = command_counter % _modulus(
-                self.status.message, self.status.signals["command_counter"]
-            )
+            raw[name] = int(bool(active & bit.value))
+        if self._echo_modulus:
+            raw[self.status.signals["command_counter"]] = command_counter % self._echo_modulus
         quantities = {"position": position}
         if "current" in self.status.signals:
             quantities["current"] = current
@@ -373,6 +390,16 @@ class SignalMap:
 
 #: Faults that latch in the drive (and show as its fault state).
 LATCHED = Fault.WATCHDOG | Fault.OVERCURRENT
+
+
+@lru_cache(maxsize=4096)
+def _same_j1939_source_and_pgn(frame_id: int, mapped_id: int) -> bool:
+    """Whether a 29-bit ID carries the mapped frame's PGN from its source address. Once per ID:
+    cantools' J1939 helpers cost about 60 us a call here, in the notifier thread of every frame."""
+    got = cantools.j1939.frame_id_unpack(frame_id)
+    want = cantools.j1939.frame_id_unpack(mapped_id)
+    pgn = cantools.j1939.pgn_from_frame_id
+    return bool(got.source_address == want.source_address and pgn(frame_id) == pgn(mapped_id))
 
 
 def _si(quantity: str) -> str:

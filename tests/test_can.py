@@ -9,6 +9,7 @@ import signal
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import cantools
@@ -261,6 +262,36 @@ def emulated_drive():
     finally:
         drive.close()
         stop_emulator()
+
+
+@pytest.mark.parametrize("map_name", ["actuator", "spreader-ecu"])
+def test_an_emulator_in_the_benchs_process_sleeps_to_each_status_and_does_not_spin(map_name, monkeypatch):
+    """In a thread of the bench's process an emulator that spins before each status holds the
+    interpreter's lock that the bench's loop waits for at its tick (a J1939 run skipped more
+    than half of its periods). Its clock reads tell: a spin reads it hundreds of times a status."""
+    import drivers.emulator as emulator_module
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    reads = [0]
+
+    def monotonic() -> float:
+        reads[0] += 1
+        return time.monotonic()
+
+    monkeypatch.setattr(emulator_module, "time", SimpleNamespace(monotonic=monotonic, sleep=time.sleep))
+    node = {"map": map_name, "node_id": 0x80} if map_name != "actuator" else {}
+    config = CanConfig(bus=f"virtual:spin-{time.monotonic_ns()}", **node)  # type: ignore[arg-type]
+    emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config)
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
+    thread.start()
+    assert ready.wait(5)
+    time.sleep(0.3)
+    stop.set()
+    thread.join(5)
+    assert emulator.stats.status_sent > 100  # it served
+    assert reads[0] / emulator.stats.status_sent < 20
 
 
 def test_no_drive_on_the_bus_is_a_clear_drive_error():

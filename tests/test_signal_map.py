@@ -11,7 +11,9 @@ import subprocess
 import threading
 import time
 import tomllib
+from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -104,6 +106,28 @@ def test_the_receiver_checks_crc_counter_pgn_and_source_address():
     standard = can.Message(arbitration_id=ECU.status_id & 0x7FF, data=frames[14].data, is_extended_id=False)
     assert rx.accept(standard) is None
     assert sum(rx.rejected.values()) == 2
+
+
+@pytest.mark.no_bus
+def test_the_receiver_works_out_a_j1939_ids_pgn_and_source_once_per_id(monkeypatch):
+    """cantools' J1939 helpers cost about 60 us a call here: unpacking both IDs of every frame
+    took 0.25 ms a status in the notifier thread, under the lock the bench's loop waits for."""
+    unpacked: Counter[int] = Counter()
+    unpack = cantools.j1939.frame_id_unpack
+
+    def counting(frame_id: int) -> Any:
+        unpacked[frame_id] += 1
+        return unpack(frame_id)
+
+    status_id, frames = ECU.status_id, _status_frames(300)
+    other_source = [
+        can.Message(arbitration_id=status_id + 1, data=f.data, is_extended_id=True) for f in frames[:50]
+    ]
+    rx = Receiver("status", status_id, signal_map_of(ECU))
+    monkeypatch.setattr(cantools.j1939, "frame_id_unpack", counting)
+    assert all(rx.accept(f) is not None for f in frames)
+    assert all(rx.accept(f) is None for f in other_source)
+    assert sum(unpacked.values()) <= 8  # (each pair of IDs once: its two IDs and their PGNs)
 
 
 def test_a_drive_at_another_source_address_is_never_taken_for_ours():

@@ -95,11 +95,12 @@ def _emulator(kind: str, bench: Bench, config: CanConfig, x0: tuple[float, float
             bench.simulated_plant, bench.limits, bench.sensor, config, bench.cia402, bench.drive,
             eds_path(bench.cia402.eds), bench.loop.dt, x0, bench.substeps,
         )  # fmt: skip
-    from drivers.emulator import DriveEmulator
+    from drivers.emulator import OWN_PROCESS_SPIN, DriveEmulator
 
     return DriveEmulator(
-        bench.simulated_plant, bench.limits, bench.sensor, config, x0, bench.substeps, bench.drive
-    )
+        bench.simulated_plant, bench.limits, bench.sensor, config, x0, bench.substeps, bench.drive,
+        spin=OWN_PROCESS_SPIN,
+    )  # fmt: skip
 
 
 @main.command()
