@@ -61,8 +61,8 @@ class DriveEmulator:
         How long before each status it busy-waits (s), to send it on time: for an emulator in
         a process of its own (:data:`OWN_PROCESS_SPIN`). In a thread of the bench's process
         (the default, 0) a spin holds the interpreter's lock that the bench's loop waits for
-        at its tick, for up to the switch interval (5 ms): on a J1939 map that made the loop
-        skip more than half of its periods.
+        at its tick, for up to the switch interval (5 ms): with the J1939 map's frames, a run
+        skipped 386-1,461 of its 3,000 periods.
 
     Raises
     ------

@@ -394,8 +394,9 @@ LATCHED = Fault.WATCHDOG | Fault.OVERCURRENT
 
 @lru_cache(maxsize=4096)
 def _same_j1939_source_and_pgn(frame_id: int, mapped_id: int) -> bool:
-    """Whether a 29-bit ID carries the mapped frame's PGN from its source address. Once per ID:
-    cantools' J1939 helpers cost about 60 us a call here, in the notifier thread of every frame."""
+    """Whether a 29-bit ID carries the mapped frame's PGN from its source address, worked out once
+    per pair of IDs: cantools' J1939 helpers cost about 60 us a call here, and the receiver asks
+    for every frame, in the notifier thread."""
     got = cantools.j1939.frame_id_unpack(frame_id)
     want = cantools.j1939.frame_id_unpack(mapped_id)
     pgn = cantools.j1939.pgn_from_frame_id
