@@ -30,6 +30,7 @@ from drivers.can_protocol import (
     encode_status,
     frame_bits,
     parse_bus_spec,
+    serving,
 )
 from drivers.emulator import DriveEmulator
 from hil.bench import rig
@@ -283,13 +284,8 @@ def test_an_emulator_in_the_benchs_process_sleeps_to_each_status_and_does_not_sp
     node = {"map": map_name, "node_id": 0x80} if map_name != "actuator" else {}
     config = CanConfig(bus=f"virtual:spin-{time.monotonic_ns()}", **node)  # type: ignore[arg-type]
     emulator = DriveEmulator(PlantParams(), Limits(), SensorConfig(), config)
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
-    thread.start()
-    assert ready.wait(5)
-    time.sleep(0.3)
-    stop.set()
-    thread.join(5)
+    with serving(emulator, "drive-emulator"):  # (as --drive can serves it on a virtual bus)
+        time.sleep(0.3)
     assert emulator.stats.status_sent > 100  # it served
     assert reads[0] / emulator.stats.status_sent < 20
 
