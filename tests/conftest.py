@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import gc
 import os
 
 import pytest
@@ -47,8 +48,7 @@ def quiet_bench(bench):
     )
 
 
-@pytest.fixture
-def remote_bus():
+def _remote_bus():
     """python-can-remote serving a virtual bus on 127.0.0.1, in its own process."""
     from hil.bench.rig import start_remote_bus, stop_process
 
@@ -57,6 +57,13 @@ def remote_bus():
         yield spec
     finally:
         stop_process(proc)
+
+
+#: A bus server of a test's own.
+remote_bus = pytest.fixture(_remote_bus, name="remote_bus")
+#: One bus server for a class's tests, each of which starts and stops its own emulator on it
+#: (the server's start, python-can's import with asammdf's, is about a second).
+class_remote_bus = pytest.fixture(_remote_bus, name="class_remote_bus", scope="class")
 
 
 #: Test modules that run the loop in real time or talk over a bus, every test of them.
@@ -72,7 +79,24 @@ def pytest_collection_modifyitems(config, items):
             continue  # (a test of such a module that opens no bus and runs nothing in real time)
         if (
             module in REALTIME_MODULES
-            or "remote_bus" in getattr(item, "fixturenames", ())
+            or {"remote_bus", "class_remote_bus"} & set(getattr(item, "fixturenames", ()))
             or item.get_closest_marker("realtime") is not None
         ):
             item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
+@pytest.fixture(autouse=True)
+def _heap_frozen_in_real_time(request):
+    """A real-time or CAN test runs with the worker's heap frozen (``gc.freeze()``), as the
+    bench's loop runs with its own: a full collection of a test worker's heap took 0.1-0.56 s,
+    0.2 s of it inside a CiA 402 contract test, and a test that holds a drive in the worker's
+    process (an emulator's thread, a notifier's) failed once on a 0.36 s status timeout, which
+    fits one. Collections still run, over what the test made."""
+    if request.node.get_closest_marker("xdist_group") is None:
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

@@ -225,6 +225,72 @@ def test_the_garbage_collector_runs_in_a_periods_slack_never_inside_a_step(tmp_p
     assert not any(started), f"{sum(started)} of {len(started)} collections started inside a step"
 
 
+def test_no_collection_runs_from_the_drives_open_to_the_end_of_its_safe_stop(tmp_path, monkeypatch):
+    """A full collection of a CAN bench's imports took 0.12 s here (0.1-0.56 s in a test
+    worker's); between a drive's first status and the loop's first read it would be a status
+    timeout (rig: 20 ms). A drive whose open and disable leave cyclic garbage (the collector
+    due at once): no collection starts from its open to the end of its close, the loop's slack
+    aside."""
+    import gc
+
+    from drivers.simulated import SimulatedDrive
+    from hil.bench.clock import RealTimeClock
+
+    phase = ["before"]
+    started: list[str] = []  # the phase of each collection
+    open_, disable, close, wait_tick = (
+        SimulatedDrive.open,
+        SimulatedDrive.disable,
+        SimulatedDrive.close,
+        RealTimeClock.wait_tick,
+    )
+    due = 3 * gc.get_threshold()[0]
+
+    def leave_cycles() -> None:
+        for _ in range(due):
+            cycle: list = []
+            cycle.append(cycle)
+
+    def opening(self):
+        phase[0] = "open to the first tick"
+        open_(self)
+        leave_cycles()
+
+    def ticking(self, k):
+        lateness = wait_tick(self, k)
+        phase[0] = "loop"  # (its collections run in a period's slack, the test above)
+        return lateness
+
+    def disabling(self):
+        phase[0] = "safe stop"
+        disable(self)
+        leave_cycles()
+
+    def closing(self):
+        close(self)
+        leave_cycles()
+        phase[0] = "after"
+
+    def watch(stage, info):
+        if stage == "start":
+            started.append(phase[0])
+
+    for name, method in (("open", opening), ("disable", disabling), ("close", closing)):
+        monkeypatch.setattr(SimulatedDrive, name, method)
+    monkeypatch.setattr(RealTimeClock, "wait_tick", ticking)
+    scenario = dataclasses.replace(load_scenario("paper-tf2", load_bench()), duration=0.2)
+    gc.callbacks.append(watch)
+    try:
+        options = RunOptions(realtime=True, out=tmp_path, record=False, analysis=False)
+        run_scenario(scenario, options)
+        leave_cycles()  # (the collector is back: this starts one)
+    finally:
+        gc.callbacks.remove(watch)
+    assert phase[0] == "after" and "after" in started, started
+    assert not {"open to the first tick", "safe stop"} & set(started), started
+
+
+@pytest.mark.no_bus  # (the collector alone: nothing in real time)
 def test_a_collection_overdue_runs_even_in_a_loop_that_never_has_the_slack():
     """SlackCollector with no slack left in any period: the young generation still stays
     bounded (OVERDUE times its threshold), and the collector is back as it was after."""

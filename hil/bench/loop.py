@@ -11,7 +11,9 @@ Whatever ends the run (its end, an exception, Ctrl-C, SIGTERM), the ``finally`` 
 row before the sinks close.
 
 In real time, Python's cyclic garbage collector runs only in a period's slack
-(:class:`SlackCollector`), never inside a step.
+(:class:`SlackCollector`), never inside a step, and not at all from the drive's open to the
+end of its safe stop: a full collection of a CAN bench's imports (138,000 objects) took
+0.12 s here, six times the rig's 20 ms status timeout.
 """
 
 from __future__ import annotations
@@ -77,6 +79,9 @@ def run_loop(
     retreating = False
     signals = signals or SignalGuard()
     garbage = SlackCollector(slack)
+    # (before the drive opens: a full collection between its first status and the loop's first
+    # read would be a status timeout)
+    garbage.pause()
     try:
         try:  # a drive that cannot start is bad set-up (one line, no run), not a failed run
             drive.open()
@@ -86,7 +91,6 @@ def run_loop(
             result.setup_error = str(exc)
             raise
         estimator = make_estimator(first_measurement)
-        garbage.pause()
         clock.start()
         signals.poll(clock.interrupt)
         while k < n_steps:
@@ -191,13 +195,15 @@ def run_loop(
         result.faults.append(result.reason)
         result.error = traceback.format_exc()
     finally:
-        garbage.resume()
         signals.defer()
         # The periods that ran are those recorded (a stop may land before or after a row).
         result.steps = trace.rows
-        if result.steps and not clock.realtime:
-            clock.wait_tick(round(t_next / dt))  # the last period is integrated before its row
-        _safe_stop(drive, trace, truth, t_next, planned, estimator)
+        try:
+            if result.steps and not clock.realtime:
+                clock.wait_tick(round(t_next / dt))  # the last period is integrated before its row
+            _safe_stop(drive, trace, truth, t_next, planned, estimator)
+        finally:
+            garbage.resume()  # (after the drive's 0 V and disable, not before them)
         result.wall_s = time.perf_counter() - wall0
         trace.close()
     result.faults[:0] = [f"{e.t:.3f} s {e.kind}: {e.cause} -> {e.reaction}" for e in supervisor.events]
