@@ -167,11 +167,11 @@ class TestCia402OverRemoteBus(Cia402Contract):
     start = 0.0
 
     @pytest.fixture(autouse=True)
-    def _rig(self, remote_bus: str) -> Iterator[None]:
+    def _rig(self, class_remote_bus: str) -> Iterator[None]:
         from hil.bench.rig import emulating
 
-        self.spec = remote_bus
-        with emulating(remote_bus, bench=CI_BENCH, drive="cia402"):
+        self.spec = class_remote_bus
+        with emulating(class_remote_bus, bench=CI_BENCH, drive="cia402"):
             yield
 
     @contextlib.contextmanager

@@ -207,16 +207,16 @@ class TestCanDriveOverRemoteBus(RealTimeCan):
     can_map = "actuator"
 
     @pytest.fixture(autouse=True)
-    def _rig(self, remote_bus: str, tmp_path) -> Iterator[None]:
+    def _rig(self, class_remote_bus: str, tmp_path) -> Iterator[None]:
         from hil.bench.rig import emulating
 
-        self.spec = remote_bus
+        self.spec = class_remote_bus
         bench = tmp_path / "bench.toml"  # the CI bench, on this class's map
         ci_bench = CI_BENCH.read_text()
         bench.write_text(
             ci_bench.replace("[can]\n", f'[can]\nmap = "{self.can_map}"\nnode_id = {MAPS[self.can_map]}\n', 1)
         )
-        with emulating(remote_bus, bench=bench):
+        with emulating(class_remote_bus, bench=bench):
             yield
 
     @contextlib.contextmanager
