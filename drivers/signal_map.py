@@ -146,7 +146,7 @@ class MessageMap:
     checksum: Checksum | None = None
     constants: dict[str, float] = field(default_factory=dict)
 
-    @cached_property
+    @property
     def counter_modulus(self) -> int:
         """The counter's period: 2 to the counter signal's bit length."""
         assert self.counter is not None
@@ -213,12 +213,6 @@ class SignalMap:
     state: StateMap | None = None
     fault_code: FaultCodes | None = None
     fault_bits: dict[str, Fault] = field(default_factory=dict)
-
-    @cached_property
-    def _echo_modulus(self) -> int:
-        """The modulus of the status's echo of the command counter (0: the map has none)."""
-        echo = self.status.signals.get("command_counter")
-        return _modulus(self.status.message, echo) if echo is not None else 0
 
     @property
     def setpoint(self) -> Literal["voltage", "current"]:
@@ -326,8 +320,9 @@ class SignalMap:
             raw[code.signal] = next((v for v, bit in code.codes.items() if active & bit.value), code.none)
         for name, bit in self.fault_bits.items():
             raw[name] = int(bool(active & bit.value))
-        if self._echo_modulus:
-            raw[self.status.signals["command_counter"]] = command_counter % self._echo_modulus
+        echo = self.status.signals.get("command_counter")
+        if echo is not None:
+            raw[echo] = command_counter % _modulus(self.status.message, echo)
         quantities = {"position": position}
         if "current" in self.status.signals:
             quantities["current"] = current
@@ -414,7 +409,9 @@ def _zero(sig: Any) -> float:
     return min(max(0.0, low), high)
 
 
+@cache  # (a counter's modulus, asked for in every frame encoded)
 def _modulus(message: cantools.database.can.Message, name: str) -> int:
+    """2 to the bit length of the signal ``name``: the period of a counter carried in it."""
     return int(2 ** message.get_signal_by_name(name).length)
 
 
