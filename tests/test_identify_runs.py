@@ -3,6 +3,7 @@ truth is known (the run's bench), from the run folder, its trace.csv and its CAN
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -144,3 +145,25 @@ def test_a_copied_run_folder_still_validates(excitation_run, tmp_path):
     scores = json.loads((out / "validation.json").read_text())["signals"]
     assert scores["current"]["fit_percent"] > 99.0
     assert np.isfinite(scores["velocity"]["fit_percent"])
+
+
+def test_inverse_method_settles_and_does_not_hang_on_the_datas_last_digits(excitation_run):
+    """IDIM-IV's refinement is a contraction: it settles, and data that differ in their last
+    digits (1e-13 m, as two CPUs' BLAS kernels left the same run) give the same estimate. With
+    the friction's bare sign in the instruments it wandered over beta 1.36-1.43 for its ten
+    refinements and stopped where the kernel had led it (1.36 on one CPU: 2.9 % off)."""
+    from hil.ident.identify import IV_ITERATIONS, inverse_fit
+    from hil.ident.run_data import experiment_from_run
+
+    exp = experiment_from_run(excitation_run)
+    wobble = 1e-13 * np.sin(np.arange(len(exp.position)))  # (m: the kernels' difference)
+    fits = [
+        inverse_fit(e, ("M", "beta", "Fm"))
+        for e in (exp, dataclasses.replace(exp, position=exp.position + wobble))
+    ]
+    for fit in fits:
+        assert fit.converged, fit.message
+        assert fit.evaluations < IV_ITERATIONS, fit.message
+    for name in ("M", "beta", "Fm"):
+        assert fits[1].parameters[name] == pytest.approx(fits[0].parameters[name], rel=1e-6), name
+        assert abs(fits[0].parameters[name] - getattr(TRUTH, name)) < 3 * fits[0].std[name], name

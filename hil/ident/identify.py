@@ -31,6 +31,11 @@ from hil.ident.validation import initial_state, score, simulate
 
 INVERSE_PARAMETERS = ("M", "beta", "Fc", "Fm", "offset")
 _EDGE = 100  # samples dropped at each end, where the zero-phase filter is not settled
+#: The instruments' friction sign is ``tanh(q' / v_s)``, with ``v_s`` this share of the
+#: simulated peak speed (see :func:`inverse_fit`).
+INSTRUMENT_SIGN_SPEED = 0.05
+#: IDIM-IV's refinements at most; an estimate still moving after them is not converged.
+IV_ITERATIONS = 10
 
 
 @dataclass
@@ -62,6 +67,14 @@ def inverse_fit(exp: Experiment, params: tuple[str, ...]) -> Identified:
     in variables; on a simulated run M came out 8 % low). The instruments are the same
     regressors computed from the model's simulated, noise-free position (Gautier et al.'s
     IDIM-IV), refined until the estimate settles.
+
+    In the instruments the friction's ``sign(q')`` is ``tanh(q' / v_s)``, ``v_s`` =
+    :data:`INSTRUMENT_SIGN_SPEED` of the simulated peak speed (m/s). With the bare sign, the
+    simulated speed's dither about zero at each reversal made the instruments jump with the
+    parameters' last digits: the refinement wandered over beta 1.36-1.43 (truth 1.40) without
+    settling, and where it stopped depended on the CPU's BLAS kernel. Any instrument
+    uncorrelated with the sensors' noise keeps the estimate consistent; a smooth one makes
+    the refinement a contraction.
     """
     unknown = [p for p in params if p not in INVERSE_PARAMETERS]
     if unknown:
@@ -81,8 +94,11 @@ def inverse_fit(exp: Experiment, params: tuple[str, ...]) -> Identified:
     body = slice(_EDGE, len(exp.t) - _EDGE)
     f = scipy.signal.filtfilt(b, a, force)[body]
 
-    def regression(position: np.ndarray, values: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
-        """The regressors of ``params`` and the force less the held parameters' part."""
+    def regression(
+        position: np.ndarray, values: dict[str, float], instruments: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The regressors of ``params`` and the force less the held parameters' part; with
+        ``instruments``, of a simulated position, the friction's sign smoothed."""
         q = scipy.signal.filtfilt(b, a, position)
         qd = np.gradient(q, exp.dt)
         qdd = np.gradient(qd, exp.dt)
@@ -90,11 +106,13 @@ def inverse_fit(exp: Experiment, params: tuple[str, ...]) -> Identified:
         # The Stribeck part sign(v) (Fm - Fc) exp(-alpha |v|), alpha held, is linear in Fc and
         # Fm; left out, it biases every parameter where the model has Fm > Fc (the paper's).
         decay = np.exp(-v["alpha"] * np.abs(qd)) if v.get("Fm", 0.0) > v.get("Fc", 0.0) else 0.0 * qd
+        peak = float(np.max(np.abs(qd[body]))) if instruments else 0.0
+        sign = np.tanh(qd / (INSTRUMENT_SIGN_SPEED * peak)) if peak > 0.0 else np.sign(qd)
         columns = {
             "M": qdd,
             "beta": qd,
-            "Fc": np.sign(qd) * (1.0 - decay),
-            "Fm": np.sign(qd) * decay,
+            "Fc": sign * (1.0 - decay),
+            "Fm": sign * decay,
             "offset": np.ones_like(qd),
         }
         held = sum((v.get(n, 0.0) * columns[n] for n in INVERSE_PARAMETERS if n not in params), 0.0 * qd)
@@ -111,21 +129,20 @@ def inverse_fit(exp: Experiment, params: tuple[str, ...]) -> Identified:
             f"regressor rank {rank} < {len(params)}: the data do not excite every parameter",
             "inverse",
         )
-    iterations, Z = 0, X
-    while iterations < 10:
+    iterations, Z, settled = 0, X, False
+    while iterations < IV_ITERATIONS and not settled:
         iterations += 1
         values = dict(zip(params, theta.tolist(), strict=True))
         try:
-            Z, _ = regression(simulate(exp, values).position, values)
+            Z, _ = regression(simulate(exp, values).position, values, instruments=True)
         except ValueError:  # the LS start is one the model refuses (Fc > Fm): keep LS
+            settled = True
             break
         X, held = regression(exp.position, values)
         y = f - held
         new = np.linalg.solve(Z.T @ X, Z.T @ y)
         settled = np.allclose(new, theta, rtol=1e-6, atol=0.0)
         theta = new
-        if settled:
-            break
     residual = y - X @ theta
     # Filtered, differentiated data leave coloured residuals: a HAC covariance of the IV
     # estimate, (Z'X)^-1 S (X'Z)^-1 with S the Newey-West sum of the moments z_t e_t.
@@ -138,9 +155,11 @@ def inverse_fit(exp: Experiment, params: tuple[str, ...]) -> Identified:
     return Identified(
         dict(zip(params, theta.tolist(), strict=True)),
         dict(zip(params, std.tolist(), strict=True)),
-        True,
-        f"instrumental variables from the simulated model, {iterations} iterations",
+        settled,
+        f"instrumental variables from the simulated model, {iterations} iterations"
+        + ("" if settled else f": still moving after {IV_ITERATIONS} (relative change > 1e-6)"),
         "inverse",
+        evaluations=iterations,  # (one simulation each)
         extra={
             "force_relative_error_percent": float(100 * np.linalg.norm(residual) / np.linalg.norm(y)),
             "std_method": (
