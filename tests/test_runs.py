@@ -215,7 +215,20 @@ def test_realtime_run_counts_jitter(tmp_path):
 
 def test_perf_runs_every_benchmark_and_reports_it():
     """The benchmark command itself works (its figures are read by people, never asserted)."""
-    quick = ["--seconds", "0.2", "--repeats", "60", "--runs", "1", "--starts", "1", "--batch", "1,2"]
+    quick = [
+        "--seconds",
+        "0.2",
+        "--repeats",
+        "60",
+        "--runs",
+        "1",
+        "--starts",
+        "1",
+        "--batch",
+        "1,2",
+        "--sweep-samples",
+        "4",
+    ]
     result = CliRunner().invoke(main, ["perf", *quick, "--rounds", "1"])
     assert result.exit_code == 0, result.output
     for figure in (
@@ -234,5 +247,7 @@ def test_perf_runs_every_benchmark_and_reports_it():
         "compiled path / protocol loop",
         "jitter_p99_us",
         "overruns",
+        "sweep workers, hil sweep production-spread (4 points",
+        "2 workers",
     ):
         assert figure in result.output

@@ -57,31 +57,79 @@ STARTUP_CASES: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
 }
 
 
-def startup_benchmark(rounds: int) -> dict[str, tuple[float, float]]:
-    """Each of :data:`STARTUP_CASES` ``rounds`` times, alternating (the machine's load then
-    falls on all alike): wall time from process start to exit, median and p99 (s). The cached
-    run reads the analysis from a cache of its own, filled by one run first."""
+def _median_p99(samples: dict[Any, list[float]]) -> dict[Any, tuple[float, float]]:
+    return {n: (float(np.median(s)), float(np.percentile(s, 99))) for n, s in samples.items()}
+
+
+def _python(args: list[str], folder: Path, **env: str) -> float:
+    """Run ``python -P ARGS`` in ``folder`` as a user would (the cache in ``folder``, no
+    PYTHONPATH, ``env`` over the rest); its wall time from start to exit (s)."""
     import os
     import subprocess
     import sys
 
+    environment = {**os.environ, "HIL_CACHE_DIR": str(folder / "cache"), **env}
+    environment.pop("PYTHONPATH", None)
+    t0 = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-P", *args], env=environment, cwd=folder, capture_output=True, text=True
+    )
+    if done.returncode:  # (one line, as for any bad input: the case's own last line)
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise click.ClickException(f"python {' '.join(args)}: exit status {done.returncode}: {last}")
+    return time.perf_counter() - t0
+
+
+def startup_benchmark(rounds: int) -> dict[str, tuple[float, float]]:
+    """Each of :data:`STARTUP_CASES` ``rounds`` times, alternating (the machine's load then
+    falls on all alike): wall time from process start to exit, median and p99 (s). The cached
+    run reads the analysis from a cache of its own, filled by one run first."""
     samples: dict[str, list[float]] = {name: [] for name in STARTUP_CASES}
     with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "HIL_CACHE_DIR": str(Path(tmp) / "cache")}
-        env.pop("PYTHONPATH", None)
 
         def start(name: str) -> float:
             args, changes = STARTUP_CASES[name]
-            command = [sys.executable, "-P", *(a.replace("{out}", str(Path(tmp) / "run")) for a in args)]
-            t0 = time.perf_counter()
-            subprocess.run(command, env={**env, **changes}, cwd=tmp, check=True, capture_output=True)
-            return time.perf_counter() - t0
+            return _python([a.replace("{out}", str(Path(tmp) / "run")) for a in args], Path(tmp), **changes)
 
         start("hil run paper-tf2 (analysis cached)")  # fills the cache (and the OS's file cache)
         for _ in range(rounds):
             for name in STARTUP_CASES:
                 samples[name].append(start(name))
-    return {n: (float(np.median(s)), float(np.percentile(s, 99))) for n, s in samples.items()}
+    return _median_p99(samples)
+
+
+#: The sweep ``hil perf`` runs on one worker and on more: 1,000 runs of 8 s on the batch path.
+WORKERS_SWEEP = "production-spread"
+
+
+def workers_benchmark(
+    rounds: int, workers: tuple[int, ...] = (1, 2), samples: int | None = None
+) -> dict[int, tuple[float, float]]:
+    """``hil sweep`` of :data:`WORKERS_SWEEP` (``samples`` of its points, default all) on each
+    of ``workers``, in alternating rounds, each a process as a user starts it: the sweep's own
+    ``wall_s`` from its ``summary.json`` (s; the points read, the runs stepped, the results
+    written; the interpreter's start is not in it, the pool's warm-up is), median and p99."""
+    import json
+
+    walls: dict[int, list[float]] = {n: [] for n in workers}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(rounds):
+            for n in workers:
+                out = Path(tmp) / f"sweep-{n}"
+                args = [
+                    "-m",
+                    "hil",
+                    "sweep",
+                    WORKERS_SWEEP,
+                    "--workers",
+                    str(n),
+                    "--force",
+                    "--out",
+                    str(out),
+                ]
+                _python(args + (["--samples", str(samples)] if samples else []), Path(tmp))
+                walls[n].append(float(json.loads((out / "summary.json").read_text())["wall_s"]))
+    return _median_p99(walls)
 
 
 def step_benchmarks(bench: Bench, repeats: int) -> dict[str, tuple[float, float]]:

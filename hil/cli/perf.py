@@ -46,8 +46,14 @@ def _count(name: str, default: int, help: str) -> Any:
     metavar="N,N,...",
     help="Batch sizes of the sweep's batch path, against the protocol loop.",
 )
-@click.option("--batch-only", is_flag=True, help="Only the batch path's cases.")
-@_count("--rounds", 2, "Rounds of the batch cases.")
+@click.option("--batch-only", is_flag=True, help="Only the batch path's cases: batch sizes, sweep workers.")
+@_count("--rounds", 2, "Rounds of the batch and workers cases.")
+@click.option(
+    "--sweep-samples",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Points of the workers case's sweep (default: all of production-spread's 1,000).",
+)
 @bad_input_exits_2
 def perf(
     seconds: float,
@@ -59,9 +65,17 @@ def perf(
     batch_sizes: str,
     batch_only: bool,
     rounds: int,
+    sweep_samples: int | None,
 ) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
-    from hil.bench.perf import CAN_PROTOCOLS, batch_benchmark, can_benchmark, can_summary, run_benchmarks
+    from hil.bench.perf import (
+        CAN_PROTOCOLS,
+        batch_benchmark,
+        can_benchmark,
+        can_summary,
+        run_benchmarks,
+        workers_benchmark,
+    )
 
     try:
         sizes = tuple(sorted({int(n) for n in batch_sizes.split(",")}))
@@ -73,6 +87,7 @@ def perf(
         if not batch_only:
             run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs, starts=starts)
         _print_batch(batch_benchmark(sizes, rounds), rounds)
+        _print_workers(workers_benchmark(rounds, samples=sweep_samples), rounds, sweep_samples)
         return
     protocols = [p.strip() for p in protocol_list.split(",") if p.strip()]
     unknown = [p for p in protocols if p not in CAN_PROTOCOLS]
@@ -126,3 +141,17 @@ def _print_batch(rows: list[dict[str, Any]], rounds: int) -> None:
         "  (run-periods/s: runs / median period; overall: all run-periods / the time stepping them,"
         " event periods included; ratio: overall against the protocol loop's)"
     )
+
+
+def _print_workers(walls: dict[int, tuple[float, float]], rounds: int, samples: int | None) -> None:
+    from hil.bench.perf import WORKERS_SWEEP
+
+    points = f"{samples} points" if samples else "all its points"
+    click.echo(
+        f"sweep workers, hil sweep {WORKERS_SWEEP} ({points}, the batch path), {rounds} rounds "
+        "alternating (the sweep's wall_s, median / p99, s):"
+    )
+    one = walls[min(walls)][0]
+    for n, (med, p99) in walls.items():
+        label = f"{n} worker{'s' if n > 1 else ''}"
+        click.echo(f"  {label:<10} {med:9.2f} / {p99:9.2f}   {one / med:5.2f}x one worker")
