@@ -14,6 +14,9 @@ def run() -> None:
     """Start the CLI; an interrupt before a command took over is one line and status 130."""
     try:
         _take_stop_signals()
+        from drivers.python_can import defer_mf4
+
+        defer_mf4()  # (before anything imports python-can: 0.35 s a process on a bus)
         from hil.cli import main
 
         main()

@@ -87,3 +87,48 @@ def test_each_named_module_registers_its_drive():
             [sys.executable, "-P", "-c", script], capture_output=True, text=True, env=HIL_ENV
         )
         assert run.returncode == 0, (name, module, run.stderr)
+
+
+def test_a_bench_on_a_bus_imports_python_can_without_asammdf(tmp_path):
+    """python-can imports asammdf and pandas for its MF4 classes whenever they are installed
+    (0.35 s of a 0.43 s ``import can`` here): ``hil`` holds that back. A run on a bus that
+    gets as far as opening it has python-can and cantools, and neither of those."""
+    bus = ["--drive", "can", "--bus", "remote:ws://127.0.0.1:9/", "--out", "run"]  # (nothing listens)
+    script = PROBE.replace("{watched}", repr({"can", "cantools", "asammdf", "pandas"}))
+    run = subprocess.run(
+        [sys.executable, "-P", "-c", script, json.dumps(["run", "paper-tf2", *bus])],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=HIL_ENV,
+    )  # fmt: skip
+    assert "cannot open bus" in run.stderr, run.stderr
+    assert json.loads(run.stderr.strip().splitlines()[-1]) == ["can", "cantools"]
+
+
+MF4_PROBE = """
+import json, sys
+from drivers.python_can import defer_mf4, mf4_module
+defer_mf4()
+import can, canopen
+held = sorted(m for m in ("asammdf", "pandas") if m in sys.modules)
+mf4 = mf4_module()
+with mf4.MF4Writer(sys.argv[1]) as writer:
+    writer.on_message_received(can.Message(arbitration_id=0x181, data=[1, 2, 3], timestamp=1.5))
+frames = [[m.arbitration_id, list(m.data)] for m in mf4.MF4Reader(sys.argv[1])]
+print(json.dumps([held, frames]))
+"""
+
+
+def test_python_cans_mf4_writer_and_reader_work_when_asked_for_after_the_deferral(tmp_path):
+    """Held back, asammdf comes in when an MF4 is asked for: python-can's own writer and reader
+    (a copy of its MF4 module imported with asammdf) write a file that asammdf reads alone."""
+    import asammdf
+
+    path = tmp_path / "can.mf4"
+    run = subprocess.run(
+        [sys.executable, "-P", "-c", MF4_PROBE, str(path)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=HIL_ENV,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    held, frames = json.loads(run.stdout)
+    assert held == [] and frames == [[0x181, [1, 2, 3]]]
+    with asammdf.MDF(path) as mdf:
+        assert mdf.get("CAN_DataFrame.ID").samples.tolist() == [0x181]

@@ -22,13 +22,14 @@ EMULATOR_READY = "emulating node"
 
 
 def start_remote_bus(channel: str, timeout: float = 10.0) -> tuple[subprocess.Popen[bytes], str]:
-    """python-can-remote serving a ``virtual`` bus on 127.0.0.1 only; returns it and its bus spec."""
+    """python-can-remote serving a ``virtual`` bus on 127.0.0.1 only (:mod:`drivers.bus_server`);
+    returns it and its bus spec."""
     port = free_port()
     proc = subprocess.Popen(
         [
             sys.executable,
             "-m",
-            "can_remote",
+            "drivers.bus_server",
             "-i",
             "virtual",
             "-c",

@@ -82,10 +82,12 @@ def can_log_to_mf4(log: Path, path: Path) -> int:
     """
     import can
 
+    from drivers.python_can import mf4_module
+
     tmp = path.with_name(path.name + ".tmp.mf4")
     count = 0
     try:
-        with can.LogReader(str(log)) as reader, can.MF4Writer(str(tmp)) as writer:
+        with can.LogReader(str(log)) as reader, mf4_module().MF4Writer(str(tmp)) as writer:
             for msg in reader:
                 writer.on_message_received(msg)
                 count += 1

@@ -9,6 +9,7 @@ import can
 import numpy as np
 
 from drivers.can_protocol import CanConfig, decode, signal_map_of
+from drivers.python_can import mf4_module
 from hil.config import load_bench
 from hil.config.toml import ConfigError
 from hil.data.readers import READERS, Table
@@ -34,7 +35,9 @@ def decode_can_log(path: Path, ids: CanConfig) -> Table:
     cur: list[float] = []
     t_cmd: list[float] = []
     volts: list[float] = []
-    for msg in can.LogReader(str(path)):
+    # (python-can's MF4 reader from drivers.python_can: a bench process defers its import)
+    log = mf4_module().MF4Reader(str(path)) if path.suffix == ".mf4" else can.LogReader(str(path))
+    for msg in log:
         if smap.matches("command", msg, command_id) and len(msg.data) == command.length:
             t_cmd.append(msg.timestamp)
             volts.append(smap.command_of(decode(command, bytes(msg.data)))[0])
