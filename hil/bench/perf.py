@@ -107,8 +107,9 @@ def workers_benchmark(
 ) -> dict[int, tuple[float, float]]:
     """``hil sweep`` of :data:`WORKERS_SWEEP` (``samples`` of its points, default all) on each
     of ``workers``, in alternating rounds, each a process as a user starts it: the sweep's own
-    ``wall_s`` from its ``summary.json`` (s; the points read, the runs stepped, the results
-    written; the interpreter's start is not in it, the pool's warm-up is), median and p99."""
+    ``wall_s`` from its ``summary.json`` (s: from its first run handed out to its results
+    joined; the pool starts while the sweep file is read, and only what is left of that start
+    is in it), median and p99."""
     import json
 
     walls: dict[int, list[float]] = {n: [] for n in workers}
@@ -116,18 +117,9 @@ def workers_benchmark(
         for _ in range(rounds):
             for n in workers:
                 out = Path(tmp) / f"sweep-{n}"
-                args = [
-                    "-m",
-                    "hil",
-                    "sweep",
-                    WORKERS_SWEEP,
-                    "--workers",
-                    str(n),
-                    "--force",
-                    "--out",
-                    str(out),
-                ]
-                _python(args + (["--samples", str(samples)] if samples else []), Path(tmp))
+                command = ["-m", "hil", "sweep", WORKERS_SWEEP, "--force", "--out", str(out)]
+                points = ["--samples", str(samples)] if samples else []
+                _python([*command, "--workers", str(n), *points], Path(tmp))
                 walls[n].append(float(json.loads((out / "summary.json").read_text())["wall_s"]))
     return _median_p99(walls)
 
