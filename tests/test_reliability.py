@@ -169,20 +169,27 @@ duration = 1.2
 
 def test_ctrl_c_stops_a_sweep_with_workers_and_resume_always_makes_progress(tmp_path):
     """SIGINT used to leave the workers running and throw away what they had done: now each
-    round of Ctrl-C and --resume keeps every run that finished, and the sweep completes."""
+    round of Ctrl-C and --resume keeps every run that finished, and the sweep completes. The
+    first two rounds are interrupted once a run of their own has finished (its chunk on disk),
+    the third resumes to the end. (After a fixed wait instead, a round could end before its
+    Ctrl-C on a fast machine, or be interrupted before any run on a busy one.)"""
+    from hil.bench.sweep import done_indices
+
     spec = tmp_path / "s.toml"
     spec.write_text(SWEEP)
     out = tmp_path / "sweep"
     counts = []
-    wait = 5.0  # doubled after a round in which no run finished (the workers' start-up, on a busy machine)
-    for round_ in range(12):
+    for round_ in range(3):
+        before = len(done_indices(out))
         args = ["sweep", str(spec), "--workers", "2", "--out", str(out), *(["--resume"] if round_ else [])]
         proc = hil_process(*args, cwd=tmp_path)
-        deadline = time.monotonic() + wait
-        while time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        if proc.poll() is not None:
-            proc.communicate()
+        deadline = time.monotonic() + 120
+        while round_ < 2 and proc.poll() is None and len(done_indices(out)) == before:
+            assert time.monotonic() < deadline, "no run finished in 120 s"
+            time.sleep(0.02)
+        if proc.poll() is not None or round_ == 2:
+            _, stderr = proc.communicate(timeout=120)
+            assert proc.returncode == 0, stderr
             break
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
@@ -194,13 +201,10 @@ def test_ctrl_c_stops_a_sweep_with_workers_and_resume_always_makes_progress(tmp_
         counts.append(rows)
         if rows == 12:
             break  # the signal came after the last run had finished, while the summary was written
-        assert proc.returncode == 1 and rows >= (counts[-2] if round_ else 0), (counts, stderr)
-        if rows == (counts[-2] if round_ else 0):
-            wait *= 2
-    assert any(b > a for a, b in zip([0, *counts], counts, strict=False))  # an interrupted round kept runs
+        assert proc.returncode == 1 and rows > before, (before, counts, stderr)  # what it finished is kept
+    assert counts and counts[0] < 12  # it was interrupted at least once, with runs left to do
     table = pq.read_table(out / "results.parquet")
     assert sorted(table.column("index").to_pylist()) == list(range(12))
-    assert len(counts) >= 1  # it was interrupted at least once
     assert not [p for p in _children_of_sweeps()]  # no worker left behind
 
 
