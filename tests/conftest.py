@@ -62,7 +62,7 @@ def _remote_bus():
 #: A bus server of a test's own.
 remote_bus = pytest.fixture(_remote_bus, name="remote_bus")
 #: One bus server for a class's tests, each of which starts and stops its own emulator on it
-#: (the server's start, python-can's import with asammdf's, is about a second).
+#: (each server is a process of its own, started and waited for).
 class_remote_bus = pytest.fixture(_remote_bus, name="class_remote_bus", scope="class")
 
 
