@@ -180,3 +180,41 @@ def test_a_recorder_whose_run_ends_before_recording_ends_at_once(tmp_path):
         assert proc.wait(timeout=30) == 0
     finally:
         proc.kill()
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads the recording process's /proc maps")
+def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tmp_path, monkeypatch):
+    """Beside the loop's first periods, the recording process's start-up (rerun's import, 0.6 s
+    of CPU, and its first chunk's threads and pools) made 2-16 ms stalls: most real-time runs
+    overran at their first chunk. When the drive opens, rerun is loaded in that process."""
+    import dataclasses
+
+    from drivers.simulated import SimulatedDrive
+    from hil.bench.runner import RunOptions, run_scenario
+    from hil.config import load_bench, load_scenario
+    from hil.data import recorder
+
+    started: list[subprocess.Popen[bytes]] = []
+    start, open_drive = recorder._start, SimulatedDrive.open
+
+    def starting():
+        proc, said = start()
+        started.append(proc)
+        return proc, said
+
+    loaded: list[bool] = []
+
+    def opening(self):
+        maps = Path(f"/proc/{started[-1].pid}/maps").read_text()
+        loaded.append("rerun_bindings" in maps)
+        open_drive(self)
+
+    monkeypatch.setattr(recorder, "_start", starting)
+    monkeypatch.setattr(SimulatedDrive, "open", opening)
+    scenario = dataclasses.replace(load_scenario("paper-tf2", load_bench()), duration=0.3)
+    options = RunOptions(realtime=True, out=tmp_path, record=True, analysis=False)
+    m = run_scenario(scenario, options).metrics
+    assert loaded == [True]
+    series, _ = read(tmp_path / "run.rrd")
+    assert len(series["/control/u"][0]) == m["loop"]["steps"] + 1  # (the warm-up is not in it)

@@ -352,17 +352,23 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
             " its first in the process: numba's kernels loaded)"
         )
     click.echo(
-        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each (fast-sdre + kf, simulated drive):"
+        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each in {REALTIME_ROUNDS} alternating"
+        " rounds (fast-sdre + kf, simulated drive; overruns and steps: the rounds' sums, the others"
+        " their medians, max their max):"
     )
     spin_us = bench.loop.spin_s * 1e6
-    cases = {
-        "with rerun": realtime_benchmark(bench, seconds, record=True),
-        "without": realtime_benchmark(bench, seconds, record=False),
-        "no spin": realtime_benchmark(bench, seconds, record=True, spin_s=0.0),
-        "spin 1 ms": realtime_benchmark(bench, seconds, record=True, spin_s=min(1e-3, 0.9 * bench.loop.dt)),
-        "FIFO+mlock": realtime_benchmark(bench, seconds, record=True, priority=50),
-        "bare loop": bare_loop_benchmark(bench, seconds),
-    }
+    spin_1ms = min(1e-3, 0.9 * bench.loop.dt)
+    cases = realtime_cases(
+        {
+            "with rerun": lambda s: realtime_benchmark(bench, s, record=True),
+            "without": lambda s: realtime_benchmark(bench, s, record=False),
+            "no spin": lambda s: realtime_benchmark(bench, s, record=True, spin_s=0.0),
+            "spin 1 ms": lambda s: realtime_benchmark(bench, s, record=True, spin_s=spin_1ms),
+            "FIFO+mlock": lambda s: realtime_benchmark(bench, s, record=True, priority=50),
+            "bare loop": lambda s: bare_loop_benchmark(bench, s),
+        },
+        seconds,
+    )
     click.echo(f"  {'':<24}" + "".join(f"{name:>12}" for name in cases))
     for key in cases["with rerun"]:
         cells = "".join(f"{c[key]:12.2f}" if key in c else f"{'-':>12}" for c in cases.values())
@@ -371,6 +377,35 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
         f"  (spin: the busy-wait before each tick, {spin_us:g} us unless said; FIFO+mlock: SCHED_FIFO 50"
         " and mlockall, where the OS allows; bare loop: the clock alone sleeping and spinning, no work)"
     )
+
+
+#: Rounds of the real-time cases, one after the other in each: the VM's stalls come and go
+#: within seconds, so a case run in one piece after another is compared with other minutes.
+REALTIME_ROUNDS = 5
+
+
+def realtime_cases(
+    cases: dict[str, Callable[[float], dict[str, float]]], seconds: float, rounds: int = REALTIME_ROUNDS
+) -> dict[str, dict[str, float]]:
+    """Each case run for ``seconds`` in all, in ``rounds`` alternating rounds; its figures
+    over them: the sums of ``steps`` and ``overruns``, the largest ``*max*``, the medians of the
+    rest."""
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in cases}
+    for _ in range(rounds):
+        for name, case in cases.items():
+            runs[name].append(case(seconds / rounds))
+    merged: dict[str, dict[str, float]] = {}
+    for name, figures in runs.items():
+        merged[name] = {}
+        for key in figures[0]:
+            values = [f[key] for f in figures]
+            if key in ("steps", "overruns"):
+                merged[name][key] = float(sum(values))
+            elif "max" in key:
+                merged[name][key] = float(max(values))
+            else:
+                merged[name][key] = float(np.median(values))
+    return merged
 
 
 #: The protocols ``hil perf --can`` runs side by side: a map of the ``can`` drive (its node)

@@ -115,6 +115,9 @@ class RunOptions:
         return {k: getattr(self, k) for k in keys}
 
 
+#: The longest a real-time run waits for its recording process to be ready (s): a slower
+#: one (a machine far busier than this one's 1-2 s) records all the same, started beside it.
+RECORDER_READY_S = 10.0
 #: Bytes a period of each output takes (measured on paper-tf3: 219, 378 and about 130).
 BYTES_PER_ROW = {"trace.csv": 230, "run.rrd": 400, "can.asc": 150}
 
@@ -483,6 +486,8 @@ def run_scenario(
                     rrd = options.rrd or out / "run.rrd"
                     rec = Recorder(scenario.name, rrd, options.spawn, options.connect)
                     trace.sinks.append(rec)
+                    if realtime:  # (its start-up is not run beside the loop's first periods)
+                        rec.wait_ready(RECORDER_READY_S)
                 trace.sinks.extend(extra_sinks or [])
                 priority = bench.loop.priority if realtime else 0
                 fast = None

@@ -23,6 +23,7 @@ import io
 import os
 import pickle
 import queue
+import select
 import subprocess
 import sys
 import tempfile
@@ -77,12 +78,15 @@ def _start() -> tuple[subprocess.Popen[bytes], BinaryIO]:
     proc = subprocess.Popen(
         [sys.executable, *(["-P"] if sys.flags.safe_path else []), "-m", "hil.data.recorder"],
         stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,  # (one line: "ready", :meth:`Recorder.wait_ready`)
         stderr=said,
         start_new_session=True,  # (a Ctrl-C to the run reaches the run, which finishes this)
     )
     return proc, said
 
 
+#: What the recording process says on stdout once rerun is imported and warmed up.
+READY = b"ready\n"
 #: A recording process started ahead of its run (:func:`prestart`).
 _STARTED: tuple[subprocess.Popen[bytes], BinaryIO] | None = None
 
@@ -123,9 +127,24 @@ class Recorder:
         self._queue: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
         self._lost: str | None = None
         self._closed = False
+        self._ready = False
         self._writer = threading.Thread(target=self._write, name="recorder", daemon=True)
         self._writer.start()
         self._send("open", name, None if rrd is None else str(rrd), spawn, connect)
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Wait, at most ``timeout`` (s), until the recording process has imported rerun and
+        paid its first chunk's costs (:func:`main`); False if it did not say so in time.
+
+        A real-time run starts its loop only after this: beside the loop's first periods, the
+        import (0.6 s of CPU) and the first chunk (rerun's and arrow's threads and pools
+        starting) made 2-16 ms stalls, most runs one at the first chunk."""
+        stdout = self._proc.stdout
+        if stdout is None or self._ready:
+            return self._ready
+        if select.select([stdout], [], [], timeout)[0]:
+            self._ready = stdout.readline() == READY
+        return self._ready
 
     def _send(self, *message: Any) -> None:
         if self._lost is None:  # (a recorder that is gone is not sent a run's worth of rows)
@@ -214,8 +233,12 @@ def serve(source: BinaryIO) -> None:
 
 
 def _import_recording() -> None:
+    """Import the recording's modules and warm them up, then say :data:`READY` on stdout (a
+    failure says nothing: serve raises it again, with its reason)."""
     with contextlib.suppress(Exception):
-        importlib.import_module("hil.data.recording")
+        importlib.import_module("hil.data.recording").warm_up()
+        sys.stdout.buffer.write(READY)
+        sys.stdout.buffer.flush()
 
 
 class _WithoutPandas(importlib.abc.MetaPathFinder):

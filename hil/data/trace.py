@@ -11,6 +11,7 @@ reported and dropped; it never stops the actuator's safe stop.
 from __future__ import annotations
 
 import functools
+import io
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
@@ -195,13 +196,19 @@ class CsvSink:
         self._n = len(TRACE_COLUMNS)
         self._options = pa_csv.WriteOptions(include_header=False, quoting_style="none")
         self._complete = self._file.tell()  # bytes of whole rows on disk
+        # arrow's first table and CSV write cost 1.4 ms more than the next (1.75 ms for 125
+        # rows, against 0.35): paid here, not by a real-time loop's first chunk (an overrun).
+        pa_csv.write_csv(self._table(np.full((1, self._n), np.nan)), io.BytesIO(), self._options)
 
     def tasks(self, rows: np.ndarray) -> list[Callable[[], None]]:
         n = self.rows_per_task
         return [functools.partial(self._write, rows[s : s + n]) for s in range(0, len(rows), n)]
 
+    def _table(self, rows: np.ndarray) -> pa.Table:
+        return pa.Table.from_arrays([_column(rows[:, n]) for n in range(self._n)], names=list(TRACE_COLUMNS))
+
     def _write(self, rows: np.ndarray) -> None:
-        table = pa.Table.from_arrays([_column(rows[:, n]) for n in range(self._n)], names=list(TRACE_COLUMNS))
+        table = self._table(rows)
         try:
             pa_csv.write_csv(table, self._file, self._options)
             self._file.flush()
