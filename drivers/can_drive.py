@@ -35,6 +35,7 @@ from drivers.base import (
     TimeSource,
 )
 from drivers.can_protocol import (
+    NOTIFIER_TIMEOUT,
     STATUS,
     CanConfig,
     CanLog,
@@ -112,7 +113,7 @@ class CanDrive(DriveBase):
         listeners: list[Any] = [self._on_message]
         if self._log_path is not None:
             self._log = CanLog(self._log_path)
-        self._notifier = can.Notifier(self._bus, listeners, timeout=0.005)
+        self._notifier = can.Notifier(self._bus, listeners, timeout=NOTIFIER_TIMEOUT)
         deadline = time.monotonic() + _FIRST_STATUS_WAIT
         while self._latest is None and time.monotonic() < deadline:
             self._send(0.0)  # disabled commands keep the drive's watchdog fed while we wait

@@ -42,6 +42,10 @@ from drivers.can_config import CanConfig, split_bus_spec
 from drivers.map_files import MapError, resolve_map
 from drivers.signal_map import MessageMap, SignalMap, load_signal_map
 
+#: How long a ``Notifier``'s receive waits before it looks whether it was stopped (s): a
+#: close waits that long for it. (canopen's network waits 1 s, ``NOTIFIER_CYCLE``: a CiA 402
+#: drive's close and its emulator's took 1 s each.)
+NOTIFIER_TIMEOUT = 0.005
 #: The two parts of a drive's protocol.
 COMMAND = "command"
 STATUS = "status"

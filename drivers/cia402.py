@@ -65,6 +65,7 @@ from drivers.base import (
     TimeSource,
 )
 from drivers.can_protocol import (
+    NOTIFIER_TIMEOUT,
     CanConfig,
     CanLog,
     arrival,
@@ -159,6 +160,8 @@ def _packer(od: canopen.ObjectDictionary, indices: tuple[int, ...]) -> struct.St
 class StampingNetwork(canopen.Network):
     """canopen's network, stamping what it sends (:func:`~drivers.can_protocol.send_frame`) and
     logging it (received frames are logged by a listener)."""
+
+    NOTIFIER_CYCLE = NOTIFIER_TIMEOUT
 
     def __init__(self, bus: can.BusABC, log: Callable[[can.Message, bool], None] | None = None) -> None:
         super().__init__(bus)

@@ -23,7 +23,16 @@ from dataclasses import dataclass
 import can
 
 from drivers.base import Fault
-from drivers.can_protocol import COMMAND, CanConfig, Receiver, arrival, open_bus, send_frame, signal_map_of
+from drivers.can_protocol import (
+    COMMAND,
+    NOTIFIER_TIMEOUT,
+    CanConfig,
+    Receiver,
+    arrival,
+    open_bus,
+    send_frame,
+    signal_map_of,
+)
 from drivers.current_loop import DriveConfig
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig, SimulatedDrive
@@ -150,7 +159,7 @@ class DriveEmulator:
         """
         bus = open_bus(self.config)
         self._t0 = time.monotonic()
-        notifier = can.Notifier(bus, [self.on_message], timeout=0.005)
+        notifier = can.Notifier(bus, [self.on_message], timeout=NOTIFIER_TIMEOUT)
         period = self.config.status_period
         counter = 0
         try:
