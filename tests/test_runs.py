@@ -215,7 +215,7 @@ def test_realtime_run_counts_jitter(tmp_path):
 
 def test_perf_runs_every_benchmark_and_reports_it():
     """The benchmark command itself works (its figures are read by people, never asserted)."""
-    quick = ["--seconds", "0.2", "--repeats", "60", "--runs", "1", "--starts", "1"]
+    quick = ["--seconds", "0.2", "--realtime-rounds", "1", "--repeats", "60", "--runs", "1", "--starts", "1"]
     batch = ["--batch", "1,2", "--sweep-samples", "4", "--rounds", "1"]
     result = CliRunner().invoke(main, ["perf", *quick, *batch])
     assert result.exit_code == 0, result.output

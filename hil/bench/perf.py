@@ -323,7 +323,42 @@ def batch_benchmark(sizes: tuple[int, ...], rounds: int, protocol_runs: int = 3)
     return [{"case": name, **{k: float(np.median(v)) for k, v in row.items()}} for name, row in rows.items()]
 
 
-def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7, starts: int = 5) -> None:
+#: Rounds of the real-time cases, one after the other in each: the VM's stalls come and go
+#: within seconds, so a case run in one piece after another is compared with other minutes.
+REALTIME_ROUNDS = 5
+
+
+def realtime_cases(
+    cases: dict[str, Callable[[float], dict[str, float]]], seconds: float, rounds: int = REALTIME_ROUNDS
+) -> dict[str, dict[str, float]]:
+    """Each case run for ``seconds`` in all, in ``rounds`` alternating rounds; its figures
+    over them: the sums of ``steps`` and ``overruns``, the largest ``*max*``, the medians of the
+    rest."""
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in cases}
+    for _ in range(rounds):
+        for name, case in cases.items():
+            runs[name].append(case(seconds / rounds))
+    merged: dict[str, dict[str, float]] = {}
+    for name, figures in runs.items():
+        merged[name] = {}
+        for key in figures[0]:
+            values = [f[key] for f in figures]
+            if key in ("steps", "overruns"):
+                merged[name][key] = float(sum(values))
+            elif "max" in key:
+                merged[name][key] = float(max(values))
+            else:
+                merged[name][key] = float(np.median(values))
+    return merged
+
+
+def run_benchmarks(
+    seconds: float = 10.0,
+    repeats: int = 2000,
+    sim_runs: int = 7,
+    starts: int = 5,
+    realtime_rounds: int = REALTIME_ROUNDS,
+) -> None:
     """Print every benchmark of ``hil perf``, measured side by side in this one run."""
     bench = load_bench()
     click.echo(f"start-up, process start to exit, {starts} rounds alternating (median / p99, s):")
@@ -352,7 +387,7 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
             " its first in the process: numba's kernels loaded)"
         )
     click.echo(
-        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each in {REALTIME_ROUNDS} alternating"
+        f"real-time loop at {bench.loop.rate_hz:g} Hz, {seconds:g} s each in {realtime_rounds} alternating"
         " rounds (fast-sdre + kf, simulated drive; overruns and steps: the rounds' sums, the others"
         " their medians, max their max):"
     )
@@ -368,6 +403,7 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
             "bare loop": lambda s: bare_loop_benchmark(bench, s),
         },
         seconds,
+        realtime_rounds,
     )
     click.echo(f"  {'':<24}" + "".join(f"{name:>12}" for name in cases))
     for key in cases["with rerun"]:
@@ -377,35 +413,6 @@ def run_benchmarks(seconds: float = 10.0, repeats: int = 2000, sim_runs: int = 7
         f"  (spin: the busy-wait before each tick, {spin_us:g} us unless said; FIFO+mlock: SCHED_FIFO 50"
         " and mlockall, where the OS allows; bare loop: the clock alone sleeping and spinning, no work)"
     )
-
-
-#: Rounds of the real-time cases, one after the other in each: the VM's stalls come and go
-#: within seconds, so a case run in one piece after another is compared with other minutes.
-REALTIME_ROUNDS = 5
-
-
-def realtime_cases(
-    cases: dict[str, Callable[[float], dict[str, float]]], seconds: float, rounds: int = REALTIME_ROUNDS
-) -> dict[str, dict[str, float]]:
-    """Each case run for ``seconds`` in all, in ``rounds`` alternating rounds; its figures
-    over them: the sums of ``steps`` and ``overruns``, the largest ``*max*``, the medians of the
-    rest."""
-    runs: dict[str, list[dict[str, float]]] = {name: [] for name in cases}
-    for _ in range(rounds):
-        for name, case in cases.items():
-            runs[name].append(case(seconds / rounds))
-    merged: dict[str, dict[str, float]] = {}
-    for name, figures in runs.items():
-        merged[name] = {}
-        for key in figures[0]:
-            values = [f[key] for f in figures]
-            if key in ("steps", "overruns"):
-                merged[name][key] = float(sum(values))
-            elif "max" in key:
-                merged[name][key] = float(max(values))
-            else:
-                merged[name][key] = float(np.median(values))
-    return merged
 
 
 #: The protocols ``hil perf --can`` runs side by side: a map of the ``can`` drive (its node)

@@ -48,6 +48,7 @@ def _count(name: str, default: int, help: str) -> Any:
 )
 @click.option("--batch-only", is_flag=True, help="Only the batch path's cases: batch sizes, sweep workers.")
 @_count("--rounds", 2, "Rounds of the batch and workers cases.")
+@_count("--realtime-rounds", 5, "Rounds of the real-time cases (--seconds split among them).")
 @click.option(
     "--sweep-samples",
     type=click.IntRange(min=1),
@@ -65,6 +66,7 @@ def perf(
     batch_sizes: str,
     batch_only: bool,
     rounds: int,
+    realtime_rounds: int,
     sweep_samples: int | None,
 ) -> None:
     """Benchmarks, side by side in one run: step times, simulation speed, real-time jitter."""
@@ -85,7 +87,7 @@ def perf(
         raise ConfigError("--batch: batch sizes are whole numbers of runs, at least 1")
     if can_seconds is None:
         if not batch_only:
-            run_benchmarks(seconds=seconds, repeats=repeats, sim_runs=runs, starts=starts)
+            run_benchmarks(seconds, repeats, runs, starts, realtime_rounds)
         _print_batch(batch_benchmark(sizes, rounds), rounds)
         _print_workers(workers_benchmark(rounds, samples=sweep_samples), rounds, sweep_samples)
         return
