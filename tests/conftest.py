@@ -23,6 +23,17 @@ from helpers import BENCH_FILE  # noqa: E402  (after the environment it reads)
 pytest_plugins = ["pytester"]
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Before any worker starts (in the controller, or in a run without xdist), numba's kernels
+    are compiled into its on-disk cache once: on a fresh install, each process that first
+    used them compiled them itself, 6 s of CPU each, and a suite starts many at once (loaded
+    from the cache, 1 s)."""
+    if not hasattr(config, "workerinput"):
+        from hil.bench.batch import warm_kernels
+
+        warm_kernels()
+
+
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The session's analysis cache goes with the session (removed by the controller, not a worker)."""
     if _OWN_CACHE and not hasattr(config, "workerinput"):
@@ -70,6 +81,19 @@ class_remote_bus = pytest.fixture(_remote_bus, name="class_remote_bus", scope="c
 REALTIME_MODULES = {"test_can", "test_cia402", "test_drive_contract", "test_stalls", "test_signal_map"}
 
 
+#: The workers other than the real-time one run at this niceness, and so do their processes.
+BACKGROUND_NICENESS = 10
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: a worker per CPU for the tests that compute, and one more for the real-time
+    and CAN tests, which mostly wait on real time (here 100 CPU-s in their 170 s). (An
+    explicit ``PYTEST_XDIST_AUTO_NUM_WORKERS`` is xdist's to read.)"""
+    if "PYTEST_XDIST_AUTO_NUM_WORKERS" in os.environ:
+        return None
+    return len(os.sched_getaffinity(0)) + 1 if hasattr(os, "sched_getaffinity") else None
+
+
 def pytest_collection_modifyitems(config, items):
     """Real-time and CAN tests run one after another in one worker (``xdist_group``): beside
     each other they would be each other's CPU hogs. The rest spread over the other workers."""
@@ -83,6 +107,26 @@ def pytest_collection_modifyitems(config, items):
             or item.get_closest_marker("realtime") is not None
         ):
             item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
+#: This worker's part: "realtime" (it runs the real-time group) or "background"; None before
+#: its first test.
+_WORKER_PART: list[str] = []
+
+
+def pytest_runtest_setup(item):
+    """xdist hands out the real-time group whole, as the first unit of work (the largest), so
+    the worker whose first test is a real-time one runs them all. Where there are more workers
+    than CPUs (``-n auto``: :func:`pytest_xdist_auto_num_workers`), each of the others runs
+    niced from its first test on, its processes too: to the real-time tests they are the
+    machine's background load, which yields the CPU whenever a real-time test wants it."""
+    if _WORKER_PART or not hasattr(item.config, "workerinput"):
+        return
+    realtime = item.get_closest_marker("xdist_group") is not None
+    _WORKER_PART.append("realtime" if realtime else "background")
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if not realtime and item.config.workerinput["workercount"] > cpus:
+        os.nice(BACKGROUND_NICENESS)
 
 
 @pytest.fixture(autouse=True)

@@ -452,3 +452,24 @@ def _table(rec: dict[str, np.ndarray], r: int, n_steps: int, dt: float) -> np.nd
     table[:, INDEX["skipped"]] = 0.0
     table[:-1, INDEX["jitter_us"]] = 0.0  # virtual time: every tick on time
     return table
+
+
+def warm_kernels() -> None:
+    """Every registered batch controller and estimator, on the batch path and on its compiled
+    periods, for 20 ms: numba compiles the kernels they call into its on-disk cache (about 6 s
+    of CPU on a fresh install) or loads them from it (0.2 s). A process that is about to start
+    many that use them (a test session) calls this first, so that they load the kernels rather
+    than each compile them."""
+    import dataclasses
+
+    from hil.config import load_scenario
+    from hil.config.bench import builtin_bench
+
+    short = dataclasses.replace(load_scenario("paper-tf2", builtin_bench()), duration=0.02)
+    options = [
+        RunOptions(controller=controller, estimator=estimator, analysis=False, record=False)
+        for controller in BATCH_CONTROLLERS.names()
+        for estimator in BATCH_ESTIMATORS.names()
+    ]
+    for compiled in (True, False):
+        simulate_batch([short] * len(options), options, compiled=compiled)
