@@ -137,13 +137,16 @@ class Recorder:
         paid its first chunk's costs (:func:`main`); False if it did not say so in time.
 
         A real-time run starts its loop only after this: beside the loop's first periods, the
-        import (0.6 s of CPU) and the first chunk (rerun's and arrow's threads and pools
-        starting) made 2-16 ms stalls, most runs one at the first chunk."""
+        import (about 0.5 s of CPU) and the first chunk (rerun's and arrow's threads and pools
+        starting) made 2-23 ms stalls, most runs one at the first chunk."""
         stdout = self._proc.stdout
         if stdout is None or self._ready:
             return self._ready
-        if select.select([stdout], [], [], timeout)[0]:
-            self._ready = stdout.readline() == READY
+        try:
+            if select.select([stdout], [], [], timeout)[0]:  # (EOF too: a process that ended)
+                self._ready = stdout.readline() == READY
+        except (OSError, ValueError):  # (no select on a pipe here: the run starts all the same)
+            pass
         return self._ready
 
     def _send(self, *message: Any) -> None:
@@ -197,6 +200,8 @@ class Recorder:
             self._proc.kill()
             self._proc.wait()
             raise RecordingError(f"the recording process did not finish within {timeout:g} s") from None
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
         self._said.seek(0)
         said = self._said.read().decode(errors="replace").strip()
         self._said.close()
