@@ -33,7 +33,15 @@ from typing import Any
 
 import numpy as np
 
-from drivers.kernels import EVENT_ROWS, PLANT_ROWS, drive_read, event_steps, saturate, trial_steps
+from drivers.kernels import (
+    EVENT_ROWS,
+    PLANT_ROWS,
+    drive_read,
+    event_steps,
+    held_steps,
+    saturate,
+    trial_steps,
+)
 from drivers.plant import (
     LEDGER_KEYS,
     EnergyLedger,
@@ -253,6 +261,20 @@ class SimulatedDrives:
         self.event_steps += count
         drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
         event_steps(count, self._events, (x, v, i), drives, self._event_model, self.totals)
+
+    def held(self, x0: tuple[float, float, float], voltages: np.ndarray) -> np.ndarray:
+        """Run 0's true states ``(len(voltages) + 1, 3)`` (m, m/s, A) from ``x0``, enabled,
+        under each of ``voltages`` (V, unsaturated) held a period in turn: its integrator's
+        ``step`` a period, in compiled code (:func:`drivers.kernels.held_steps`)."""
+        self.x[0], self.v[0], self.i[0] = x0
+        self.enabled[0] = True
+        states = np.empty((len(voltages) + 1, 3))
+        drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
+        held_steps(
+            np.ascontiguousarray(voltages, dtype=float), drives, self._plant, self._zoh, self._moments,
+            self.totals, self.dt, self._events, self._event_model, states,
+        )  # fmt: skip
+        return states
 
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:
         """What :func:`hil.bench.periods.ordinary_periods` steps, in its order (held, in place)."""

@@ -206,6 +206,39 @@ def test_compiled_event_steps_are_the_integrators_steps_from_states_at_every_kin
         assert drives.totals_of(r) == pytest.approx(totals, rel=1e-9, abs=1e-15), r
 
 
+def test_a_held_input_sequence_in_compiled_code_is_the_integrators_steps():
+    """SimulatedDrives.held (drivers.kernels.held_steps: J*'s simulations) against
+    PlantIntegrator.step period by period, on drawn plants and voltage sequences that slide,
+    stick and break away, hit the end stops and slip the clutch."""
+    from drivers.batch import SimulatedDrives
+    from drivers.plant import Limits, PlantIntegrator, PlantParams
+    from drivers.simulated import SensorConfig
+
+    rng = np.random.default_rng(11)
+    dt, periods = 1e-3, 1500
+    kinds = 0
+    for _ in range(12):
+        p = PlantParams(M=rng.uniform(0.1, 0.5), kf=rng.uniform(0.01, 0.05), beta=rng.uniform(0.2, 3.0),
+                        Fc=0.005, Fm=rng.uniform(0.005, 0.05), alpha=rng.uniform(0.5, 50.0))  # fmt: skip
+        clutch = float(rng.choice([1.0, 15.0]))
+        limits = Limits(stroke_min=0.0, stroke_max=0.1, supply_voltage=24.0, clutch_current=clutch)
+        substeps = int(rng.choice([5, 20]))
+        # Held levels of drawn lengths: full supply either way, small ones that stick, zero.
+        levels = rng.choice([24.0, -24.0, 0.4, -0.4, 0.0, 6.0], 40) * rng.uniform(0.5, 1.0, 40)
+        voltages = np.repeat(levels, rng.integers(10, 80, 40))[:periods]
+        x0 = (float(rng.uniform(0.0, 0.1)), 0.0, 0.0)
+        plant = PlantIntegrator(p, limits, dt, substeps)
+        expected = [x0]
+        for u in voltages.tolist():
+            expected.append(plant.step(expected[-1], u))
+        drives = SimulatedDrives([p], [limits], [SensorConfig()], dt, np.array([x0]), [substeps])
+        got = drives.held(x0, voltages)
+        np.testing.assert_allclose(got, np.array(expected), rtol=1e-12, atol=1e-15)
+        x, v = got[:, 0], got[:, 1]
+        kinds += bool((x <= 0.0).any() or (x >= 0.1).any()) + bool((v == 0.0).any())
+    assert kinds >= 12  # (end stops and sticking are drawn, most sequences both)
+
+
 def test_runs_the_batch_path_cannot_reproduce_go_through_the_loop(tmp_path):
     """An estimator without a batch form and a retreat (found only in the run) end up on the
     protocol loop, with the same results as if run there alone."""

@@ -456,14 +456,15 @@ def _table(rec: dict[str, np.ndarray], r: int, n_steps: int, dt: float) -> np.nd
 
 def warm_kernels() -> None:
     """Every registered batch controller and estimator, on the batch path and on its compiled
-    periods, for 20 ms: numba compiles the kernels they call into its on-disk cache (about 6 s
-    of CPU on a fresh install) or loads them from it (0.2 s). A process that is about to start
-    many that use them (a test session) calls this first, so that they load the kernels rather
-    than each compile them."""
+    periods, for 20 ms, and J* of a 20 ms move: numba compiles the kernels they call into its
+    on-disk cache (about 6 s of CPU on a fresh install) or loads them from it (0.2 s). A
+    process that is about to start many that use them (a test session) calls this first, so
+    that they load the kernels rather than each compile them."""
     import dataclasses
 
     from hil.config import load_scenario
     from hil.config.bench import builtin_bench
+    from hil.control.optimum import optimal_move
 
     short = dataclasses.replace(load_scenario("paper-tf2", builtin_bench()), duration=0.02)
     options = [
@@ -473,3 +474,5 @@ def warm_kernels() -> None:
     ]
     for compiled in (True, False):
         simulate_batch([short] * len(options), options, compiled=compiled)
+    b = short.bench  # (definite weights: the paper's S has no optimum)
+    optimal_move(b.simulated_plant, b.limits, np.eye(3), 1.0, np.eye(3), (0.05, 0, 0), 0.06, 0.02, b.loop.dt)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from drivers.plant import Limits, PlantIntegrator, PlantParams, zoh_matrices
+from drivers.plant import Limits, PlantParams, zoh_matrices
 from hil.control.riccati import riccati_gains
 
 #: Fixed-point iterations at most, and the change of ``d`` (relative to its size) or of ``J``
@@ -88,16 +88,6 @@ def grid_cost(
     return float(0.5 * e[-1] @ S @ e[-1] + 0.5 * np.sum(running) * dt)
 
 
-def simulate(plant: PlantIntegrator, x0: tuple[float, float, float], u: np.ndarray) -> np.ndarray:
-    """The real plant's states under ``u`` (saturation is the input's own: it is within bounds)."""
-    x = np.empty((len(u) + 1, 3))
-    x[0] = state = x0
-    for k, uk in enumerate(u.tolist()):
-        state = plant.step(state, uk)
-        x[k + 1] = state
-    return x
-
-
 def optimal_move(
     p: PlantParams,
     limits: Limits,
@@ -138,11 +128,17 @@ def optimal_move(
         return None
     N = max(1, round(tf / dt))
     Ad, Bd, _ = zoh_matrices(p, dt)
-    plant = PlantIntegrator(p, limits, dt, substeps)
+    # The real plant (its integrator's step) in compiled code: the fixed point simulates the
+    # move once an iteration, up to 41 times, at 2-4 us a period in Python. (Imported here:
+    # numba's import is 0.2 s that a run with its analysis cached does not pay.)
+    from drivers.batch import SimulatedDrives
+    from drivers.simulated import SensorConfig
+
+    plant = SimulatedDrives([p], [limits], [SensorConfig()], dt, np.array([x0], dtype=float), [substeps])
     problem = GridProblem(Ad, Bd, Q * dt, R * dt, S, np.asarray(x0, dtype=float), target, N, limits)
     d = np.zeros((N, 3))
     u = np.zeros(N)
-    x = simulate(plant, x0, u)
+    x = plant.held(x0, u)
     # The best input found: leaving the stroke alone is a candidate (a move too short to break
     # away from static friction at a cost below its own terminal error's).
     best = (grid_cost(x, u, target, Q, R, S, dt), u, x)
@@ -153,7 +149,7 @@ def optimal_move(
         iterations += 1
         u, how = problem.solve(d, force_qp=solver == "qp")
         used.add(how)
-        x = simulate(plant, x0, u)
+        x = plant.held(x0, u)
         d_new = x[1:] - x[:-1] @ Ad.T - np.outer(u, Bd)
         change = np.max(np.abs(d_new - d)) / max(np.max(np.abs(d_new)), 1e-300)
         d = d_new
