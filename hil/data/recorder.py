@@ -1,14 +1,16 @@
 """A run's rerun recording, written by a process of its own.
 
-rerun's SDK costs a run about 0.6 s to import (it brings pyarrow, and pyarrow pandas) and
-0.2 ms a ``send_columns`` call, twelve calls a chunk of rows. In the control process both come
-out of what the user waits for and out of the loop's slack; in a process of its own (started
-when the run starts, importing while the loop runs on the other core) they cost the loop a
-pickled chunk on a pipe. The recording is the same (:mod:`hil.data.recording` writes it, in the
-child): the parent's :class:`Recorder` sends it what to log, in order, and :meth:`Recorder.finish`
-waits until the file is complete. The run waits for the child, so the child's own costs are
-cut too: it runs without pandas (which pyarrow would import, 0.3 s, the first time rerun
-encodes a list) and leaves without the interpreter's teardown (0.15 s).
+rerun's SDK costs a run about 0.6 s to import (it brings pyarrow, and pyarrow pandas) and 0.2
+ms a ``send_columns`` call, twelve calls a chunk of rows. In the control process both come out
+of what the user waits for and out of the loop's slack; in a process of its own (started when
+the run starts, importing while the run sets up, or in virtual time while the loop runs on the
+other core) they cost the loop a pickled chunk on a pipe. A real-time run waits until the
+recording is open (:meth:`Recorder.wait_ready`). The recording is the same
+(:mod:`hil.data.recording` writes it, in the child): the parent's :class:`Recorder` sends it
+what to log, in order, and :meth:`Recorder.finish` waits until the file is complete. The run
+waits for the child, so the child's own costs are cut too: it runs without pandas (which
+pyarrow would import, 0.3 s, the first time rerun encodes a list) and leaves without the
+interpreter's teardown (0.15 s).
 
 The child runs in a session of its own, so a Ctrl-C to the run does not cut its file short; it
 ends when its input does (the run closing it, or the run's process gone), after it has written
@@ -85,7 +87,7 @@ def _start() -> tuple[subprocess.Popen[bytes], BinaryIO]:
     return proc, said
 
 
-#: What the recording process says on stdout once rerun is imported and warmed up.
+#: What the recording process says on stdout once its recording is open.
 READY = b"ready\n"
 #: A recording process started ahead of its run (:func:`prestart`).
 _STARTED: tuple[subprocess.Popen[bytes], BinaryIO] | None = None
@@ -134,11 +136,12 @@ class Recorder:
 
     def wait_ready(self, timeout: float) -> bool:
         """Wait, at most ``timeout`` (s), until the recording process has imported rerun and
-        paid its first chunk's costs (:func:`main`); False if it did not say so in time.
+        opened the recording (:func:`serve`); False if it did not say so in time.
 
-        A real-time run starts its loop only after this: beside the loop's first periods, the
-        import (about 0.5 s of CPU) and the first chunk (rerun's and arrow's threads and pools
-        starting) made 2-23 ms stalls, most runs one at the first chunk."""
+        A real-time run starts its loop only after this: beside the loop's first periods,
+        rerun's import and the recording's layout (0.3-0.5 s and 0.25 s of CPU, the layout's
+        ``rrb.Blueprint`` built in Python) made 2-23 ms stalls, most runs one at the first
+        chunk."""
         stdout = self._proc.stdout
         if stdout is None or self._ready:
             return self._ready
@@ -224,6 +227,9 @@ def serve(source: BinaryIO) -> None:
         if kind == "open":
             rec = recording.open_recording(*args)
             sink = recording.RerunSink(rec)
+            rec.flush(timeout_sec=5.0)  # (the layout written before a real-time run starts)
+            sys.stdout.buffer.write(READY)
+            sys.stdout.buffer.flush()
         elif kind == "rows" and sink is not None:
             for task in sink.tasks(args[0]):
                 task()
@@ -238,12 +244,8 @@ def serve(source: BinaryIO) -> None:
 
 
 def _import_recording() -> None:
-    """Import the recording's modules and warm them up, then say :data:`READY` on stdout (a
-    failure says nothing: serve raises it again, with its reason)."""
     with contextlib.suppress(Exception):
-        importlib.import_module("hil.data.recording").warm_up()
-        sys.stdout.buffer.write(READY)
-        sys.stdout.buffer.flush()
+        importlib.import_module("hil.data.recording")
 
 
 class _WithoutPandas(importlib.abc.MetaPathFinder):

@@ -178,18 +178,6 @@ class RerunSink:
         self.rec.flush()  # the stream stays open for the run's events (log_events)
 
 
-def warm_up() -> None:
-    """Log a chunk of rows (zeros) to a recording kept in memory, and drop it: rerun's and
-    arrow's first-use costs (threads, pools, encoders) are paid before a run's first chunk."""
-    rec = rr.RecordingStream("hil-warm-up", send_properties=False)
-    rec.memory_recording()
-    rows = np.zeros((250, len(INDEX)))
-    for task in RerunSink(rec).tasks(rows):
-        task()
-    rec.flush()
-    rec.disconnect()
-
-
 def log_events(rec: rr.RecordingStream, events: list[tuple[float, str, str, float]]) -> None:
     """Events ``(t s, level, text, position m)`` as a text log on ``/events`` and as markers on
     the position plot; then close the stream. Levels: rerun's ``INFO``, ``WARN``, ``ERROR``."""
