@@ -185,9 +185,10 @@ def test_a_recorder_whose_run_ends_before_recording_ends_at_once(tmp_path):
 @pytest.mark.realtime
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads the recording process's /proc maps")
 def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tmp_path, monkeypatch):
-    """Beside the loop's first periods, the recording process's start-up (rerun's import, 0.6 s
-    of CPU, and its first chunk's threads and pools) made 2-16 ms stalls: most real-time runs
-    overran at their first chunk. When the drive opens, rerun is loaded in that process."""
+    """Beside the loop's first periods, the recording process's start-up (rerun's import and the
+    recording's layout, 0.3-0.5 s and 0.25 s of CPU) made 2-23 ms stalls: most real-time runs
+    overran at their first chunk. When the drive opens, rerun is loaded in that process and
+    the recording is open, its layout in the file."""
     import dataclasses
 
     from drivers.simulated import SimulatedDrive
@@ -203,11 +204,13 @@ def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tm
         started.append(proc)
         return proc, said
 
-    loaded: list[bool] = []
+    loaded: list[tuple[bool, bool]] = []
+    rrd = tmp_path / "run.rrd"
 
     def opening(self):
         maps = Path(f"/proc/{started[-1].pid}/maps").read_text()
-        loaded.append("rerun_bindings" in maps)
+        # (rerun in the process, and the recording open: its layout already in the file)
+        loaded.append(("rerun_bindings" in maps, rrd.exists() and rrd.stat().st_size > 0))
         open_drive(self)
 
     monkeypatch.setattr(recorder, "_start", starting)
@@ -215,6 +218,6 @@ def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tm
     scenario = dataclasses.replace(load_scenario("paper-tf2", load_bench()), duration=0.3)
     options = RunOptions(realtime=True, out=tmp_path, record=True, analysis=False)
     m = run_scenario(scenario, options).metrics
-    assert loaded == [True]
-    series, _ = read(tmp_path / "run.rrd")
+    assert loaded == [(True, True)]
+    series, _ = read(rrd)
     assert len(series["/control/u"][0]) == m["loop"]["steps"] + 1  # (the warm-up is not in it)

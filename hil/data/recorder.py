@@ -164,6 +164,7 @@ class Recorder:
         try:
             while (message := self._queue.get()) is not None:
                 pickle.dump(message, stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                stdin.flush()  # (not left in the pipe's buffer: "open" fits in it, and waited there)
             stdin.close()
         except (OSError, ValueError) as exc:  # the child is gone: what it said is its reason
             self._lost = str(exc)
