@@ -85,13 +85,17 @@ REALTIME_MODULES = {"test_can", "test_cia402", "test_drive_contract", "test_stal
 BACKGROUND_NICENESS = 10
 
 
+def _cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def pytest_xdist_auto_num_workers(config):
     """``-n auto``: a worker per CPU for the tests that compute, and one more for the real-time
     and CAN tests, which mostly wait on real time (here 100 CPU-s in their 170 s). (An
     explicit ``PYTEST_XDIST_AUTO_NUM_WORKERS`` is xdist's to read.)"""
     if "PYTEST_XDIST_AUTO_NUM_WORKERS" in os.environ:
         return None
-    return len(os.sched_getaffinity(0)) + 1 if hasattr(os, "sched_getaffinity") else None
+    return _cpus() + 1
 
 
 def pytest_collection_modifyitems(config, items):
@@ -109,8 +113,8 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group("realtime"))
 
 
-#: This worker's part: "realtime" (it runs the real-time group) or "background"; None before
-#: its first test.
+#: This worker's part: ["realtime"] (it runs the real-time group) or ["background"]; empty
+#: before its first test.
 _WORKER_PART: list[str] = []
 
 
@@ -124,8 +128,7 @@ def pytest_runtest_setup(item):
         return
     realtime = item.get_closest_marker("xdist_group") is not None
     _WORKER_PART.append("realtime" if realtime else "background")
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    if not realtime and item.config.workerinput["workercount"] > cpus:
+    if not realtime and item.config.workerinput["workercount"] > _cpus():
         os.nice(BACKGROUND_NICENESS)
 
 
