@@ -109,6 +109,26 @@ def test_energy_from_sampled_current_finds_the_samples_lag(lag):
     assert copper == pytest.approx(np.sum(R * during[:n] ** 2) * dt, rel=1e-12)
 
 
+@pytest.mark.parametrize("rows", range(8))
+def test_energy_of_a_run_stopped_in_its_first_periods(rows):
+    """A run ended after a few periods (a sweep's worker stopped by Ctrl-C) has fewer rows
+    than the lags tried: each lag pairs samples with commands, never with nothing, and the
+    energies are the exact sums of the periods it pairs (a 3-row trace raised a ValueError)."""
+    from hil.data.metrics import measured_energy
+
+    R, ke, dt = 9.75, 0.75, 1e-3
+    k = np.arange(rows)
+    u = 12.0 + k
+    during = u / R  # (at rest: v = 0)
+    sampled = np.concatenate(([np.nan], during[:-1]))[:rows]
+    delivered, copper, lag = measured_energy(k * dt, u, sampled, np.zeros(rows), R, ke, dt)
+    assert 0 <= lag < max(rows, 1)
+    n = rows - lag
+    paired = sampled[lag:]
+    assert delivered == pytest.approx(np.nansum(u[:n] * paired) * dt, rel=1e-12, abs=1e-15)
+    assert copper == pytest.approx(np.nansum(R * paired**2) * dt, rel=1e-12, abs=1e-15)
+
+
 def test_energy_from_sampled_current_holds_the_command_through_skipped_periods():
     """A stall: the loop skipped 40 periods (no rows) while the drive held its command. The
     row before the gap lasts until the next one; the energies are the periods' exact sums."""

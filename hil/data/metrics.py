@@ -49,8 +49,11 @@ def measured_energy(
     """
     quasi_static = (u - ke * np.nan_to_num(v)) / R
     residuals = []
-    for lag in range(MAX_CURRENT_LAG + 1):
-        a, b = quasi_static[: len(u) - lag], i[lag:]
+    n = len(u)
+    # (a lag is shorter than the trace: a run stopped in its first periods has a few rows, and
+    # a longer lag's negative slice end paired rows with nothing)
+    for lag in range(max(0, min(MAX_CURRENT_LAG, n - 1)) + 1):
+        a, b = quasi_static[: n - lag], i[lag:]
         ok = np.isfinite(a) & np.isfinite(b)
         residuals.append(float(np.mean((a[ok] - b[ok]) ** 2)) if ok.any() else math.inf)
     lag = int(np.argmin(residuals))
