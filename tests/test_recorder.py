@@ -97,6 +97,57 @@ def blueprint_views(rrd: Path) -> dict[str, list[str]]:
     return {name: queries.get(view, []) for view, name in names.items()}
 
 
+def record(rrd: Path, name: str, start: int, rows: int, events: bool = True) -> int:
+    """One recording of ``rows`` rows from row ``start``: the pid of its recording process."""
+    rec = Recorder(name, rrd)
+    for task in rec.tasks(chunk(start, rows)):
+        task()
+    if events:
+        rec.events([(start * 1e-3, "INFO", f"end of {name}", 0.0)])
+    rec.finish(timeout=60)
+    return rec._proc.pid
+
+
+def test_recordings_one_after_another_share_their_process_and_keep_their_own_rows(tmp_path):
+    """A process that records many runs (a suite, a test session) started a recording process
+    for each, and each imported rerun again (0.3-0.4 s of CPU): now the next recording uses
+    the process of the one before, and each file holds its own rows and events only. A
+    recording that failed ends its process; the next starts another."""
+    files = [tmp_path / f"run{n}.rrd" for n in range(3)]
+    pids = [record(files[0], "first", 0, 300), record(files[1], "second", 1000, 200, events=False)]
+    with pytest.raises(RecordingError):
+        record(tmp_path / "no such folder" / "run.rrd", "failed", 0, 10)
+    pids.append(record(files[2], "third", 5000, 100))
+    assert pids[0] == pids[1] != pids[2]
+    assert not alive(pids[0])  # (the failed recording's process, which it ended)
+    recorded = [(0, 300, "first"), (1000, 200, None), (5000, 100, "third")]
+    for rrd, (start, rows, named) in zip(files, recorded, strict=True):
+        series, events = read(rrd)
+        np.testing.assert_allclose(series["/control/u"][0], chunk(start, rows)[:, INDEX["t"]], atol=1e-9)
+        assert [e[2] for e in events] == ([f"end of {named}"] if named else [])
+
+
+def test_an_idle_recording_process_ends_with_its_run_process(tmp_path):
+    """The recording process a run's process leaves waiting ends when that process does, at
+    once, and without a warning of a subprocess still running."""
+    script = f"""
+import sys
+from pathlib import Path
+sys.path.insert(0, {os.path.dirname(__file__)!r})
+from test_recorder import record
+print(record(Path({str(tmp_path / "run.rrd")!r}), "idle", 0, 10), flush=True)
+"""
+    run = subprocess.run(
+        [sys.executable, "-P", "-X", "dev", "-c", script], capture_output=True, text=True, timeout=60
+    )
+    assert run.returncode == 0 and "Warning" not in run.stderr, run.stderr
+    pid = int(run.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not alive(pid)
+
+
 def test_a_recorder_that_cannot_write_is_one_line(tmp_path):
     rec = Recorder("test", tmp_path / "no such folder" / "run.rrd")
     for task in rec.tasks(chunk(0, 10)):
@@ -197,12 +248,12 @@ def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tm
     from hil.data import recorder
 
     started: list[subprocess.Popen[bytes]] = []
-    start, open_drive = recorder._start, SimulatedDrive.open
+    take, open_drive = recorder._take, SimulatedDrive.open
 
     def starting():
-        proc, said = start()
-        started.append(proc)
-        return proc, said
+        process = take()
+        started.append(process.proc)
+        return process
 
     loaded: list[tuple[bool, bool]] = []
     rrd = tmp_path / "run.rrd"
@@ -213,11 +264,14 @@ def test_a_real_time_run_starts_its_loop_once_the_recording_process_has_rerun(tm
         loaded.append(("rerun_bindings" in maps, rrd.exists() and rrd.stat().st_size > 0))
         open_drive(self)
 
-    monkeypatch.setattr(recorder, "_start", starting)
+    monkeypatch.setattr(recorder, "_IDLE", [])  # (a process of its own, starting now)
+    monkeypatch.setattr(recorder, "_take", starting)
     monkeypatch.setattr(SimulatedDrive, "open", opening)
     scenario = dataclasses.replace(load_scenario("paper-tf2", load_bench()), duration=0.3)
     options = RunOptions(realtime=True, out=tmp_path, record=True, analysis=False)
     m = run_scenario(scenario, options).metrics
+    for process in recorder._IDLE:
+        process.end(timeout=10)
     assert loaded == [(True, True)]
     series, _ = read(rrd)
     assert len(series["/control/u"][0]) == m["loop"]["steps"] + 1  # (the warm-up is not in it)

@@ -21,13 +21,10 @@ from pydantic import Field, TypeAdapter, ValidationError
 
 from drivers.registry import Registry, UnknownNameError
 from drivers.units import FieldError
+from hil.config.errors import ConfigError
 from hil.stop_signals import stops_after
 
 T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """Bad input: a config, a scenario or a data file. Printed as one line, exit status 2."""
 
 
 def load_toml(path: Path) -> dict[str, Any]:

@@ -13,12 +13,14 @@ pyarrow would import, 0.3 s, the first time rerun encodes a list) and leaves wit
 interpreter's teardown (0.15 s).
 
 The child runs in a session of its own, so a Ctrl-C to the run does not cut its file short; it
-ends when its input does (the run closing it, or the run's process gone), after it has written
-everything it was sent.
+ends when its input does (the run's process ending or gone), after it has written everything it
+was sent. Until then it waits for the next recording: a process that records many runs (a
+suite, the pytest plugin, a test session) imports rerun once, not once a run.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib.abc
 import io
@@ -30,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO, cast
@@ -73,33 +76,101 @@ def check_viewer_url(url: str) -> None:
         raise ConfigError(f"--connect {url}: no viewer answers at {parts.hostname}:{port} ({exc})") from None
 
 
-def _start() -> tuple[subprocess.Popen[bytes], BinaryIO]:
-    """A recording process, waiting for what to record, and the file its stderr goes to."""
-    # (a file, not a pipe: rerun's warnings never fill it; closed in Recorder.finish)
-    said = tempfile.TemporaryFile()  # noqa: SIM115
-    proc = subprocess.Popen(
-        [sys.executable, *(["-P"] if sys.flags.safe_path else []), "-m", "hil.data.recorder"],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,  # (one line: "ready", :meth:`Recorder.wait_ready`)
-        stderr=said,
-        start_new_session=True,  # (a Ctrl-C to the run reaches the run, which finishes this)
-    )
-    return proc, said
+class _Process:
+    """A recording process, what it says on stdout (a line a state, :data:`READY`, :data:`DONE`)
+    and the file its stderr goes to."""
+
+    def __init__(self) -> None:
+        # (a file, not a pipe: rerun's warnings never fill it; read with pread, the child's
+        # offset untouched)
+        self.said = tempfile.TemporaryFile()  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, *(["-P"] if sys.flags.safe_path else []), "-m", "hil.data.recorder"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self.said,
+            start_new_session=True,  # (a Ctrl-C to the run reaches the run, which finishes this)
+        )
+        self._heard = b""
+
+    def line(self, timeout: float) -> bytes | None:
+        """The next line the process says, within ``timeout`` (s): b"" if it has ended, None if
+        it said nothing in time. (Its pipe's own fd, unbuffered: a buffered reader would keep a
+        second line where ``select`` does not see it.)"""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        while b"\n" not in self._heard:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self.proc.stdout], [], [], left)[0]:
+                return None
+            heard = os.read(self.proc.stdout.fileno(), 4096)
+            if not heard:
+                return b""
+            self._heard += heard
+        line, _, self._heard = self._heard.partition(b"\n")
+        return line + b"\n"
+
+    def end(self, timeout: float, said_from: int = 0) -> tuple[bool, str]:
+        """Close its input and wait, at most ``timeout`` (s), until it has ended (else kill it):
+        whether it ended by itself, and what it wrote on stderr from byte ``said_from`` on."""
+        with contextlib.suppress(OSError):
+            assert self.proc.stdin is not None
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout)
+            ended = True
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            ended = False
+        size = os.fstat(self.said.fileno()).st_size
+        said = os.pread(self.said.fileno(), max(0, size - said_from), said_from)
+        for stream in (self.proc.stdout, self.said):
+            if stream is not None:
+                stream.close()
+        return ended, said.decode(errors="replace").strip()
 
 
-#: What the recording process says on stdout once its recording is open.
+#: What the recording process says on stdout once a recording is open, and once it is complete.
 READY = b"ready\n"
-#: A recording process started ahead of its run (:func:`prestart`).
-_STARTED: tuple[subprocess.Popen[bytes], BinaryIO] | None = None
+DONE = b"done\n"
+#: Recording processes that finished a recording and wait for the next (a process that runs
+#: many, a suite or a test session, imports rerun once: 0.3-0.4 s of CPU a process); one
+#: started ahead of its run (:func:`prestart`) waits here too. Unused, they end with this process.
+_IDLE: list[_Process] = []
+_IDLE_LOCK = threading.Lock()
+
+
+def _take() -> _Process:
+    """An idle recording process that is still alive, else a new one."""
+    with _IDLE_LOCK:
+        while _IDLE:
+            process = _IDLE.pop()
+            if process.proc.poll() is None:
+                return process
+            process.end(timeout=0.0)  # (killed, or failed at its start: its pipe and file closed)
+    return _Process()
 
 
 def prestart() -> None:
     """Start the next :class:`Recorder`'s process now, so that it imports rerun while the run
     is still being set up (``hil run`` starts it before its own imports:
     :data:`hil.cli.options.COMMAND_HELPERS`); unused, it ends with this process."""
-    global _STARTED
-    if _STARTED is None:
-        _STARTED = _start()
+    with _IDLE_LOCK:
+        if not _IDLE:
+            _IDLE.append(_Process())
+
+
+@atexit.register
+def _end_idle() -> None:
+    # Ended here, not left running to the interpreter's teardown, which warns of them. Each
+    # ends at its input's end, within milliseconds; a Ctrl-C meanwhile only cuts the wait.
+    with _IDLE_LOCK:
+        idle = _IDLE[:]
+        _IDLE.clear()
+    for process in idle:
+        with contextlib.suppress(BaseException):
+            process.end(timeout=5.0)
 
 
 class RecordingError(RuntimeError):
@@ -123,9 +194,9 @@ class Recorder:
     """
 
     def __init__(self, name: str, rrd: Path | None, spawn: bool = False, connect: str | None = None) -> None:
-        global _STARTED
-        self._proc, self._said = _STARTED or _start()
-        _STARTED = None
+        self._process = _take()
+        self._proc = self._process.proc
+        self._said_from = os.fstat(self._process.said.fileno()).st_size  # (an earlier recording's said)
         self._queue: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
         self._lost: str | None = None
         self._closed = False
@@ -142,14 +213,10 @@ class Recorder:
         rerun's import and the recording's layout (0.3-0.5 s and 0.25 s of CPU, the layout's
         ``rrb.Blueprint`` built in Python) made 2-23 ms stalls, most runs one at the first
         chunk."""
-        stdout = self._proc.stdout
-        if stdout is None or self._ready:
-            return self._ready
-        try:
-            if select.select([stdout], [], [], timeout)[0]:  # (EOF too: a process that ended)
-                self._ready = stdout.readline() == READY
-        except (OSError, ValueError):  # (no select on a pipe here: the run starts all the same)
-            pass
+        if not self._ready:
+            # (no select on a pipe here: the run starts all the same)
+            with contextlib.suppress(OSError, ValueError):
+                self._ready = self._process.line(timeout) == READY
         return self._ready
 
     def _send(self, *message: Any) -> None:
@@ -165,7 +232,6 @@ class Recorder:
             while (message := self._queue.get()) is not None:
                 pickle.dump(message, stdin, protocol=pickle.HIGHEST_PROTOCOL)
                 stdin.flush()  # (not left in the pipe's buffer: "open" fits in it, and waited there)
-            stdin.close()
         except (OSError, ValueError) as exc:  # the child is gone: what it said is its reason
             self._lost = str(exc)
 
@@ -186,7 +252,8 @@ class Recorder:
         optimum; :meth:`finish` ends it."""
 
     def finish(self, timeout: float = 120.0) -> None:
-        """End the recording and wait until it is complete on disk (again: nothing).
+        """End the recording and wait until it is complete on disk (again: nothing); its
+        process then waits for this process's next recording.
 
         Raises
         ------
@@ -196,26 +263,29 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        self._send("end")
         self._queue.put(None)  # (the writer's end)
         self._writer.join(timeout)
+        heard: bytes | None = READY
         try:
-            self._proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-            raise RecordingError(f"the recording process did not finish within {timeout:g} s") from None
-        if self._proc.stdout is not None:
-            self._proc.stdout.close()
-        self._said.seek(0)
-        said = self._said.read().decode(errors="replace").strip()
-        self._said.close()
-        if self._proc.returncode != 0 or self._lost:
-            why = said.splitlines()[-1] if said else (self._lost or f"exit status {self._proc.returncode}")
-            raise RecordingError(why)
+            while heard == READY:  # ("ready" unread when the run did not wait for it)
+                heard = self._process.line(timeout) if self._lost is None else b""
+        except (OSError, ValueError):
+            heard = b""
+        if heard == DONE:
+            with _IDLE_LOCK:
+                _IDLE.append(self._process)
+            return
+        ended, said = self._process.end(timeout if heard is not None else 0.0, self._said_from)
+        if not ended:
+            raise RecordingError(f"the recording process did not finish within {timeout:g} s")
+        why = said.splitlines()[-1] if said else (self._lost or f"exit status {self._proc.returncode}")
+        raise RecordingError(why)
 
 
 def serve(source: BinaryIO) -> None:
-    """The recording process: log what arrives on ``source`` until it ends."""
+    """The recording process: log what arrives on ``source``, one recording after another,
+    until it ends."""
     from hil.data import recording
 
     rec = sink = None
@@ -227,10 +297,9 @@ def serve(source: BinaryIO) -> None:
             break
         if kind == "open":
             rec = recording.open_recording(*args)
-            sink = recording.RerunSink(rec)
+            sink, ended = recording.RerunSink(rec), False
             rec.flush(timeout_sec=5.0)  # (the layout written before a real-time run starts)
-            sys.stdout.buffer.write(READY)
-            sys.stdout.buffer.flush()
+            _say(READY)
         elif kind == "rows" and sink is not None:
             for task in sink.tasks(args[0]):
                 task()
@@ -239,9 +308,20 @@ def serve(source: BinaryIO) -> None:
         elif kind == "events" and rec is not None:
             recording.log_events(rec, args[0])
             ended = True
+        elif kind == "end":
+            if rec is not None and not ended:
+                rec.flush()
+                rec.disconnect()
+            rec = sink = None
+            _say(DONE)
     if rec is not None and not ended:
         rec.flush()
         rec.disconnect()
+
+
+def _say(line: bytes) -> None:
+    sys.stdout.buffer.write(line)
+    sys.stdout.buffer.flush()
 
 
 def _import_recording() -> None:

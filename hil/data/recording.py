@@ -35,7 +35,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun.chunk
 
-from hil.config.toml import ConfigError
+from hil.config.errors import ConfigError
 from hil.data.recorder import NO_DISPLAY, has_display
 from hil.data.trace import INDEX
 from hil.net import wait_for_port
