@@ -38,9 +38,17 @@ from dataclasses import dataclass, fields
 from typing import Annotated, ClassVar
 
 import numpy as np
-import scipy.linalg
 
 from drivers.units import FORBID_EXTRA, FieldError, quantity
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.expm``, imported at first use: a process that only checks a bench (and
+    refuses it) does not import scipy's linear algebra, 0.2 s."""
+    import scipy.linalg
+
+    return np.asarray(scipy.linalg.expm(a))
+
 
 #: Speed below which the Karnopp switch may stick the mass (m/s).
 V_STICK = 1e-7
@@ -187,7 +195,7 @@ def zoh_matrices(p: PlantParams, h: float) -> tuple[np.ndarray, np.ndarray, np.n
     Returns ``(Ad, Bd, Ed)`` with ``x+ = Ad x + Bd u + Ed a`` for a voltage ``u`` and an
     acceleration ``a`` (m/s^2) held constant over the step.
     """
-    E = scipy.linalg.expm(held_input_matrix(p) * h)
+    E = _expm(held_input_matrix(p) * h)
     return np.ascontiguousarray(E[:3, :3]), E[:3, 3].copy(), E[:3, 4].copy()  # (contiguous: for numba)
 
 
@@ -211,7 +219,7 @@ def held_step_values(Ab: np.ndarray, coefficients: np.ndarray, h: float, z: np.n
     big[:5, :5] = -Ab
     big[:5, 5:] = np.outer(z, z)
     big[5:, 5:] = Ab.T
-    F = scipy.linalg.expm(big * h)
+    F = _expm(big * h)
     E = F[5:, 5:].T
     G = E @ F[:5, 5:]
     v, i, u, a = 1, 2, 3, 4  # indices in z, as in energy_weights_of
@@ -255,7 +263,7 @@ def energy_weights_of(plants: Sequence[PlantParams], h: float) -> np.ndarray:
             big[r, n, :5, :5] = -Ab.T
             big[r, n, :5, 5:] = C
             big[r, n, 5:, 5:] = Ab
-    F = scipy.linalg.expm(big * h)
+    F = _expm(big * h)
     return np.swapaxes(F[..., 5:, 5:], -1, -2) @ F[..., :5, 5:]
 
 

@@ -39,9 +39,12 @@ HEAVY = [
 ]
 
 
-def imported(args: list[str], cwd, env: dict[str, str] | None = None) -> list[str]:
-    """The modules of :data:`HEAVY` (and numpy) that ``hil ARGS`` imported in its own process."""
-    script = PROBE.replace("{watched}", repr(set(HEAVY) | {"numpy", "pydantic"}))
+def imported(
+    args: list[str], cwd, env: dict[str, str] | None = None, watched: set[str] | None = None
+) -> list[str]:
+    """The modules of ``watched`` (default :data:`HEAVY`, numpy and pydantic) that ``hil ARGS``
+    imported in its own process."""
+    script = PROBE.replace("{watched}", repr(watched or set(HEAVY) | {"numpy", "pydantic"}))
     run = subprocess.run(
         [sys.executable, "-P", "-c", script, json.dumps(args)],
         cwd=cwd, capture_output=True, text=True, timeout=120, env={**HIL_ENV, **(env or {})},
@@ -71,6 +74,17 @@ def test_a_simulated_run_imports_what_it_uses_only(tmp_path):
     # Reading the run back (its trace.csv): no pandas either (pyarrow's to_numpy imports it).
     shown = imported(["plot", "second"], tmp_path, env)
     assert "pandas" not in shown and (tmp_path / "second" / "plot.png").is_file(), shown
+
+
+def test_a_run_refuses_bad_input_before_it_imports_the_runner(tmp_path):
+    """Bad input used to be refused after the runner's and the design check's imports (scipy,
+    the loop, the analysis: 0.4 s of a 0.7 s refusal, with the recording process importing
+    rerun beside it). (Checked before the runner's imports, a scenario imported every module of
+    hil.control, numba with them, to find a bound none of its moves needed: the cached run
+    above would see numba.)"""
+    (tmp_path / "bad.toml").write_text("duration = -1.0\n")
+    runner = {"hil.bench.runner", "hil.control.bound", "hil.control.compiled", "scipy.linalg", *HEAVY}
+    assert imported(["run", "bad.toml"], tmp_path, watched=runner) == []
 
 
 def test_each_named_module_registers_its_drive():

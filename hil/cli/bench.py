@@ -48,13 +48,15 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     """
     from hil.config import bench_origin, load_bench, load_scenario
     from hil.config.bench import LOCAL_BENCH
-    from hil.control import check_design
 
     bench = load_bench(bench_file)
     if bench_origin(bench_file) == LOCAL_BENCH:
         click.echo(f"note: bench {bench.source}: {LOCAL_BENCH}", err=True)
-    warnings = check_design(bench)
     scenarios = [load_scenario(name, bench) for name in names]
+    # (the files first: a bad one is refused before the design's imports, scipy's linalg)
+    from hil.control import check_design
+
+    warnings = check_design(bench)
     for scen in scenarios:
         if scen.bench is not bench:
             warnings = check_design(scen.bench)
@@ -122,19 +124,19 @@ def run(
     loop: str,
 ) -> None:
     """Run SCENARIO (a packaged name or a .toml path) on the simulated actuator or a CAN drive."""
-    from hil.bench.compiled_path import CompiledLoop
-    from hil.bench.runner import RunOptions, drive_kind, run_scenario
     from hil.config import bench_origin
     from hil.data.recorder import NO_DISPLAY, has_display
-    from hil.data.summary import print_summary
 
     if spawn and not has_display():
         raise ConfigError(
             f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
         )
-    from hil.bench.runner import with_controller
-
+    # (the inputs first: bad input is refused before the runner's imports, 0.3 s)
     bench, (scen,), warnings = load_checked(bench_file, [scenario])
+    from hil.bench.compiled_path import CompiledLoop
+    from hil.bench.runner import RunOptions, drive_kind, run_scenario, with_controller
+    from hil.data.summary import print_summary
+
     scen = with_dut(scen, dut_serial, dut_firmware)
     controller = with_controller(RunOptions(controller=controller), scen).controller
     for note in scen.notes:
@@ -216,12 +218,13 @@ def suite(
     force: bool,
 ) -> None:
     """Run SCENARIOS (default: all packaged) as bench tests; write junit.xml and a folder each."""
-    from hil.bench.runner import RunOptions, drive_kind, with_controller
-    from hil.bench.suite import junit_xml, run_case
     from hil.config import bench_origin, scenario_names
 
-    # bad input stops here, before any run
+    # bad input stops here, before any run (and before the runner's imports)
     bench, parsed, _ = load_checked(bench_file, list(scenarios) or scenario_names())
+    from hil.bench.runner import RunOptions, drive_kind, with_controller
+    from hil.bench.suite import junit_xml, run_case
+
     parsed = [with_dut(s, dut_serial, dut_firmware) for s in parsed]
     for scen in parsed:
         with_controller(RunOptions(controller=controller), scen)  # refused before any run

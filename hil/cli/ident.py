@@ -128,10 +128,11 @@ def identify(
     """Fit model parameters to a measured EXPERIMENT; write identified.json and a bench fragment."""
     from hil.data.files import write_json, write_text
     from hil.ident.experiment import MODEL_PARAMETERS, load_experiment
+
+    exp = load_experiment(experiment)  # (bad input refused before the fits' imports, scipy.optimize)
     from hil.ident.identify import bench_fragment, report_of, undetermined
     from hil.ident.identify import identify as run_identify
 
-    exp = load_experiment(experiment)
     start = _values(None, starts, "--start")
     if start:
         exp = dataclasses.replace(exp, model={**exp.model, **start})

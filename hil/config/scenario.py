@@ -205,7 +205,9 @@ class MinimumTimeFinder(Protocol):
 
 
 #: The bound that ``tf = "min"`` is resolved with, found in :mod:`hil.control` at first use.
-BOUNDS: Registry[MinimumTimeFinder] = Registry("bound", discover=("hil.control",))
+BOUNDS: Registry[MinimumTimeFinder] = Registry(
+    "bound", discover=("hil.control",), where={"physical": "hil.control.bound"}
+)
 
 #: The controller of a run or a sweep that names none, where its scenario names none either.
 DEFAULT_CONTROLLER = "fast-sdre"
@@ -228,6 +230,8 @@ def resolve_minimum_times(
     ConfigError
         No such move within the bound's search (30 s).
     """
+    if not any(m.minimum_time for m in moves):
+        return moves  # (the bound's LPs not imported)
     minimum_time = BOUNDS.get("physical")
     dt = bench.loop.dt
     resolved = []
