@@ -262,18 +262,21 @@ class SimulatedDrives:
         drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
         event_steps(count, self._events, (x, v, i), drives, self._event_model, self.totals)
 
+    def period_from(self, x0: tuple[float, float, float]) -> tuple[Any, ...]:
+        """Run 0 at the true state ``x0`` (m, m/s, A), enabled: what
+        :func:`drivers.kernels.held_period` steps (in place), a period at a time."""
+        self.x[0], self.v[0], self.i[0] = x0
+        self.enabled[0] = True
+        drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
+        model = (self._plant, self._zoh, self._moments, self.totals, self.dt, self._events, self._event_model)
+        return (drives, *model)
+
     def held(self, x0: tuple[float, float, float], voltages: np.ndarray) -> np.ndarray:
         """Run 0's true states ``(len(voltages) + 1, 3)`` (m, m/s, A) from ``x0``, enabled,
         under each of ``voltages`` (V, unsaturated) held a period in turn: its integrator's
         ``step`` a period, in compiled code (:func:`drivers.kernels.held_steps`)."""
-        self.x[0], self.v[0], self.i[0] = x0
-        self.enabled[0] = True
         states = np.empty((len(voltages) + 1, 3))
-        drives = (self.x, self.v, self.i, self.u, self.enabled, self.load_force)
-        held_steps(
-            np.ascontiguousarray(voltages, dtype=float), drives, self._plant, self._zoh, self._moments,
-            self.totals, self.dt, self._events, self._event_model, states,
-        )  # fmt: skip
+        held_steps(np.ascontiguousarray(voltages, dtype=float), self.period_from(x0), states)
         return states
 
     def kernel_arrays(self) -> tuple[np.ndarray, ...]:

@@ -330,32 +330,31 @@ def event_steps(
 
 
 @numba.njit(cache=True)
-def held_steps(
-    voltages: np.ndarray,
-    drives: Any,
-    plant: np.ndarray,
-    zoh: np.ndarray,
-    moments: np.ndarray,
-    totals: np.ndarray,
-    dt: float,
-    events: np.ndarray,
-    model: Any,
-    states: np.ndarray,
-) -> None:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
-    """PlantIntegrator.step of run 0, once for each of ``voltages`` (V, each held a period):
-    the full-period trials (:func:`trial_steps`) and, where they fail, the events
-    (:func:`event_steps`). ``drives``, ``model``: as :func:`event_steps`' (stepped in place);
-    ``states`` ``(len(voltages) + 1, 3)``: the state ``(x, v, i)`` before the first period and
-    after each."""
+def held_period(voltage: float, period: Any, before: Any) -> None:  # pragma: no cover - compiled
+    """PlantIntegrator.step of run 0 for one period under ``voltage`` (V, held): the full-period
+    trials (:func:`trial_steps`) and, where they fail, the events (:func:`event_steps`).
+    ``period``: ``(drives, plant, zoh, moments, totals, dt, events, model)``, those kernels'
+    arguments (stepped in place); ``before``: three 1-arrays, for the state before the step."""
+    drives, plant, zoh, moments, totals, dt, events, model = period
     x, v, i, u, enabled, load = drives
+    u[0] = voltage
+    before[0][0], before[1][0], before[2][0] = x[0], v[0], i[0]
+    count = trial_steps(x, v, i, u, enabled, load, plant, zoh, moments, totals, dt, events)
+    if count:
+        event_steps(count, events, before, drives, model, totals)
+
+
+@numba.njit(cache=True)
+def held_steps(
+    voltages: np.ndarray, period: Any, states: np.ndarray
+) -> None:  # pragma: no cover - compiled (numba); its results are tested against PlantIntegrator's
+    """:func:`held_period` once for each of ``voltages`` (V, each held a period); ``states``
+    ``(len(voltages) + 1, 3)``: the state ``(x, v, i)`` before the first period and after each."""
+    x, v, i = period[0][0], period[0][1], period[0][2]
     before = (np.empty(1), np.empty(1), np.empty(1))
     states[0, 0], states[0, 1], states[0, 2] = x[0], v[0], i[0]
     for k in range(voltages.shape[0]):
-        u[0] = voltages[k]
-        before[0][0], before[1][0], before[2][0] = x[0], v[0], i[0]
-        count = trial_steps(x, v, i, u, enabled, load, plant, zoh, moments, totals, dt, events)
-        if count:
-            event_steps(count, events, before, drives, model, totals)
+        held_period(voltages[k], period, before)
         states[k + 1, 0], states[k + 1, 1], states[k + 1, 2] = x[0], v[0], i[0]
 
 

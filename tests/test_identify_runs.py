@@ -167,3 +167,61 @@ def test_inverse_method_settles_and_does_not_hang_on_the_datas_last_digits(excit
     for name in ("M", "beta", "Fm"):
         assert fits[1].parameters[name] == pytest.approx(fits[0].parameters[name], rel=1e-6), name
         assert abs(fits[0].parameters[name] - getattr(TRUTH, name)) < 3 * fits[0].std[name], name
+
+
+def integrator_steps(exp, values, x0):
+    """The experiment as the model stepped it in Python before its compiled form: the
+    integrator's step a period, the experiment's PD (if any) between."""
+    from drivers.plant import Limits, PlantIntegrator
+
+    params, offset = exp.plant(values)
+    limits = exp.limits or Limits(-1e9, 1e9, np.inf, np.inf)
+    plant = PlantIntegrator(params, limits, exp.dt, exp.substeps)
+    pd, reference = exp.closed_loop, exp.reference
+    x, q_prev = x0, x0[0] - x0[1] * exp.dt
+    rows = []
+    for k in range(len(exp.t)):
+        if pd is None:
+            u = float(exp.u[k])
+        else:
+            u = pd.kp * pd.kv * (float(reference[k]) - x[0]) - pd.kv * ((x[0] - q_prev) / exp.dt)
+            u = min(max(u, -pd.saturation), pd.saturation)
+        q_prev = x[0]
+        rows.append((x[0], x[2], u))
+        x = plant.step(x, u, load_force=offset)
+    return np.array(rows).T
+
+
+CASES = ["open loop, a run", "closed loop, force mode", "closed loop, stops and clutch"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_compiled_simulation_is_the_integrators_steps(excitation_run, case):
+    """The experiment's simulation (output error's hundreds of them) steps the plant in compiled
+    code: it is the integrator's own steps, period by period, open and closed loop, through
+    sticking, the end stops and clutch slip, with a load offset."""
+    from drivers.plant import Limits
+    from hil.ident.experiment import PDController, load_experiment
+    from hil.ident.run_data import experiment_from_run
+    from hil.ident.validation import simulate
+
+    run = experiment_from_run(excitation_run)
+    values = {"beta": 1.3, "Fm": 0.012, "offset": 0.002}
+    if case == "open loop, a run":
+        exp, x0 = run, (0.05, 0.0, 0.0)
+    elif case == "closed loop, force mode":
+        exp, x0 = load_experiment("emps"), (0.0, 0.0, 0.0)
+        values = {"offset": -0.3, "beta": 210.0}
+    else:  # a PD pushing past the stroke, the clutch slipping under its 100 V
+        steps = 0.02 + 0.2 * (np.arange(len(run.t)) // 1500 % 2)
+        pd = PDController(kp=400.0, kv=2000.0, saturation=100.0)
+        limits = Limits(-0.01, 0.12, 100.0, 4.0)
+        exp = dataclasses.replace(run, closed_loop=pd, reference=steps, limits=limits)
+        x0, values = (0.02, 0.0, 0.0), {**values, "beta": 0.3}
+    position, current, u = integrator_steps(exp, values, x0)
+    sim = simulate(exp, values, x0)
+    np.testing.assert_allclose(sim.position, position, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(sim.current, current, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(sim.u, u, rtol=1e-12, atol=1e-12)
+    if case == "closed loop, stops and clutch":
+        assert position.max() == pytest.approx(0.12) and np.abs(current).max() > 4.0  # (both reached)

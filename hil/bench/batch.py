@@ -456,15 +456,19 @@ def _table(rec: dict[str, np.ndarray], r: int, n_steps: int, dt: float) -> np.nd
 
 def warm_kernels() -> None:
     """Every registered batch controller and estimator, on the batch path and on its compiled
-    periods, for 20 ms, and J* of a 20 ms move: numba compiles the kernels they call into its
-    on-disk cache (about 6 s of CPU on a fresh install) or loads them from it (0.2 s). A
-    process that is about to start many that use them (a test session) calls this first, so
-    that they load the kernels rather than each compile them."""
+    periods, for 20 ms, J* of a 20 ms move and an identification experiment's closed loop for
+    20 periods: numba compiles the kernels they call into its on-disk cache (about 6 s of CPU
+    on a fresh install) or loads them from it (0.2 s). A process that is about to start many
+    that use them (a test session) calls this first, so that they load the kernels rather
+    than each compile them."""
     import dataclasses
 
+    from drivers.batch import SimulatedDrives
+    from drivers.simulated import SensorConfig
     from hil.config import load_scenario
     from hil.config.bench import builtin_bench
     from hil.control.optimum import optimal_move
+    from hil.ident.kernels import pd_steps
 
     short = dataclasses.replace(load_scenario("paper-tf2", builtin_bench()), duration=0.02)
     options = [
@@ -476,3 +480,7 @@ def warm_kernels() -> None:
         simulate_batch([short] * len(options), options, compiled=compiled)
     b = short.bench  # (definite weights: the paper's S has no optimum)
     optimal_move(b.simulated_plant, b.limits, np.eye(3), 1.0, np.eye(3), (0.05, 0, 0), 0.06, 0.02, b.loop.dt)
+    dt, rest = b.loop.dt, np.zeros((1, 3))
+    one = SimulatedDrives([b.simulated_plant], [b.limits], [SensorConfig()], dt, rest, [b.substeps])
+    states, voltages = np.empty((21, 3)), np.empty(20)
+    pd_steps(np.full(20, 0.06), (1.0, 1.0, 24.0, dt), 0.05, one.period_from((0.05, 0, 0)), states, voltages)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.plant import Limits, PlantIntegrator
+from drivers.plant import Limits
 from hil.data.files import save_figure
 from hil.ident.experiment import Experiment
 
@@ -41,32 +41,35 @@ def simulate(
     Open loop: the measured input drives the model. Closed loop: the measured reference drives
     the model through the experiment's controller (its gains, its 2-tap FIR speed, its
     saturation), as the real loop ran. The stroke, supply and clutch are the experiment's
-    (a run's bench), else there are none beyond the controller's.
+    (a run's bench), else there are none beyond the controller's. The plant is its
+    integrator's step a period, in compiled code (:func:`drivers.kernels.held_period`; numba,
+    imported here: a command that does not simulate does not pay its import).
     """
+    from drivers.batch import SimulatedDrives
+    from drivers.simulated import SensorConfig
+    from hil.ident.kernels import pd_steps
+
     params, offset = exp.plant(values or {})
     dt = exp.dt
     limits = exp.limits or Limits(-1e9, 1e9, np.inf, np.inf)
-    plant = PlantIntegrator(params, limits, dt, exp.substeps)
-    n = len(exp.t)
     x = x0 if x0 is not None else initial_state(exp)
-    q0, v0 = x[0], x[1]
-    pos = np.empty(n)
-    cur = np.empty(n)
-    us = np.empty(n)
+    start = np.array([x], dtype=float)
+    # (its energy ledger's weights, unused here, overflow for a force-mode drive's 1 us lag)
+    with np.errstate(over="ignore", invalid="ignore"):
+        plant = SimulatedDrives([params], [limits], [SensorConfig()], dt, start, [exp.substeps])
+    plant.load_force[0] = offset
     pd = exp.closed_loop
-    reference = exp.reference if exp.reference is not None else exp.position  # (closed loop has one)
-    q_prev = q0 - v0 * dt  # the controller's FIR has seen the motion before t0
-    for k in range(n):
-        pos[k], cur[k] = x[0], x[2]
-        if pd is None:
-            u = float(exp.u[k])
-        else:
-            q_dot = (x[0] - q_prev) / dt
-            u = pd.kp * pd.kv * (float(reference[k]) - x[0]) - pd.kv * q_dot
-            u = min(max(u, -pd.saturation), pd.saturation)
-        q_prev = x[0]
-        us[k] = u
-        x = plant.step(x, u, load_force=offset)
+    if pd is None:
+        us = np.asarray(exp.u, dtype=float)
+        states = plant.held(x, us)
+    else:
+        reference = exp.reference if exp.reference is not None else exp.position  # (closed loop has one)
+        states, us = np.empty((len(exp.t) + 1, 3)), np.empty(len(exp.t))
+        q_prev = x[0] - x[1] * dt  # the controller's FIR has seen the motion before t0
+        gains = (pd.kp * pd.kv, pd.kv, pd.saturation, dt)
+        reference = np.ascontiguousarray(reference, dtype=float)
+        pd_steps(reference, gains, q_prev, plant.period_from(x), states, us)
+    pos, cur = states[:-1, 0].copy(), states[:-1, 2].copy()
     force = params.kf * (us / params.R if exp.drive_mode == "force" else cur)
     return Simulated(pos, speed_of(pos, dt), us, cur, force)
 
