@@ -309,12 +309,17 @@ def serve(source: BinaryIO) -> None:
             recording.log_events(rec, args[0])
             ended = True
         elif kind == "end":
-            if rec is not None and not ended:
-                rec.flush()
-                rec.disconnect()
+            if not ended:
+                _close(rec)
             rec = sink = None
             _say(DONE)
-    if rec is not None and not ended:
+    if not ended:
+        _close(rec)
+
+
+def _close(rec: Any) -> None:
+    """A recording that its events did not end (a run stopped before them): flushed, closed."""
+    if rec is not None:
         rec.flush()
         rec.disconnect()
 
