@@ -323,6 +323,9 @@ def test_paper_scenario_over_can_across_processes(tmp_path, remote_bus):
     assert emulator.returncode == 0 and "stopped:" in emu_err
     m = passed_in_real_time(out, bench.returncode, stdout + stderr, final_error_max=0.2e-3)
     assert m["drive"] == "can"
+    # The move's analysis from the state it started in as the bench estimated it (no truth).
+    (move,) = m["moves"]
+    assert move["tf_feasible"] is True and 0.9 < move["min_time_bound_s"] < move["tf_s"], move
     can_m = m["can"]
     assert can_m["frames_lost"] == 0 and can_m["rejected"] == {}
     loop = m["loop"]

@@ -69,8 +69,10 @@ def eds_variant(
 
 
 def hil_run(bench: Path, bus: str, out: Path, cwd: Path) -> subprocess.CompletedProcess[str]:
-    """``hil run paper-tf3 --drive cia402`` as a user runs it."""
+    """``hil run paper-tf3 --drive cia402`` as a user runs it (the move's analysis is
+    test_can.py's)."""
     args = ["run", "paper-tf3", "--drive", "cia402", "--bench", str(bench), "--bus", bus, "--out", str(out)]
+    args.append("--no-analysis")
     return subprocess.run([*HIL, *args], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=cwd)
 
 

@@ -389,7 +389,8 @@ def test_every_frame_of_a_can_run_decodes_with_its_dbc_alone(tmp_path):
     out = tmp_path / "run"
     bench = tmp_path / "bench.toml"
     bench.write_text(CI_BENCH.read_text().replace("[can]", "[can]\nnode_id = 5"))
-    r = hil("run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out), cwd=tmp_path)
+    args = ["--drive", "can", "--bench", str(bench), "--out", str(out), "--no-analysis"]
+    r = hil("run", "paper-tf2", *args, cwd=tmp_path)
     passed_in_real_time(out, r.returncode, r.stdout + r.stderr)
     db = cantools.database.load_file(out / "can.dbc")
     stamps, commands = [], []

@@ -57,7 +57,8 @@ def test_the_trace_mf4_is_the_trace_with_units_and_its_inputs(sim_run: Path) -> 
 
 @pytest.mark.realtime
 def test_a_can_run_logs_its_frames_as_asam_bus_logging(tmp_path: Path) -> None:
-    out = hil_run(tmp_path, "--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4")
+    can_run = ["--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4", "--no-analysis"]
+    out = hil_run(tmp_path, *can_run)
     asc = list(can.LogReader(str(out / "can.asc")))
     mf4 = list(can.io.MF4Reader(str(out / "can.mf4")))  # python-can's own reader
     assert len(asc) == len(mf4) > 1000

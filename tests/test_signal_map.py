@@ -232,8 +232,8 @@ def test_every_packaged_map_loads_and_covers_the_default_limits():
 def test_the_paper_move_over_the_j1939_map_and_its_log_decodes_with_the_dbc_alone(tmp_path):
     bench = bench_with(tmp_path / "bench.toml", node_id=128, map="spreader-ecu")
     out = tmp_path / "run"
-    r = subprocess.run([*HIL, "run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out)],
-                       cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
+    args = ["run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--out", str(out), "--no-analysis"]
+    r = subprocess.run([*HIL, *args], cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV, timeout=120)
     passed_in_real_time(out, r.returncode, r.stdout + r.stderr)
     db = cantools.database.load_file(out / "can.dbc")  # the run's DBC, IDs as on the bus
     names: dict[str, int] = {}
@@ -265,8 +265,9 @@ def test_a_map_inline_in_the_bench_file_runs_and_its_resolved_bench_repeats_it(t
         ("run", ["paper-tf2", "--bench", str(bench)]),
         ("again", ["run/scenario.resolved.toml", "--bench", "run/bench.resolved.toml"]),
     ):
-        r = subprocess.run([*HIL, "run", *args, "--drive", "can", "--out", out], cwd=tmp_path,
-                           capture_output=True, text=True, env=HIL_ENV, timeout=120)  # fmt: skip
+        args += ["--drive", "can", "--out", out, "--no-analysis"]
+        r = subprocess.run([*HIL, "run", *args], cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV,
+                           timeout=120)  # fmt: skip
         passed_in_real_time(tmp_path / out, r.returncode, r.stdout + r.stderr)
         assert cantools.database.load_file(tmp_path / out / "can.dbc").get_message_by_name("ACT_CMD")
     resolved = tomllib.loads((tmp_path / "run" / "bench.resolved.toml").read_text())
@@ -333,6 +334,7 @@ def test_a_current_set_point_map_commands_a_current_drive(tmp_path):
         "virtual:cur",
         "--out",
         str(out),
+        "--no-analysis",
     ]
     r = subprocess.run([*HIL, *args], capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path)
     passed_in_real_time(out, r.returncode, r.stdout + r.stderr)

@@ -76,6 +76,31 @@ def test_a_simulated_run_imports_what_it_uses_only(tmp_path):
     assert "pandas" not in shown and (tmp_path / "second" / "plot.png").is_file(), shown
 
 
+def test_a_run_without_its_analysis_measures_as_ever_and_leaves_the_analysis_empty(tmp_path, monkeypatch):
+    """``hil run --no-analysis``: the run, its files and its measurements as ever; the move's
+    bound, feasibility, fastest t_f and J* are null, and nothing computed them."""
+    from click.testing import CliRunner
+
+    from hil.cli import main
+    from hil.data import metrics
+
+    def refuse(*args: object) -> None:
+        raise AssertionError("the analysis ran")
+
+    monkeypatch.setattr(metrics, "_analyse_move", refuse)
+    monkeypatch.setenv("HIL_CACHE_DIR", "")
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["run", "paper-tf2", "--no-analysis", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["passed"] and {f["name"] for f in m["measurements"]} >= {"final error at t_f", "peak current"}
+    move = m["moves"][0]
+    analysed = ("tf_feasible", "min_time_bound_s", "min_feasible_tf_s", "optimal_cost_j")
+    assert [move[k] for k in analysed] == [None] * 4
+    assert json.loads((out / "provenance.json").read_text())["options"]["analysis"] is False
+    assert "t_f feasible          -" in result.output
+
+
 def test_a_run_refuses_bad_input_before_it_imports_the_runner(tmp_path):
     """Bad input used to be refused after the runner's and the design check's imports (scipy,
     the loop, the analysis: 0.4 s of a 0.7 s refusal, with the recording process importing

@@ -92,6 +92,13 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     help="Also write trace.mf4 (MDF 4.10, units, the resolved inputs attached) and, over CAN, can.mf4.",
 )
 @click.option(
+    "--no-analysis",
+    is_flag=True,
+    help="Skip each move's analysis after the run (the physical bound, whether t_f is feasible, the "
+    "fastest feasible t_f, J*; null in metrics.json). A real drive's run starts from its own measured "
+    "state, so its analysis is computed anew each run (0.5-1 s a move).",
+)
+@click.option(
     "--loop",
     "loop",
     type=click.Choice(LOOPS),
@@ -116,6 +123,7 @@ def run(
     rrd: Path | None,
     optimum: bool,
     mf4: bool,
+    no_analysis: bool,
     dut_serial: str | None,
     dut_firmware: str | None,
     operator: str | None,
@@ -156,6 +164,7 @@ def run(
         force=force,
         optimum=optimum,
         mf4=mf4,
+        analysis=not no_analysis,
         bench_file=bench.source,
         bench_origin=bench_origin(bench_file),
         operator=operator,
