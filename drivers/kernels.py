@@ -4,8 +4,10 @@ numpy calls a period, for the parts of a period that every run takes.
 Each kernel is the vectorised twin of a scalar method, with the same expressions in the same
 order (numba, like Python, calls the C library's ``exp`` and ``tanh`` and does not fuse or
 reorder floating-point operations), so a batch run is bit-for-bit or within rounding of the
-same run on the protocol loop; ``tests/test_batch.py`` checks it to 1e-9. Imported only by the
-batch path: numba's own import costs about 0.2 s, which ``hil run`` does not pay.
+same run on the protocol loop; ``tests/test_batch.py`` checks it to 1e-9. The plant's period
+for one run (:func:`held_period`) also steps J*'s simulations and an identification
+experiment's. Imported only where compiled code runs (the batch path, J*, an experiment's
+simulation): numba's own import costs about 0.2 s, which a cached ``hil run`` does not pay.
 """
 
 from __future__ import annotations

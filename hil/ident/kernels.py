@@ -1,7 +1,8 @@
 """The identification experiment's closed loop in compiled code (numba): the PD of
 :class:`hil.ident.experiment.PDController` a period, the plant's step in between
 (:func:`drivers.kernels.held_period`, the integrator's own physics). An output-error fit
-simulates the experiment a few hundred times; in Python each period cost 3-5 us of plant alone."""
+simulates the experiment a few hundred times (218 on ``ident-excitation``); the plant's step in
+Python was most of the fit's time."""
 
 from __future__ import annotations
 
