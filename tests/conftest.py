@@ -2,6 +2,11 @@ from __future__ import annotations
 
 import gc
 import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 import pytest
 
@@ -13,8 +18,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # analysis is computed by the session's first run of each move and checked like any other.
 _OWN_CACHE = "HIL_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
-    import tempfile
-
     os.environ["HIL_CACHE_DIR"] = tempfile.mkdtemp(prefix="hil-test-cache-")
 
 from helpers import BENCH_FILE  # noqa: E402  (after the environment it reads)
@@ -23,22 +26,83 @@ from helpers import BENCH_FILE  # noqa: E402  (after the environment it reads)
 pytest_plugins = ["pytester"]
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    """Before any worker starts (in the controller, or in a run without xdist), numba's kernels
-    are compiled into its on-disk cache once: on a fresh install, each process that first
-    used them compiled them itself, 6 s of CPU each, and a suite starts many at once (loaded
-    from the cache, 1 s)."""
-    if not hasattr(config, "workerinput"):
-        from hil.bench.batch import warm_kernels
+#: ``FILE:PID``: the file that says numba's kernels are in its on-disk cache ("ok", or why not),
+#: and the session's warming process that writes it (set before xdist starts the workers,
+#: which read it).
+KERNELS_WARM = "HIL_TEST_KERNELS_WARM"
+#: The session's warming process and its folder (the controller's).
+_WARMING = pytest.StashKey[tuple[Path, subprocess.Popen[bytes]]]()
+#: The warming process's code: :func:`hil.bench.batch.warm_kernels`, then its word.
+_WARM_CODE = """
+import sys, traceback
+from pathlib import Path
+try:
+    from hil.bench.batch import warm_kernels
+    warm_kernels()
+    said = "ok"
+except BaseException as exc:
+    said = "".join(traceback.format_exception_only(exc)).strip()
+Path(sys.argv[1] + ".tmp").write_text(said)
+Path(sys.argv[1] + ".tmp").replace(sys.argv[1])
+"""
 
-        warm_kernels()
+
+def pytest_configure(config: pytest.Config) -> None:
+    """As the session starts (in the controller, or in a run without xdist), numba's kernels
+    are compiled into its on-disk cache once, by a process of its own: on a fresh install,
+    each process that first used them compiled them itself, 6 s of CPU each, and a suite
+    starts many at once. The workers collect their tests meanwhile, and wait for it before
+    their first (:func:`pytest_collection_finish`): the session waited 14 s for the
+    compilation on a fresh install, one CPU idle (1 s when loaded from the cache)."""
+    if not hasattr(config, "workerinput"):
+        folder = Path(tempfile.mkdtemp(prefix="hil-test-kernels-"))
+        warming = subprocess.Popen(
+            [sys.executable, "-P", "-c", _WARM_CODE, str(folder / "warm")],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        os.environ[KERNELS_WARM] = f"{folder / 'warm'}:{warming.pid}"
+        config.stash[_WARMING] = (folder, warming)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Before the first test: numba's kernels are in its cache (see :func:`pytest_configure`)."""
+    if session.config.option.collectonly:
+        return
+    path, _, pid = os.environ[KERNELS_WARM].rpartition(":")
+    done = Path(path)
+    while not done.exists():
+        if not _running(int(pid)) and not done.exists():
+            raise pytest.UsageError(f"the process compiling numba's kernels ended without a word ({done})")
+        time.sleep(0.05)
+    said = done.read_text()
+    if said != "ok":
+        raise pytest.UsageError(f"compiling numba's kernels failed: {said}")
+
+
+def _running(pid: int) -> bool:
+    """Is process ``pid`` still running (not ended, nor a zombie its parent has yet to wait for)?"""
+    if not Path("/proc").is_dir():
+        return True  # (elsewhere the warming process's word is awaited)
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    """The session's analysis cache goes with the session (removed by the controller, not a worker)."""
-    if _OWN_CACHE and not hasattr(config, "workerinput"):
-        import shutil
+    """The session's analysis cache and warming process go with the session (removed by the
+    controller, not a worker)."""
+    if hasattr(config, "workerinput"):
+        return
+    import shutil
 
+    if _WARMING in config.stash:
+        folder, warming = config.stash[_WARMING]
+        warming.kill()  # (an interrupted session's, still compiling)
+        warming.wait()
+        shutil.rmtree(folder, ignore_errors=True)
+    if _OWN_CACHE:
         shutil.rmtree(os.environ["HIL_CACHE_DIR"], ignore_errors=True)
 
 
