@@ -76,6 +76,18 @@ def test_a_simulated_run_imports_what_it_uses_only(tmp_path):
     assert "pandas" not in shown and (tmp_path / "second" / "plot.png").is_file(), shown
 
 
+def test_a_sweep_writes_reads_and_resumes_without_pandas(tmp_path):
+    """pyarrow imports pandas (0.2 s) in ``Table.from_pylist`` and in ``pq.read_table``: a
+    sweep builds its chunks, reads them back, joins, plots and resumes without either."""
+    spec = tmp_path / "s.toml"
+    spec.write_text('scenario = "paper-tf2"\nsamples = 3\n[random]\n"sensor.seed" = {integers = [1, 1000]}\n')
+    assert imported(["sweep", str(spec), "--out", "s"], tmp_path, watched={"pandas"}) == []
+    assert imported(["sweep", str(spec), "--out", "s", "--resume"], tmp_path, watched={"pandas"}) == []
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["runs_done"] == 3 and summary["runs_this_time"] == 0, summary
+    assert (tmp_path / "s" / "histograms.png").stat().st_size > 0
+
+
 def test_a_run_without_its_analysis_measures_as_ever_and_leaves_the_analysis_empty(tmp_path, monkeypatch):
     """``hil run --no-analysis``: the run, its files and its measurements as ever; the move's
     bound, feasibility, fastest t_f and J* are null, and nothing computed them."""

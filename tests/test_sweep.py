@@ -5,21 +5,27 @@ packaged sweeps."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from helpers import HIL, HIL_ENV, ROOT, hil_process
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.bench.sweep import CHUNKS, execute
 from hil.config import ConfigError
 from hil.config.sweep import load_sweep
+from hil.data.arrow import rows_table
 
 SMALL = """
 scenario = "paper-tf2"
@@ -221,3 +227,49 @@ def test_list_sweeps_names_the_packaged_ones(tmp_path):
     r = hil("list", "sweeps", cwd=tmp_path)
     names = [line.split()[0] for line in r.stdout.splitlines()]
     assert r.returncode == 0 and names == ["controllers", "feasibility-map", "production-spread"]
+
+
+#: A column of a chunk's rows, of one kind: what a sweep's row holds (and a list, which
+#: ``rows_table`` leaves to ``pa.array``).
+COLUMN_KINDS = {
+    "bool": st.booleans() | st.builds(np.bool_, st.booleans()),
+    "int": st.integers(-(2**63), 2**63 - 1) | st.builds(np.int64, st.integers(-(2**63), 2**63 - 1)),
+    "number": st.floats() | st.integers(-(2**53), 2**53) | st.builds(np.float64, st.floats()),
+    "text": st.text(),
+    "list": st.lists(st.floats(allow_nan=False), max_size=3),
+}
+
+
+def _same_values(ours: list[Any], theirs: list[Any]) -> bool:
+    """Equal, a NaN equal to a NaN (and a null only to a null)."""
+    return len(ours) == len(theirs) and all(
+        a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+        for a, b in zip(ours, theirs, strict=True)
+    )
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    kinds=st.lists(st.sampled_from([*COLUMN_KINDS, "null"]), min_size=1, max_size=6),
+    data=st.data(),
+    n=st.integers(0, 8),
+)
+def test_a_chunks_table_is_pyarrows_own_table_of_its_rows(kinds, data, n):
+    """A chunk is written from its rows by ``rows_table``, which builds each column from its
+    buffers (pyarrow's ``Table.from_pylist`` imports pandas): the same schema and values as
+    ``from_pylist``, nulls, NaN, numpy scalars and missing keys included."""
+    values = {
+        f"c{len(kinds) - k}": [None] * n
+        if kind == "null"
+        else data.draw(st.lists(COLUMN_KINDS[kind] | st.none(), min_size=n, max_size=n))
+        for k, kind in enumerate(kinds)
+    }
+    rows = [{name: column[r] for name, column in values.items()} for r in range(n)]
+    for row in rows[1:]:  # (a row without a column: null there)
+        for name in data.draw(st.sets(st.sampled_from(sorted(values)))):
+            del row[name]
+    theirs = pa.Table.from_pylist(rows)
+    ours = rows_table(rows)
+    assert ours.schema == theirs.schema
+    for name in theirs.column_names:
+        assert _same_values(ours.column(name).to_pylist(), theirs.column(name).to_pylist()), name

@@ -36,6 +36,7 @@ from hil.bench.signals import SignalGuard, StopRunError, stop_on_signals
 from hil.config import ConfigError
 from hil.config.sweep import Point, Sweep
 from hil.control import CONTROLLERS
+from hil.data.arrow import read_parquet, rows_table
 from hil.data.files import write_json
 from hil.data.trace import CsvSink, TraceBuffer
 from hil.stop_signals import STOP_SIGNALS, held_back
@@ -236,7 +237,7 @@ def done_indices(folder: Path) -> set[int]:
     """Indices of the points whose chunk is on disk."""
     done: set[int] = set()
     for path in sorted((folder / CHUNKS).glob("chunk-*.parquet")):
-        done.update(pq.read_table(path, columns=["index"]).column("index").to_pylist())
+        done.update(read_parquet(path, columns=["index"]).column("index").to_pylist())
     return done
 
 
@@ -244,13 +245,13 @@ def write_chunk(folder: Path, rows: list[dict[str, Any]]) -> None:
     """A finished chunk, whole or not at all."""
     target = folder / CHUNKS / f"chunk-{min(r['index'] for r in rows):07d}.parquet"
     tmp = target.with_suffix(".tmp")
-    pq.write_table(pa.Table.from_pylist(rows), tmp)
+    pq.write_table(rows_table(rows), tmp)  # (pa.Table.from_pylist's, without pandas)
     tmp.replace(target)
 
 
 def join_chunks(folder: Path) -> pa.Table | None:
     """Every chunk's rows, in point order, as ``results.parquet`` (``None``: no chunk yet)."""
-    tables = [pq.read_table(p) for p in sorted((folder / CHUNKS).glob("chunk-*.parquet"))]
+    tables = [read_parquet(p) for p in sorted((folder / CHUNKS).glob("chunk-*.parquet"))]
     if not tables:
         return None
     table = pa.concat_tables(tables, promote_options="default").sort_by("index")

@@ -238,10 +238,10 @@ def plot_feasibility_map(table: pa.Table, folder: Path, bounds: dict[float, floa
 
 def read_results(folder: Path) -> pa.Table | None:
     """``results.parquet`` of a sweep folder (``None`` where no chunk finished)."""
-    import pyarrow.parquet as pq
+    from hil.data.arrow import read_parquet
 
     path = folder / "results.parquet"
-    return pq.read_table(path) if path.is_file() else None
+    return read_parquet(path) if path.is_file() else None
 
 
 def plot_all(table: pa.Table, folder: Path, bounds: dict[float, float | None]) -> list[Path]:

@@ -21,6 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
+from hil.data.arrow import float_column
+
 #: Columns of ``trace.csv``, SI units: ``t`` (s, the period's time on the control grid), true
 #: state ``x, v, i`` (simulation only), the command ``u`` (V, held until the next row), the
 #: move's ``target`` (m), the measured ``x_meas`` (m) and ``i_meas`` (A), the estimate ``x_hat,
@@ -173,14 +175,6 @@ class TraceBuffer:
         return {name: data[:, n] for n, name in enumerate(COLUMNS)}
 
 
-def _column(values: np.ndarray) -> pa.Array:
-    """``values`` as an arrow column, NaN as null (an empty cell), built from its buffers:
-    ``pa.array`` of an ndarray imports pandas (0.2 s, in the loop's first chunk) to check it."""
-    data = np.ascontiguousarray(values, dtype=np.float64)
-    valid = np.packbits(~np.isnan(data), bitorder="little")
-    return pa.Array.from_buffers(pa.float64(), len(data), [pa.py_buffer(valid), pa.py_buffer(data)])
-
-
 class CsvSink:
     """Writes ``trace.csv`` as chunks arrive; every row on disk is complete.
 
@@ -205,7 +199,8 @@ class CsvSink:
         return [functools.partial(self._write, rows[s : s + n]) for s in range(0, len(rows), n)]
 
     def _table(self, rows: np.ndarray) -> pa.Table:
-        return pa.Table.from_arrays([_column(rows[:, n]) for n in range(self._n)], names=list(TRACE_COLUMNS))
+        columns = [float_column(rows[:, n]) for n in range(self._n)]
+        return pa.Table.from_arrays(columns, names=list(TRACE_COLUMNS))
 
     def _write(self, rows: np.ndarray) -> None:
         table = self._table(rows)
