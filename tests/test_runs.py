@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import HIL_ENV
 from reference import open_loop_step
 
 from hil.cli import main
@@ -211,6 +214,44 @@ def test_realtime_run_counts_jitter(tmp_path):
     assert m["loop"]["steps"] + m["loop"]["skipped_periods"] == 300  # the loop's own count
     assert m["loop"]["jitter_max_us"] >= m["loop"]["jitter_p99_us"] >= m["loop"]["jitter_p50_us"] >= 0
     assert m["tf_s"] == 0.25
+
+
+#: ``hil ARGS`` in this process, then its peak resident memory (MB) as its last line of stderr.
+PEAK_MEMORY = """
+import json, resource, sys
+sys.argv = ["hil", *json.loads(sys.argv[1])]
+try:
+    from hil.__main__ import run
+    run()
+except SystemExit:
+    pass
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr)
+"""
+
+
+@pytest.mark.realtime
+def test_a_run_at_real_time_priority_locks_the_memory_it_uses_not_what_it_reserves(tmp_path):
+    """``[loop] priority``: SCHED_FIFO and the memory locked, where the OS allows. mlockall used
+    to commit every mapping, what was only reserved included: pyarrow's allocator reserves
+    1 GiB, and the run held 1.4 GB of locked RAM (its loop started 2.7 s later). Each page is
+    now locked as it is first touched."""
+    (tmp_path / "bench.toml").write_text("[loop]\npriority = 50\n")
+    (tmp_path / "short.toml").write_text(
+        'description = "short"\nduration = 0.3\ninitial_state = [0.1, 0, 0]\n'
+        "[limits]\nsupply_voltage = 100.0\n[[moves]]\nt = 0\ntarget = 0.09\ntf = 0.25\n"
+    )
+    args = ["run", "short.toml", "--realtime", "--bench", "bench.toml", "--out", "run"]
+    done = subprocess.run(
+        [sys.executable, "-P", "-c", PEAK_MEMORY, json.dumps(args)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=HIL_ENV,
+    )  # fmt: skip
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    scheduling = m["loop"]["scheduling"]
+    if not scheduling["memory_locked"]:
+        pytest.skip(f"the OS locks no memory here: {scheduling['note']}")
+    assert scheduling["scheduler"] == "SCHED_FIFO" and m["end_reason"] == "completed", done.stderr
+    peak_mb = float(done.stderr.strip().splitlines()[-1])
+    assert peak_mb < 1024, done.stderr
 
 
 def test_perf_runs_every_benchmark_and_reports_it():

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import ctypes.util
+import errno
 import os
 from collections.abc import Iterator
 from typing import Any
 
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 @contextlib.contextmanager
@@ -47,9 +47,8 @@ def realtime_priority(priority: int) -> Iterator[dict[str, Any]]:
     except (AttributeError, OSError) as exc:
         previous = None
         notes.append(f"SCHED_FIFO refused ({exc})")
-    libc_name = ctypes.util.find_library("c")
-    libc = ctypes.CDLL(libc_name, use_errno=True) if libc_name else None
-    if libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+    libc = _libc()
+    if libc is not None and _lock_memory(libc):
         report["memory_locked"] = True
     else:
         notes.append(f"mlockall refused ({os.strerror(ctypes.get_errno()) if libc else 'no libc'})")
@@ -63,3 +62,28 @@ def realtime_priority(priority: int) -> Iterator[dict[str, Any]]:
         if previous is not None:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, previous[0], previous[1])
+
+
+def _libc() -> ctypes.CDLL | None:
+    """The C library this process runs on (its own symbols: no ``find_library``, which starts
+    ``ldconfig``), else ``None`` (no ``mlockall`` there)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.mlockall  # noqa: B018 - raises AttributeError where there is none
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def _lock_memory(libc: ctypes.CDLL) -> bool:
+    """Lock the pages this process has touched and will touch (``MCL_ONFAULT``: each as it is
+    first touched); a kernel older than Linux 4.4 locks every mapping at once instead.
+
+    Without ``MCL_ONFAULT``, ``mlockall`` commits every mapping, what is only reserved
+    included: pyarrow's allocator (mimalloc) reserves 1 GiB, and locking it took 2.7 s before
+    the loop's first period and held 1.4 GB of RAM. The loop touches a page of its trace
+    every 25 periods, about 1 us each.
+    """
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        return True
+    return ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0
