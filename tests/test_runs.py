@@ -233,7 +233,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr
 def test_a_run_at_real_time_priority_locks_the_memory_it_uses_not_what_it_reserves(tmp_path):
     """``[loop] priority``: SCHED_FIFO and the memory locked, where the OS allows. mlockall used
     to commit every mapping, what was only reserved included: pyarrow's allocator reserves
-    1 GiB, and the run held 1.4 GB of locked RAM (its loop started 2.7 s later). Each page is
+    1 GiB, and the run held 1.5 GB of locked RAM (its loop started seconds later). Each page is
     now locked as it is first touched."""
     (tmp_path / "bench.toml").write_text("[loop]\npriority = 50\n")
     (tmp_path / "short.toml").write_text(

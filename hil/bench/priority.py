@@ -81,8 +81,8 @@ def _lock_memory(libc: ctypes.CDLL) -> bool:
 
     Without ``MCL_ONFAULT``, ``mlockall`` commits every mapping, what is only reserved
     included: pyarrow's allocator (mimalloc) reserves 1 GiB, and locking it took 2.7 s before
-    the loop's first period and held 1.4 GB of RAM. The loop touches a page of its trace
-    every 25 periods, about 1 us each.
+    the loop's first period and held 1.5 GB of RAM. The loop touches a new page of its trace
+    every 25 periods (a first write: 1.9 us at p99 here).
     """
     if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
         return True
