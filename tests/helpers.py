@@ -50,6 +50,32 @@ def run_hil(
     )
 
 
+#: ``hil ARGS`` run in this process, then the Python expression ``{after}`` printed as its last
+#: line of stderr (what the command left behind: its imports, its memory).
+_THEN = """
+import json, resource, sys
+sys.argv = ["hil", *json.loads(sys.argv[1])]
+try:
+    from hil.__main__ import run
+    run()
+except SystemExit:
+    pass
+print({after}, file=sys.stderr)
+"""
+
+
+def hil_then(
+    args: list[str], after: str, cwd: Path, env: dict[str, str] | None = None
+) -> tuple[subprocess.CompletedProcess[str], str]:
+    """``hil ARGS`` in its own OS process, then ``after`` (a Python expression, with ``json``,
+    ``resource`` and ``sys``) evaluated there: the process, and what ``after`` printed."""
+    done = subprocess.run(
+        [sys.executable, "-P", "-c", _THEN.replace("{after}", after), json.dumps(args)],
+        cwd=cwd, capture_output=True, text=True, timeout=120, env={**HIL_ENV, **(env or {})},
+    )  # fmt: skip
+    return done, done.stderr.strip().splitlines()[-1]
+
+
 def one_line_exit_2(r: subprocess.CompletedProcess[str], message: str) -> None:
     """Bad input: exit status 2 and one line saying ``message``, no traceback."""
     assert r.returncode == 2, r.stdout + r.stderr

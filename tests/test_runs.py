@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import HIL_ENV
+from helpers import hil_then
 from reference import open_loop_step
 
 from hil.cli import main
@@ -216,19 +214,6 @@ def test_realtime_run_counts_jitter(tmp_path):
     assert m["tf_s"] == 0.25
 
 
-#: ``hil ARGS`` in this process, then its peak resident memory (MB) as its last line of stderr.
-PEAK_MEMORY = """
-import json, resource, sys
-sys.argv = ["hil", *json.loads(sys.argv[1])]
-try:
-    from hil.__main__ import run
-    run()
-except SystemExit:
-    pass
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, file=sys.stderr)
-"""
-
-
 @pytest.mark.realtime
 def test_a_run_at_real_time_priority_locks_the_memory_it_uses_not_what_it_reserves(tmp_path):
     """``[loop] priority``: SCHED_FIFO and the memory locked, where the OS allows. mlockall used
@@ -241,17 +226,13 @@ def test_a_run_at_real_time_priority_locks_the_memory_it_uses_not_what_it_reserv
         "[limits]\nsupply_voltage = 100.0\n[[moves]]\nt = 0\ntarget = 0.09\ntf = 0.25\n"
     )
     args = ["run", "short.toml", "--realtime", "--bench", "bench.toml", "--out", "run"]
-    done = subprocess.run(
-        [sys.executable, "-P", "-c", PEAK_MEMORY, json.dumps(args)],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=HIL_ENV,
-    )  # fmt: skip
+    done, peak_kb = hil_then(args, "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss", tmp_path)
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     scheduling = m["loop"]["scheduling"]
     if not scheduling["memory_locked"]:
         pytest.skip(f"the OS locks no memory here: {scheduling['note']}")
     assert scheduling["scheduler"] == "SCHED_FIFO" and m["end_reason"] == "completed", done.stderr
-    peak_mb = float(done.stderr.strip().splitlines()[-1])
-    assert peak_mb < 1024, done.stderr
+    assert int(peak_kb) < 2**20, done.stderr  # (KiB: under 1 GiB)
 
 
 def test_perf_runs_every_benchmark_and_reports_it():

@@ -11,20 +11,8 @@ import subprocess
 import sys
 
 import pytest
-from helpers import HIL_ENV
+from helpers import HIL_ENV, hil_then
 
-#: Prints the modules of ``WATCHED`` that a ``hil`` command imported in this process.
-PROBE = """
-import json, sys
-sys.argv = ["hil", *json.loads(sys.argv[1])]
-try:
-    from hil.__main__ import run
-    run()
-except SystemExit:
-    pass
-watched = {watched}
-print(json.dumps(sorted(m for m in watched if m in sys.modules)), file=sys.stderr)
-"""
 #: Only the other drives, the analysis, the KF's full filter or the recording need these.
 HEAVY = [
     "can",
@@ -44,12 +32,12 @@ def imported(
 ) -> list[str]:
     """The modules of ``watched`` (default :data:`HEAVY`, numpy and pydantic) that ``hil ARGS``
     imported in its own process."""
-    script = PROBE.replace("{watched}", repr(watched or set(HEAVY) | {"numpy", "pydantic"}))
-    run = subprocess.run(
-        [sys.executable, "-P", "-c", script, json.dumps(args)],
-        cwd=cwd, capture_output=True, text=True, timeout=120, env={**HIL_ENV, **(env or {})},
-    )  # fmt: skip
-    return json.loads(run.stderr.strip().splitlines()[-1])
+    return json.loads(hil_then(args, loaded(watched or set(HEAVY) | {"numpy", "pydantic"}), cwd, env)[1])
+
+
+def loaded(modules: set[str]) -> str:
+    """The expression for :func:`helpers.hil_then` that prints which of ``modules`` are imported."""
+    return f"json.dumps(sorted(m for m in {sorted(modules)!r} if m in sys.modules))"
 
 
 def test_version_imports_nothing_of_the_bench(tmp_path):
@@ -145,13 +133,10 @@ def test_a_bench_on_a_bus_imports_python_can_without_asammdf(tmp_path):
     (0.35 s of a 0.43 s ``import can`` here): ``hil`` holds that back. A run on a bus that
     gets as far as opening it has python-can and cantools, and neither of those."""
     bus = ["--drive", "can", "--bus", "remote:ws://127.0.0.1:9/", "--out", "run"]  # (nothing listens)
-    script = PROBE.replace("{watched}", repr({"can", "cantools", "asammdf", "pandas"}))
-    run = subprocess.run(
-        [sys.executable, "-P", "-c", script, json.dumps(["run", "paper-tf2", *bus])],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120, env=HIL_ENV,
-    )  # fmt: skip
+    watched = loaded({"can", "cantools", "asammdf", "pandas"})
+    run, said = hil_then(["run", "paper-tf2", *bus], watched, tmp_path)
     assert "cannot open bus" in run.stderr, run.stderr
-    assert json.loads(run.stderr.strip().splitlines()[-1]) == ["can", "cantools"]
+    assert json.loads(said) == ["can", "cantools"]
 
 
 MF4_PROBE = """
