@@ -76,6 +76,19 @@ def hil_then(
     return done, done.stderr.strip().splitlines()[-1]
 
 
+def signal_through_another_thread(pid: int, signum: int) -> str:
+    """Send ``signum`` to process ``pid`` through one of its threads other than the main one
+    that does not block it (kill(2) of that thread's ID: the whole process's signal, that
+    thread first in line), as the kernel may choose to; that thread's name."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        lines = (task / "status").read_text().splitlines()
+        status = dict(line.split(":", 1) for line in lines if ":" in line)
+        if int(task.name) != pid and not int(status["SigBlk"], 16) >> (signum - 1) & 1:
+            os.kill(int(task.name), signum)
+            return status["Name"].strip()
+    raise AssertionError(f"process {pid} has no other thread that takes signal {signum}")
+
+
 def one_line_exit_2(r: subprocess.CompletedProcess[str], message: str) -> None:
     """Bad input: exit status 2 and one line saying ``message``, no traceback."""
     assert r.returncode == 2, r.stdout + r.stderr

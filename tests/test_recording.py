@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
+from pathlib import Path
+
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from hil.cli import main
@@ -68,17 +74,22 @@ def test_view_without_a_display_says_so_and_spawn_refuses_before_running(tmp_pat
     assert not (tmp_path / "s").exists()  # refused at the edge, before any run
 
 
-def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
+@pytest.mark.parametrize("taken_by", ["the process", "a library thread"])
+def test_view_web_serves_the_recording_on_loopback_only(tmp_path, taken_by):
     """``hil view --web`` in its own process: the web viewer answers on 127.0.0.1, not on the
-    machine's other address, and SIGTERM ends it with its viewer."""
+    machine's other address, and SIGTERM ends it with its viewer, whichever of its threads the
+    kernel hands the signal to. Taken by one of rerun's tokio threads, it used to leave the
+    main thread in its one blocking read of the viewer's stderr, the handler never run (lost
+    once in CI; here sent to such a thread on purpose)."""
     import signal
     import socket
     import time
     import urllib.request
 
-    from helpers import HIL_ENV, hil_process
+    from helpers import HIL_ENV, hil_process, signal_through_another_thread
 
     from hil.bench.rig import free_port, wait_for_port
+    from hil.net import listens
 
     out = tmp_path / "r"
     assert CliRunner().invoke(main, ["run", "paper-open-loop", "--out", str(out)]).exit_code == 0
@@ -99,20 +110,42 @@ def test_view_web_serves_the_recording_on_loopback_only(tmp_path):
                     s.settimeout(2)
                     assert s.connect_ex((other, port)) != 0, f"port {port} answers on {other}"
     finally:
-        proc.send_signal(signal.SIGTERM)
+        if taken_by == "the process":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            signal_through_another_thread(proc.pid, signal.SIGTERM)
         # hil view's own stop may take 10 s for SIGTERM and 10 s more for SIGKILL of the
         # viewer's group (hil.bench.rig.stop_process_group): wait beyond both.
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            # (seen once in CI, not since: say who was left, and leave nothing behind)
+            state = "still ran" if proc.poll() is None else f"had ended ({proc.returncode})"
+            left = _processes_with(f"--web-viewer-port\0{http}\0")
+            for pid in [proc.pid, *left]:
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            proc.communicate()
+            raise AssertionError(f"hil view {state} 60 s after SIGTERM; its viewer's: {left}") from None
     assert proc.returncode == 0, stderr
     assert f"http://127.0.0.1:{http}/" in stdout
     deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:  # the viewer went with it
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", http)) != 0:
-                break
+    while listens(http) and time.monotonic() < deadline:  # the viewer went with it
         time.sleep(0.1)
-    else:
-        raise AssertionError("the web viewer still listens after hil view ended")
+    assert not listens(http), "the web viewer still listens after hil view ended"
+
+
+def _processes_with(argument: str) -> dict[int, str]:
+    """The processes whose command line holds ``argument`` (NUL-separated): PID -> state and
+    command."""
+    found = {}
+    for entry in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError):
+            command = (entry / "cmdline").read_bytes().decode(errors="replace")
+            if argument in command:
+                state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                found[int(entry.name)] = f"{state} {command.replace(chr(0), ' ')[:120]}"
+    return found
 
 
 def test_recording_backlog_is_bounded_when_the_loop_has_no_slack(tmp_path):

@@ -24,7 +24,7 @@ import annotated_types
 import pyarrow.parquet as pq
 import pytest
 import tomli_w
-from helpers import HIL, HIL_ENV, ROOT, hil_process, wait_for_rows
+from helpers import HIL, HIL_ENV, ROOT, hil_process, signal_through_another_thread, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -137,8 +137,33 @@ def test_an_injected_stall_is_bounded_by_the_run(tmp_path):
 
 
 @pytest.mark.realtime
-def test_a_signal_ends_a_real_time_stall_at_once(tmp_path):
-    """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short."""
+def test_a_port_connected_to_itself_is_not_a_server():
+    """The wait for a bus server or a viewer connected to the port it waits for, from a source
+    port the kernel picks. Where the kernel picks that very port (free ports are in its
+    ephemeral range), TCP connects the socket to itself, and a server that had not started
+    yet counted as listening. Here the source is that port on purpose."""
+    import socket
+
+    from hil.net import free_port, listens
+
+    port = free_port()
+    with socket.socket() as s:  # what the check alone saw
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+        assert s.connect_ex(("127.0.0.1", port)) == 0
+    assert not listens(port, source=port)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        assert listens(server.getsockname()[1])
+
+
+@pytest.mark.parametrize("taken_by", ["the process", "another thread"])
+def test_a_signal_ends_a_real_time_stall_at_once(tmp_path, taken_by):
+    """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short, also
+    where one of the process's other threads receives it (the recorder's writer here): the
+    main thread's one long wait was not woken, and the handler ran only at the stall's end,
+    29 s later (seen once beside a CAN test). Here the signal goes to such a thread on purpose."""
     path = tmp_path / "stall.toml"
     path.write_text("duration = 30.0\n" + MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 3000.0\n')
     out = tmp_path / "run"
@@ -146,7 +171,10 @@ def test_a_signal_ends_a_real_time_stall_at_once(tmp_path):
     wait_for_rows(out, size=100, timeout=120)  # the loop runs; the stall starts at 0.3 s
     time.sleep(1.0)
     t0 = time.monotonic()
-    proc.send_signal(signal.SIGINT)
+    if taken_by == "the process":
+        proc.send_signal(signal.SIGINT)
+    else:
+        signal_through_another_thread(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     waited = time.monotonic() - t0
     assert proc.returncode == 1 and "Traceback" not in stderr, stderr

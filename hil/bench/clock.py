@@ -65,6 +65,10 @@ class VirtualClock:
         return math.inf
 
 
+#: The longest the real-time clock's :meth:`RealTimeClock.sleep` waits in one call (s).
+SLEEP_SLICE_S = 0.05
+
+
 class RealTimeClock:
     """Wall-clock ticks on ``time.monotonic_ns``: sleep, then spin for the last ``spin_s``.
 
@@ -101,8 +105,15 @@ class RealTimeClock:
 
     def sleep(self, seconds: float) -> None:
         # An event, not time.sleep: a signal handler that calls interrupt() wakes it at once,
-        # where time.sleep would resume its sleep after the handler returned.
-        self._interrupted.wait(seconds)
+        # where time.sleep would resume its sleep after the handler returned. In slices: a
+        # signal that another of the process's threads receives (the recorder's writer,
+        # python-can's notifier: none blocks them) wakes no wait of the main thread, and the
+        # handler runs only when the main thread next runs Python. In one wait, a Ctrl-C in
+        # a 3 s stall went unheard until its end (seen with a CAN test beside it).
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            if self._interrupted.wait(min(left, SLEEP_SLICE_S)):
+                return
 
     def interrupt(self) -> None:
         self._interrupted.set()

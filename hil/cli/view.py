@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
 import sys
 from pathlib import Path
 
@@ -28,7 +30,6 @@ from hil.config import ConfigError
 @bad_input_exits_2
 def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
     """Open a saved recording (.rrd) in the rerun viewer (native, or --web in a browser)."""
-    import subprocess
     from urllib.parse import quote
 
     from hil.bench.rig import stop_process_group
@@ -54,7 +55,7 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
         except OSError as exc:
             raise ConfigError(f"cannot start the rerun viewer: {exc}") from None
         try:
-            _, stderr = viewer.communicate()
+            stderr = _wait_for(viewer)
         except StopRunError:
             signals.defer()  # a second Ctrl-C must not leave the viewer behind
             stop_process_group(viewer)
@@ -63,3 +64,19 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
         last = (stderr.strip().splitlines() or ["(no output)"])[-1]
         click.echo(f"error: the rerun viewer exited with status {viewer.returncode}: {last}", err=True)
         sys.exit(1)
+
+
+#: The longest the main thread waits in one call for the viewer to end (s).
+WAIT_SLICE_S = 0.2
+
+
+def _wait_for(viewer: subprocess.Popen[str]) -> str:
+    """Wait until the viewer ends; its stderr. In slices of :data:`WAIT_SLICE_S`: a stop signal
+    that a library's thread receives (rerun's tokio workers leave SIGTERM and SIGINT unblocked,
+    and the kernel may hand a process's signal to any such thread) only marks it for Python's
+    main thread, which runs the handler when it next runs Python. Blocked in one read until
+    the viewer's end, it did not: a SIGTERM to ``hil view --web`` was lost once in CI, the
+    viewer still serving 15 minutes later."""
+    while True:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            return viewer.communicate(timeout=WAIT_SLICE_S)[1]
