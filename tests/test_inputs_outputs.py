@@ -195,16 +195,23 @@ def test_a_filesystem_too_small_for_the_run_is_refused(tmp_path):
 
 
 def test_sigint_while_a_suite_sets_a_case_up_exits_1_and_leaves_no_empty_folder(tmp_path):
+    """A case is complete or absent. The suite's own folder is too: the signal can come after
+    its ``provenance.json`` is on disk but before the folder's start has returned, and then the
+    folder goes whole (``start_folder``); seen once in CI."""
     out = tmp_path / "suite"
     proc = hil_process("suite", "paper-tf3", "paper-tf2", "--out", str(out), cwd=tmp_path)
     t0 = time.monotonic()
     while not (out / "provenance.json").exists() and time.monotonic() - t0 < 60.0:
         time.sleep(0.005)
+    assert (out / "provenance.json").exists(), "the suite did not start its folder in 60 s"
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1 and "Traceback" not in stderr, stderr
+    if not out.exists():
+        return  # (the folder went whole)
+    assert (out / "provenance.json").is_file()
     for case in (p for p in out.iterdir() if p.is_dir()):
-        assert (case / "metrics.json").is_file(), case  # a case is complete or absent
+        assert (case / "metrics.json").is_file(), case
 
 
 @pytest.mark.parametrize("delay", [0.1, 0.25, 0.4, 0.6])
