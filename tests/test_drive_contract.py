@@ -106,13 +106,24 @@ class DriveContract:
             drive.open()
             drive.enable()
             before = drive.read().position
-            self.hold(drive, self.push, 0.3)
-            assert drive.read().position > before + 1e-4  # +12 V (or 3 A) moves the stroke out
+            # +12 V (or 3 A) moves the stroke out. Over CAN beside two CPU hogs, a drive served
+            # by another process moved its first 0.1 mm only after more than 0.3 s: each
+            # 0.3 s of holding is a try, ten in all.
+            for _ in range(10):
+                self.hold(drive, self.push, 0.3)
+                if drive.read().position > before + 1e-4:
+                    break
+            assert drive.read().position > before + 1e-4
             drive.disable()
             # Let the disable reach the drive and its status come back (over CAN a status may be
-            # a few periods old, more on a loaded machine) before taking the held position.
-            self.hold(drive, 0.0, 0.05)
+            # a few periods old, more on a loaded machine) before taking the held position:
+            # until two readings a hold apart agree.
             stopped = drive.read().position
+            for _ in range(10):
+                self.hold(drive, 0.0, 0.05)
+                previous, stopped = stopped, drive.read().position
+                if abs(stopped - previous) < 2e-5:
+                    break
             self.hold(drive, self.push, 0.1)
             assert abs(drive.read().position - stopped) < 5e-5  # disabled: 0 V, brake
 
