@@ -109,7 +109,7 @@ class RealTimeClock:
         # signal that another of the process's threads receives (the recorder's writer,
         # python-can's notifier: none blocks them) wakes no wait of the main thread, and the
         # handler runs only when the main thread next runs Python. In one wait, a Ctrl-C in
-        # a 3 s stall went unheard until its end (seen with a CAN test beside it).
+        # an injected stall went unheard until its end, 29 s later.
         end = time.monotonic() + seconds
         while (left := end - time.monotonic()) > 0:
             if self._interrupted.wait(min(left, SLEEP_SLICE_S)):
