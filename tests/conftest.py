@@ -1,6 +1,8 @@
 from __future__ import annotations
 
+import functools
 import gc
+import inspect
 import os
 import subprocess
 import sys
@@ -162,9 +164,20 @@ def pytest_xdist_auto_num_workers(config):
     return _cpus() + 1
 
 
+@functools.cache
+def _starts_real_time_runs(function: object) -> bool:
+    """Whether a test function's own code passes ``--realtime`` to ``hil``."""
+    try:
+        return '"--realtime"' in inspect.getsource(function)  # type: ignore[arg-type]
+    except (OSError, TypeError):
+        return False
+
+
 def pytest_collection_modifyitems(config, items):
     """Real-time and CAN tests run one after another in one worker (``xdist_group``): beside
-    each other they would be each other's CPU hogs. The rest spread over the other workers."""
+    each other they would be each other's CPU hogs. The rest spread over the other workers.
+    A test that starts a run with ``--realtime`` is one without a marker too (one that had none
+    ran niced, beside the group and beside its own other case)."""
     for item in items:
         module = item.module.__name__.rpartition(".")[2] if item.module else ""
         if item.get_closest_marker("no_bus") is not None:
@@ -173,6 +186,7 @@ def pytest_collection_modifyitems(config, items):
             module in REALTIME_MODULES
             or {"remote_bus", "class_remote_bus"} & set(getattr(item, "fixturenames", ()))
             or item.get_closest_marker("realtime") is not None
+            or _starts_real_time_runs(getattr(item, "function", None))
         ):
             item.add_marker(pytest.mark.xdist_group("realtime"))
 

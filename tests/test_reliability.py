@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 import tomllib
@@ -158,17 +159,43 @@ def test_a_port_connected_to_itself_is_not_a_server():
         assert listens(server.getsockname()[1])
 
 
+def _last_row_t(trace: Path) -> float:
+    """The time (s) of the last whole row in a run's ``trace.csv`` (being written)."""
+    deadline = time.monotonic() + 30
+    while not (lines := trace.read_bytes().split(b"\n")[1:-1]):  # (the last: half-written)
+        assert time.monotonic() < deadline, "no whole row in 30 s"
+        time.sleep(0.01)
+    return float(lines[-1].split(b",", 1)[0])
+
+
+STALL_AT_S = 1.0  # (s: some 750 periods after the first rows are due, to write them in)
+
+
 @pytest.mark.parametrize("taken_by", ["the process", "another thread"])
 def test_a_signal_ends_a_real_time_stall_at_once(tmp_path, taken_by):
     """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short, also
     where one of the process's other threads receives it (the recorder's writer here): the
     main thread's one long wait was not woken, and the handler ran only at the stall's end,
-    29 s later (seen once beside a CAN test). Here the signal goes to such a thread on purpose."""
+    29 s later (seen once beside a CAN test). Here the signal goes to such a thread on purpose.
+
+    The loop writes its first rows in its slack before the stall. Starved of the CPU, it had
+    none, and its first rows came only after the stall, with the signal then in the run's
+    analysis (seen niced beside two hogs): such a try did not test the stall, and is tried
+    again."""
     path = tmp_path / "stall.toml"
-    path.write_text("duration = 30.0\n" + MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 3000.0\n')
-    out = tmp_path / "run"
-    proc = hil_process("run", str(path), "--realtime", "--out", str(out), cwd=tmp_path)
-    wait_for_rows(out, size=100, timeout=120)  # the loop runs; the stall starts at 0.3 s
+    path.write_text(
+        f'duration = 30.0\n{MOVE}[[faults]]\nkind = "loop-stall"\nt = {STALL_AT_S}\nstall = 3000.0\n'
+    )
+    for attempt in range(3):
+        out = tmp_path / f"run{attempt}"
+        proc = hil_process("run", str(path), "--realtime", "--out", str(out), cwd=tmp_path)
+        wait_for_rows(out, size=100, timeout=120)  # the loop runs, before or in the stall
+        if _last_row_t(out / "trace.csv") <= STALL_AT_S:
+            break
+        proc.kill()
+        proc.communicate()
+    else:
+        pytest.fail("the loop wrote its first rows only after its stall, three times")
     time.sleep(1.0)
     t0 = time.monotonic()
     if taken_by == "the process":
@@ -184,6 +211,62 @@ def test_a_signal_ends_a_real_time_stall_at_once(tmp_path, taken_by):
     tr = read_trace_csv(out / "trace.csv")
     assert len(tr["t"]) == metrics["loop"]["steps"] + 1 and tr["u"][-1] == 0.0
     assert waited < 15.0  # about a second here: the outputs are written, not the analysis
+
+
+#: In a process of its own: ``setup`` puts a stop handler in for SIGTERM and defines ``step``; a
+#: second process sends SIGTERM as fast as it can, and the main thread does ``step()`` for 3 s,
+#: then says "ok".
+_FLOODED = """
+import os, signal, subprocess, sys, time
+{setup}
+kill = f"import os, signal\\nwhile True: os.kill({{os.getpid()}}, signal.SIGTERM)"
+flood = subprocess.Popen([sys.executable, "-c", kill])
+end = time.monotonic() + 3.0
+try:
+    while time.monotonic() < end:
+        step()
+finally:
+    flood.kill()
+print("ok")
+"""
+
+#: Where a stop handler lands while the main thread waits or is in another handler.
+STOP_HANDLERS = {
+    "the clock's stall": (
+        "from hil.bench.clock import RealTimeClock\n"
+        "from hil.bench.signals import SignalGuard\n"
+        "clock, guard = RealTimeClock(1e-3), SignalGuard()\n"
+        "guard.poll(clock.interrupt)\n"
+        "signal.signal(signal.SIGTERM, guard.handler)\n"
+        "step = lambda: clock.sleep(1e-5)"
+    ),
+    "a sweep worker": (
+        "from hil.bench.sweep import _pool_worker_start, _WorkerStop\n"
+        "_pool_worker_start()\n"
+        "step = _WorkerStop.is_set"
+    ),
+}
+
+
+@pytest.mark.parametrize("where", STOP_HANDLERS)
+def test_a_flood_of_stop_signals_never_deadlocks_a_handler(tmp_path, where):
+    """The handlers used to set a ``threading.Event``, whose ``set()`` takes the Event's lock.
+    A handler that landed while the main thread held that lock (inside the clock's wait on
+    the Event, or inside another handler's ``set()``: a terminal's Ctrl-C and the sweep's
+    passed-on SIGINT come together) waited for itself, for ever. Under this flood, each further
+    signal's handler ran inside that wait, one in another, to a ``RecursionError``. Now they
+    set plain flags."""
+    script = _FLOODED.format(setup=STOP_HANDLERS[where])
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=tmp_path, env=HIL_ENV,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"{where}: still in its handler 60 s after a 3 s flood of SIGTERM")
+    assert proc.returncode == 0 and out.strip() == "ok", err[-2000:]
 
 
 SWEEP = """scenario = "paper-tf2"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import Protocol
 
@@ -26,7 +25,8 @@ class Clock(Protocol):
         :meth:`interrupt` cuts it short."""
 
     def interrupt(self) -> None:
-        """End a :meth:`sleep` in progress now (a signal asks the run to stop)."""
+        """End a :meth:`sleep` in progress now (a signal asks the run to stop). Called from a
+        signal handler: it takes no lock."""
 
     def slack(self) -> float:
         """Seconds left before the next tick (``inf`` in virtual time: no deadline)."""
@@ -65,8 +65,9 @@ class VirtualClock:
         return math.inf
 
 
-#: The longest the real-time clock's :meth:`RealTimeClock.sleep` waits in one call (s).
-SLEEP_SLICE_S = 0.05
+#: The longest the real-time clock's :meth:`RealTimeClock.sleep` sleeps before it looks whether
+#: it was interrupted (s): the most a signal's stop waits for it.
+SLEEP_SLICE_S = 0.02
 
 
 class RealTimeClock:
@@ -83,11 +84,11 @@ class RealTimeClock:
         self.spin_s = spin_s
         self._t0: int | None = None  # before start, time stands at 0
         self._next = 0
-        self._interrupted = threading.Event()
+        self._interrupted = False  # (set by a signal handler: see sleep)
 
     def start(self) -> None:
         self._t0 = time.monotonic_ns()
-        self._interrupted.clear()
+        self._interrupted = False
 
     def now(self) -> float:
         return 0.0 if self._t0 is None else (time.monotonic_ns() - self._t0) * 1e-9
@@ -104,19 +105,18 @@ class RealTimeClock:
         return (now - deadline) * 1e-9
 
     def sleep(self, seconds: float) -> None:
-        # An event, not time.sleep: a signal handler that calls interrupt() wakes it at once,
-        # where time.sleep would resume its sleep after the handler returned. In slices: a
-        # signal that another of the process's threads receives (the recorder's writer,
-        # python-can's notifier: none blocks them) wakes no wait of the main thread, and the
-        # handler runs only when the main thread next runs Python. In one wait, a Ctrl-C in
-        # an injected stall went unheard until its end, 29 s later.
+        # In slices, then a look at a plain flag. interrupt() runs in a signal handler and takes
+        # no lock (an Event's set() takes the Event's own: one that landed while this wait held
+        # it waited for itself, for ever). A signal that another thread receives (the
+        # recorder's writer, python-can's notifier) wakes no wait of the main thread, whose
+        # handler runs only once it runs Python again: in one long wait, a Ctrl-C in an injected
+        # stall went unheard to its end, 29 s later.
         end = time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            if self._interrupted.wait(min(left, SLEEP_SLICE_S)):
-                return
+        while not self._interrupted and (left := end - time.monotonic()) > 0:
+            time.sleep(min(left, SLEEP_SLICE_S))
 
     def interrupt(self) -> None:
-        self._interrupted.set()
+        self._interrupted = True
 
     def slack(self) -> float:
         return (self._next - time.monotonic_ns()) * 1e-9

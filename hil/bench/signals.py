@@ -97,7 +97,7 @@ class SignalGuard:
         #: The name of the first signal that arrived while deferred (not acted on), else ``None``.
         self.late: str | None = None
         #: Called when a signal is recorded: it cuts short what would delay the loop's stop
-        #: (the clock's injected stall).
+        #: (the clock's injected stall). It runs in the handler, so it takes no lock.
         self.on_request: Callable[[], None] | None = None
 
     def poll(self, on_request: Callable[[], None] | None = None) -> None:

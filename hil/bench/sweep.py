@@ -59,7 +59,10 @@ class _WorkerStop:
     """A worker's stop request: set by a signal (a pool process, which the sweep's process
     signals on Ctrl-C) or by the sweep's Dask event (``event``)."""
 
-    requested = threading.Event()
+    #: A plain flag, not an Event: set in a signal handler, where an Event's lock, held by the
+    #: main thread when the handler landed (in another handler's set(), say, as a terminal's
+    #: Ctrl-C and the parent's passed-on SIGINT come together), would never be released.
+    requested = False
     in_job = False
     event: str | None = None
 
@@ -69,8 +72,8 @@ class _WorkerStop:
 
     @classmethod
     def interrupt(cls, name: str = "SIGINT") -> None:
-        first = not cls.requested.is_set()
-        cls.requested.set()
+        first = not cls.requested
+        cls.requested = True
         # Cut the run short (it is not kept: see _rows_until_stopped), once: a second signal
         # must not land in the handing back of the runs that finished.
         if cls.in_job and first:
@@ -78,13 +81,13 @@ class _WorkerStop:
 
     @classmethod
     def is_set(cls) -> bool:
-        if cls.requested.is_set():
+        if cls.requested:
             return True
         if cls.event is not None:
             from distributed import Event
 
             if Event(cls.event).is_set():
-                cls.requested.set()
+                cls.requested = True
                 return True
         return False
 
@@ -107,7 +110,7 @@ def _rows_until_stopped(points: list[Point], one: Callable[[Point], dict[str, An
             row = one(point)
         except StopRunError:
             break
-        if _WorkerStop.requested.is_set():
+        if _WorkerStop.requested:
             break  # the loop may have ended early on it: not a finished run
         rows.append(row)
     return rows
@@ -223,7 +226,7 @@ def run_chunk(
             return rows + _rows_until_stopped(together, one)  # (each point's own error row)
         except StopRunError:
             return rows  # the batch's runs finish together: none had
-        if _WorkerStop.requested.is_set():
+        if _WorkerStop.requested:
             return rows  # a run of the batch may have been cut short
         share = (time.perf_counter() - t0) / max(len(together), 1)  # a batched run's time is a share
         return rows + [
@@ -352,7 +355,7 @@ def _results(
         yield from _dask(chunks, job, scheduler, guard)
     elif workers <= 1:
         # This process runs the points: a signal cuts its run short, as a pool worker's.
-        _WorkerStop.requested.clear()
+        _WorkerStop.requested = False
         guard.on_request = _WorkerStop.interrupt
         for chunk in chunks:
             if guard.requested:
