@@ -55,6 +55,7 @@ def run_hil(
 _THEN = """
 import json, resource, sys
 sys.argv = ["hil", *json.loads(sys.argv[1])]
+{before}
 try:
     from hil.__main__ import run
     run()
@@ -65,12 +66,14 @@ print({after}, file=sys.stderr)
 
 
 def hil_then(
-    args: list[str], after: str, cwd: Path, env: dict[str, str] | None = None
+    args: list[str], after: str, cwd: Path, env: dict[str, str] | None = None, before: str = ""
 ) -> tuple[subprocess.CompletedProcess[str], str]:
     """``hil ARGS`` in its own OS process, then ``after`` (a Python expression, with ``json``,
-    ``resource`` and ``sys``) evaluated there: the process, and what ``after`` printed."""
+    ``resource`` and ``sys``) evaluated there: the process, and what ``after`` printed.
+    ``before``: statements run there first."""
+    script = _THEN.replace("{before}", before).replace("{after}", after)
     done = subprocess.run(
-        [sys.executable, "-P", "-c", _THEN.replace("{after}", after), json.dumps(args)],
+        [sys.executable, "-P", "-c", script, json.dumps(args)],
         cwd=cwd, capture_output=True, text=True, timeout=120, env={**HIL_ENV, **(env or {})},
     )  # fmt: skip
     return done, done.stderr.strip().splitlines()[-1]

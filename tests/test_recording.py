@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import hil_then, one_line_exit_2, run_hil
 
 from hil.cli import main
 from hil.data.recording import ENTITIES, read_rrd
@@ -46,6 +48,36 @@ def test_rrd_option_and_view_rejects_a_non_recording(tmp_path):
     assert result.exit_code == 2 and "not a readable rerun recording" in result.output
     result = CliRunner().invoke(main, ["view", str(tmp_path / "missing.rrd")])
     assert result.exit_code == 2 and "no such file" in result.output
+
+
+#: Statements for :func:`helpers.hil_then`: every process the command starts, by its arguments.
+WATCH_STARTS = (
+    "started = []\n"
+    "sys.addaudithook(lambda event, args: event == 'subprocess.Popen' and started.append(list(args[1])))"
+)
+
+
+@pytest.mark.parametrize("record", [True, False])
+def test_a_run_with_no_record_writes_no_recording_and_starts_no_recording_process(tmp_path, record):
+    """``--no-record``: the run's trace and metrics, no run.rrd, and no recording process
+    (prestarted by ``hil run`` before its own imports, 0.35-0.5 s of CPU a run). Beside it, the
+    same run with the recording starts one (what the audit hook sees is what a run starts)."""
+    out = tmp_path / "run"
+    args = ["run", "paper-tf2", "--out", str(out), *([] if record else ["--no-record"])]
+    done, said = hil_then(args, "json.dumps(started)", tmp_path, before=WATCH_STARTS)
+    assert done.returncode == 0, done.stderr
+    recorders = [a for a in json.loads(said) if "hil.data.recorder" in a]
+    assert len(recorders) == record and (out / "run.rrd").exists() == record
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["recording"] is not None) == record and metrics["passed"]
+    assert len(read_trace_csv(out / "trace.csv")["t"]) == 3001
+
+
+@pytest.mark.parametrize("option", [["--rrd", "x.rrd"], ["--connect", "rerun+http://127.0.0.1:9/proxy"]])
+def test_no_record_with_an_option_that_records_is_one_line_and_exit_2(tmp_path, option):
+    r = run_hil("run", "paper-tf2", "--no-record", *option, cwd=tmp_path)
+    one_line_exit_2(r, f"--no-record: {option[0]} would record the run")
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "x.rrd").exists()
 
 
 def _own_address() -> str | None:

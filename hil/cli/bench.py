@@ -82,6 +82,12 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     help="Save the recording here (default: run.rrd in the run folder).",
 )
 @click.option(
+    "--no-record",
+    is_flag=True,
+    help="Write no recording (run.rrd): trace.csv and metrics.json only, and no recording process "
+    "(rerun's import, 0.5 s of CPU). Not with --rrd, --spawn or --connect.",
+)
+@click.option(
     "--optimum",
     is_flag=True,
     help="Also the optimal trajectory of each move (J*): optimal.csv, /optimal/x and /optimal/u in run.rrd.",
@@ -121,6 +127,7 @@ def run(
     spawn: bool,
     connect: str | None,
     rrd: Path | None,
+    no_record: bool,
     optimum: bool,
     mf4: bool,
     no_analysis: bool,
@@ -135,6 +142,9 @@ def run(
     from hil.config import bench_origin
     from hil.data.recorder import NO_DISPLAY, has_display
 
+    recording = [o for o, v in (("--rrd", rrd), ("--spawn", spawn), ("--connect", connect)) if v]
+    if no_record and recording:
+        raise ConfigError(f"--no-record: {' and '.join(recording)} would record the run")
     if spawn and not has_display():
         raise ConfigError(
             f"--spawn: {NO_DISPLAY}; keep the recording (run.rrd) and open it with `hil view FILE --web`"
@@ -161,6 +171,7 @@ def run(
         rrd=rrd,
         spawn=spawn,
         connect=connect,
+        record=not no_record,
         force=force,
         optimum=optimum,
         mf4=mf4,

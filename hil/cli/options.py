@@ -108,7 +108,8 @@ class LazyGroup(click.Group):
     loading): ``hil --version`` and ``hil list`` do not import what ``hil run`` needs.
 
     ``modules`` maps a command's name to the module that defines it with ``@main.command()``;
-    ``helpers`` a command's name to a function (``"module:name"``) called before that import.
+    ``helpers`` a command's name to a function (``"module:name"``) called with the command's
+    arguments before that import.
     """
 
     def __init__(
@@ -125,7 +126,7 @@ class LazyGroup(click.Group):
         helper = self.helpers.get(args[0]) if args else None
         if helper is not None and not {"-h", "--help"} & set(args[1:]):
             module, _, name = helper.partition(":")
-            getattr(importlib.import_module(module), name)()
+            getattr(importlib.import_module(module), name)(args[1:])
         return super().resolve_command(ctx, args)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
