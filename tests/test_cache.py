@@ -90,7 +90,9 @@ def test_a_cached_analysis_is_the_computed_one(tmp_path):
     (tmp_path / "move.toml").write_text(MOVE_SCENARIO)
     moves = []
     for n, setting in enumerate(("", str(tmp_path / "cache"), str(tmp_path / "cache"))):
-        run = run_hil("run", "move.toml", "--out", f"r{n}", cwd=tmp_path, env={"HIL_CACHE_DIR": setting})
+        run = run_hil(
+            "run", "move.toml", "--no-record", "--out", f"r{n}", cwd=tmp_path, env={"HIL_CACHE_DIR": setting}
+        )
         assert run.returncode == 0, run.stderr
         metrics = json.loads((tmp_path / f"r{n}" / "metrics.json").read_text())
         moves.append([{k: m[k] for k in ANALYSIS} for m in metrics["moves"]])

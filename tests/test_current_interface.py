@@ -128,7 +128,7 @@ def test_the_run_says_what_it_commands_and_identification_refuses_it(tmp_path) -
     ``hil identify`` (one line, exit 2)."""
     out = tmp_path / "run"
     r = subprocess.run(
-        [*HIL, "run", "paper-tf3", "--bench", str(current_bench(tmp_path)), "--out", str(out)],
+        [*HIL, "run", "paper-tf3", "--bench", str(current_bench(tmp_path)), "--no-record", "--out", str(out)],
         capture_output=True, text=True, env=HIL_ENV, timeout=120, cwd=tmp_path,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr

@@ -83,7 +83,7 @@ def test_inverse_method_is_unbiased_and_honest(excitation_run, tmp_path):
 def test_paper_tf2_truth_inside_3_sigma(tmp_path):
     """One move: M and beta are sharp, the friction is not, and the deviations say so."""
     run = tmp_path / "run"
-    invoke("run", "paper-tf2", "--out", str(run))
+    invoke("run", "paper-tf2", "--no-record", "--out", str(run))
     out = tmp_path / "id"
     invoke("identify", str(run), "--params", "M,beta,Fc", "--out", str(out))
     p, std = identified(out)["parameters"], identified(out)["std"]

@@ -49,11 +49,11 @@ def scenario_with(tmp_path: Path, old: str, new: str) -> Path:
 
 def test_out_is_never_overwritten_without_force(tmp_path):
     out = tmp_path / "run"
-    assert hil("run", "paper-tf2", "--out", str(out), cwd=tmp_path).returncode == 0
+    assert hil("run", "paper-tf2", "--no-record", "--out", str(out), cwd=tmp_path).returncode == 0
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
     one_line_exit_2(hil("run", "paper-tf3", "--out", str(out), cwd=tmp_path), "already exists")
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before  # untouched
-    r = hil("run", "paper-tf3", "--out", str(out), "--force", cwd=tmp_path)
+    r = hil("run", "paper-tf3", "--no-record", "--out", str(out), "--force", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "metrics.json").read_text())["scenario"] == "paper-tf3"
 
@@ -241,7 +241,7 @@ def test_sigterm_during_the_analysis_of_many_moves_ends_within_a_second(tmp_path
     path = tmp_path / "many.toml"
     path.write_text("\n".join(lines) + "\n")
     out = tmp_path / "run"
-    proc = hil_process("run", str(path), "--out", str(out), cwd=tmp_path)
+    proc = hil_process("run", str(path), "--no-record", "--out", str(out), cwd=tmp_path)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not _loop_done(out):
         time.sleep(0.05)
@@ -274,16 +274,25 @@ def _loop_done(out: Path) -> bool:
 
 def test_run_folder_says_what_made_it_and_reruns_from_its_resolved_inputs(tmp_path):
     (tmp_path / "bench.toml").write_text("[plant]\nM = 0.3\n")  # a stray local bench
-    r = hil("run", "passing-car", "--out", "a", cwd=tmp_path)
+    r = hil("run", "passing-car", "--no-record", "--out", "a", cwd=tmp_path)
     assert "./bench.toml of the current folder" in r.stderr and "./bench.toml" in r.stdout
     prov = json.loads((tmp_path / "a" / "provenance.json").read_text())
-    assert prov["command"] == "hil run passing-car --out a"
+    assert prov["command"] == "hil run passing-car --no-record --out a"
     assert prov["bench"]["chosen_by"].startswith("./bench.toml") and prov["seed"] == 1
     assert prov["hil"] and "numpy" in prov
     bench = tomllib.loads((tmp_path / "a" / "bench.resolved.toml").read_text())
     assert bench["plant"]["M"] == 0.3
     (tmp_path / "bench.toml").unlink()
-    r = hil("run", "a/scenario.resolved.toml", "--bench", "a/bench.resolved.toml", "--out", "b", cwd=tmp_path)
+    r = hil(
+        "run",
+        "a/scenario.resolved.toml",
+        "--bench",
+        "a/bench.resolved.toml",
+        "--no-record",
+        "--out",
+        "b",
+        cwd=tmp_path,
+    )
     assert r.returncode in (0, 1), r.stderr
     a, b = read_trace_csv(tmp_path / "a" / "trace.csv"), read_trace_csv(tmp_path / "b" / "trace.csv")
     for column in TRACE_COLUMNS:
@@ -310,7 +319,7 @@ def test_events_are_in_the_recording(tmp_path):
 
 def test_trace_has_wall_time_and_stale_flags(tmp_path):
     out = tmp_path / "run"
-    hil("run", "fault-sensor-dropout", "--out", str(out), cwd=tmp_path)
+    hil("run", "fault-sensor-dropout", "--no-record", "--out", str(out), cwd=tmp_path)
     tr = read_trace_csv(out / "trace.csv")
     assert np.all(np.diff(tr["wall_time"]) >= 0) and abs(tr["wall_time"][0] - time.time()) < 600
     m = json.loads((out / "metrics.json").read_text())

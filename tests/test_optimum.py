@@ -15,6 +15,7 @@ import scipy.linalg
 from helpers import HIL, HIL_ENV, ROOT
 from reference import TABLE1, shooting_optimum
 
+from hil.bench.batch import simulate_batch
 from hil.bench.runner import RunOptions, simulate_run
 from hil.config import ConfigError, load_bench, load_scenario, scenario_names
 from hil.control import plans_minimum_time
@@ -114,9 +115,12 @@ CONTROLLERS = ("fast-sdre", "lqr", "pid", "sdre", "friction-lqr")
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
     """Every packaged scenario without injected faults, every move: J >= J* from the state the
-    move started in (J* on the same plant, grid and cost; 1e-9 for rounding)."""
+    move started in (J* on the same plant, grid and cost; 1e-9 for rounding). The runs step
+    together on the batch path where the controller has a batch form (the protocol loop's
+    runs to 1e-9: tests/test_batch.py), else on the protocol loop."""
     bench = load_bench()
     checked = 0
+    scenarios = []
     for name in scenario_names():
         scenario = load_scenario(name, bench)
         S = scenario.bench.controller.weights.S
@@ -126,9 +130,10 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
             continue  # (an ARE a period: the 60 s profiles alone would take a minute)
         if any(m.minimum_time for m in scenario.moves) and not plans_minimum_time(controller):
             continue  # (tf = "min" is refused to a controller that cannot plan it)
-        _metrics, trace = simulate_run(
-            scenario, RunOptions(controller=controller, estimator="kf", analysis=False, record=False)
-        )
+        scenarios.append(scenario)
+    options = RunOptions(controller=controller, estimator="kf", analysis=False, record=False)
+    runs, _stats = simulate_batch(scenarios, [options] * len(scenarios))
+    for scenario, (_metrics, trace) in zip(scenarios, runs, strict=True):
         table = trace.table()
         t = table[:, INDEX["t"]]
         x = table[:, [INDEX["x"], INDEX["v"], INDEX["i"]]]
@@ -137,7 +142,7 @@ def test_no_controller_beats_the_optimum_on_any_packaged_move(controller):
             start = int(np.argmin(np.abs(t - m.t_start)))
             best = optimum_of(scenario, tuple(x[start]), m)
             J = move_cost(t, x, table[:, INDEX["u"]], m, w.Q, w.R, w.S, scenario.bench.loop.dt)
-            assert best.cost * (1 - 1e-9) <= J, (name, m, J, best.cost)
+            assert best.cost * (1 - 1e-9) <= J, (scenario.name, m, J, best.cost)
             checked += 1
     # Moves checked (sdre: the short scenarios; all but friction-lqr: not paper-min-time's).
     assert checked >= {"sdre": 6, "friction-lqr": 19}.get(controller, 18)

@@ -128,7 +128,7 @@ def test_an_injected_stall_is_bounded_by_the_run(tmp_path):
     path = tmp_path / "stall.toml"
     path.write_text("duration = 1.0\n" + MOVE + '[[faults]]\nkind = "loop-stall"\nt = 0.3\nstall = 3000.0\n')
     out = tmp_path / "run"
-    r = hil("run", str(path), "--out", str(out), cwd=tmp_path, timeout=60)
+    r = hil("run", str(path), "--no-record", "--out", str(out), cwd=tmp_path, timeout=60)
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert [e["kind"] for e in metrics["safety"]["events"]] == ["loop-stall"]
@@ -497,7 +497,9 @@ def test_identification_uses_only_the_data_before_a_fault(tmp_path):
     """A fit over a run that braked used to give M = 0.036 (truth 0.25) and ke 1.7e-12 +- 84,
     and wrote them into a bench fragment."""
     run = tmp_path / "run"
-    hil("run", "fault-sensor-dropout", "--out", str(run), cwd=tmp_path)  # (it passes: the fault is expected)
+    hil(
+        "run", "fault-sensor-dropout", "--no-record", "--out", str(run), cwd=tmp_path
+    )  # (it passes: the fault is expected)
     assert (run / "metrics.json").is_file()
     out = tmp_path / "id"
     r = hil("identify", str(run), "--out", str(out), cwd=tmp_path, timeout=300)
@@ -515,13 +517,13 @@ def test_too_little_fault_free_data_is_refused(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text("duration = 1.0\n" + MOVE + '[[faults]]\nkind = "sensor-dropout"\nt = 0.2\n')
     run = tmp_path / "run"
-    hil("run", str(path), "--out", str(run), cwd=tmp_path)
+    hil("run", str(path), "--no-record", "--out", str(run), cwd=tmp_path)
     assert_refused(hil("identify", str(run), cwd=tmp_path), "a fit needs 0.5 s of fault-free data")
 
 
 def test_a_drive_fault_is_named_in_words(tmp_path):
     out = tmp_path / "run"
-    hil("run", "fault-clutch-release", "--out", str(out), cwd=tmp_path)
+    hil("run", "fault-clutch-release", "--no-record", "--out", str(out), cwd=tmp_path)
     causes = [e["cause"] for e in json.loads((out / "metrics.json").read_text())["safety"]["events"]]
     assert causes and all("<Fault" not in c for c in causes)
     assert any(c == "the drive reports overcurrent" for c in causes), causes

@@ -123,7 +123,7 @@ def test_a_miss_without_criteria_fails_on_the_implicit_arrival_measurement(tmp_p
     )
     stripped = stripped.replace("duration = 4.0", "duration = 4.5")
     path = scenario_file(tmp_path, stripped)
-    r = run_hil("run", str(path), "--out", str(tmp_path / "run"), cwd=tmp_path)
+    r = run_hil("run", str(path), "--no-record", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert r.returncode == 1, r.stdout + r.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     arrival = next(x for x in m["measurements"] if x["name"].startswith("arrival error"))

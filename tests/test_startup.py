@@ -90,7 +90,7 @@ def test_a_run_without_its_analysis_measures_as_ever_and_leaves_the_analysis_emp
     monkeypatch.setattr(metrics, "_analyse_move", refuse)
     monkeypatch.setenv("HIL_CACHE_DIR", "")
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["run", "paper-tf2", "--no-analysis", "--out", str(out)])
+    result = CliRunner().invoke(main, ["run", "paper-tf2", "--no-analysis", "--no-record", "--out", str(out)])
     assert result.exit_code == 0, result.output
     m = json.loads((out / "metrics.json").read_text())
     assert m["passed"] and {f["name"] for f in m["measurements"]} >= {"final error at t_f", "peak current"}
