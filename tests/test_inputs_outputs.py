@@ -283,16 +283,8 @@ def test_run_folder_says_what_made_it_and_reruns_from_its_resolved_inputs(tmp_pa
     bench = tomllib.loads((tmp_path / "a" / "bench.resolved.toml").read_text())
     assert bench["plant"]["M"] == 0.3
     (tmp_path / "bench.toml").unlink()
-    r = hil(
-        "run",
-        "a/scenario.resolved.toml",
-        "--bench",
-        "a/bench.resolved.toml",
-        "--no-record",
-        "--out",
-        "b",
-        cwd=tmp_path,
-    )
+    resolved = ["a/scenario.resolved.toml", "--bench", "a/bench.resolved.toml"]
+    r = hil("run", *resolved, "--no-record", "--out", "b", cwd=tmp_path)
     assert r.returncode in (0, 1), r.stderr
     a, b = read_trace_csv(tmp_path / "a" / "trace.csv"), read_trace_csv(tmp_path / "b" / "trace.csv")
     for column in TRACE_COLUMNS:

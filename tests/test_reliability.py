@@ -180,8 +180,8 @@ def test_a_signal_ends_a_real_time_stall_at_once(tmp_path, taken_by):
 
     The loop writes its first rows in its slack before the stall. Starved of the CPU, it had
     none, and its first rows came only after the stall, with the signal then in the run's
-    analysis (seen niced beside two hogs): such a try did not test the stall, and is tried
-    again."""
+    analysis or after it (seen once in CI, and every time niced beside two hogs): such a try
+    did not test the stall, and is tried again."""
     path = tmp_path / "stall.toml"
     path.write_text(
         f'duration = 30.0\n{MOVE}[[faults]]\nkind = "loop-stall"\nt = {STALL_AT_S}\nstall = 3000.0\n'
@@ -497,9 +497,8 @@ def test_identification_uses_only_the_data_before_a_fault(tmp_path):
     """A fit over a run that braked used to give M = 0.036 (truth 0.25) and ke 1.7e-12 +- 84,
     and wrote them into a bench fragment."""
     run = tmp_path / "run"
-    hil(
-        "run", "fault-sensor-dropout", "--no-record", "--out", str(run), cwd=tmp_path
-    )  # (it passes: the fault is expected)
+    # (it passes: the fault is expected)
+    hil("run", "fault-sensor-dropout", "--no-record", "--out", str(run), cwd=tmp_path)
     assert (run / "metrics.json").is_file()
     out = tmp_path / "id"
     r = hil("identify", str(run), "--out", str(out), cwd=tmp_path, timeout=300)
