@@ -58,10 +58,13 @@ WATCH_STARTS = (
 
 
 @pytest.mark.parametrize("record", [True, False])
-def test_a_run_with_no_record_writes_no_recording_and_starts_no_recording_process(tmp_path, record):
+def test_a_run_with_no_record_writes_no_recording_and_starts_no_recording_process(
+    tmp_path, record, monkeypatch
+):
     """``--no-record``: the run's trace and metrics, no run.rrd, and no recording process
     (prestarted by ``hil run`` before its own imports, 0.35-0.5 s of CPU a run). Beside it, the
-    same run with the recording starts one (what the audit hook sees is what a run starts)."""
+    same run with the recording starts one (what the audit hook sees is what a run starts).
+    ``hil view`` of the folder opens its run.rrd, or says that there is none."""
     out = tmp_path / "run"
     args = ["run", "paper-tf2", "--out", str(out), *([] if record else ["--no-record"])]
     done, said = hil_then(args, "json.dumps(started)", tmp_path, before=WATCH_STARTS)
@@ -71,6 +74,11 @@ def test_a_run_with_no_record_writes_no_recording_and_starts_no_recording_proces
     metrics = json.loads((out / "metrics.json").read_text())
     assert (metrics["recording"] is not None) == record and metrics["passed"]
     assert len(read_trace_csv(out / "trace.csv")["t"]) == 3001
+    for variable in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(variable, raising=False)
+    viewed = CliRunner().invoke(main, ["view", str(out)])
+    said = f"{out / 'run.rrd'}: no display" if record else f"{out}: no run.rrd in this folder"
+    assert viewed.exit_code == 2 and viewed.output.startswith(f"error: {said}"), viewed.output
 
 
 @pytest.mark.parametrize("option", [["--rrd", "x.rrd"], ["--connect", "rerun+http://127.0.0.1:9/proxy"]])

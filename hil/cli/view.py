@@ -13,6 +13,9 @@ from hil.bench.signals import StopRunError
 from hil.cli.options import PORT, bad_input_exits_2, main
 from hil.config import ConfigError
 
+#: A run folder's recording.
+RUN_RECORDING = "run.rrd"
+
 
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
@@ -29,7 +32,8 @@ from hil.config import ConfigError
 )
 @bad_input_exits_2
 def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
-    """Open a saved recording (.rrd) in the rerun viewer (native, or --web in a browser)."""
+    """Open a saved recording (.rrd, or a run folder's run.rrd) in the rerun viewer (native, or
+    --web in a browser)."""
     from urllib.parse import quote
 
     from hil.bench.rig import stop_process_group
@@ -37,6 +41,12 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
     from hil.data.recorder import NO_DISPLAY, has_display
     from hil.data.recording import read_rrd, viewer_command
 
+    if recording.is_dir():
+        folder, recording = recording, recording / RUN_RECORDING
+        if not recording.is_file():
+            raise ConfigError(
+                f"{folder}: no {RUN_RECORDING} in this folder (a run with --no-record writes none)"
+            )
     if not recording.is_file():
         raise ConfigError(f"{recording}: no such file")
     read_rrd(recording)  # a clear error for a file that is not a recording
