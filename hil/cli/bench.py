@@ -85,7 +85,7 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     "--no-record",
     is_flag=True,
     help="Write no recording (run.rrd): trace.csv and metrics.json only, and no recording process "
-    "(rerun's import, 0.5 s of CPU). Not with --rrd, --spawn or --connect.",
+    "(rerun's import: about 0.4 s of CPU). Not with --rrd, --spawn or --connect.",
 )
 @click.option(
     "--optimum",
