@@ -258,13 +258,14 @@ def test_a_flood_of_stop_signals_never_deadlocks_a_handler(tmp_path, where):
     set plain flags."""
     script = _FLOODED.format(setup=STOP_HANDLERS[where])
     proc = subprocess.Popen(
-        [sys.executable, "-c", script], cwd=tmp_path, env=HIL_ENV,
+        [sys.executable, "-c", script], cwd=tmp_path, env=HIL_ENV, start_new_session=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         out, err = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        os.killpg(proc.pid, signal.SIGKILL)  # (its flood too)
+        proc.communicate()
         pytest.fail(f"{where}: still in its handler 60 s after a 3 s flood of SIGTERM")
     assert proc.returncode == 0 and out.strip() == "ok", err[-2000:]
 
