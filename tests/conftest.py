@@ -176,8 +176,9 @@ def _starts_real_time_runs(function: object) -> bool:
 def pytest_collection_modifyitems(config, items):
     """Real-time and CAN tests run one after another in one worker (``xdist_group``): beside
     each other they would be each other's CPU hogs. The rest spread over the other workers.
-    A test that starts a run with ``--realtime`` is one without a marker too (one that had none
-    ran niced, beside the group and beside its own other case)."""
+    A test that starts a run with ``--realtime`` is one even where its marker is missing (one
+    lost it to an edit that put the marker on the test above it, and ran niced, beside the
+    group and beside its own other case)."""
     for item in items:
         module = item.module.__name__.rpartition(".")[2] if item.module else ""
         if item.get_closest_marker("no_bus") is not None:

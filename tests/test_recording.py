@@ -62,7 +62,7 @@ def test_a_run_with_no_record_writes_no_recording_and_starts_no_recording_proces
     tmp_path, record, monkeypatch
 ):
     """``--no-record``: the run's trace and metrics, no run.rrd, and no recording process
-    (prestarted by ``hil run`` before its own imports, 0.35-0.5 s of CPU a run). Beside it, the
+    (prestarted by ``hil run`` before its own imports, about 0.4 s of CPU a run). Beside it, the
     same run with the recording starts one (what the audit hook sees is what a run starts).
     ``hil view`` of the folder opens its run.rrd, or says that there is none."""
     out = tmp_path / "run"

@@ -137,7 +137,6 @@ def test_an_injected_stall_is_bounded_by_the_run(tmp_path):
     assert tr["u"][-1] == 0.0
 
 
-@pytest.mark.realtime
 def test_a_port_connected_to_itself_is_not_a_server():
     """The wait for a bus server or a viewer connected to the port it waits for, from a source
     port the kernel picks. Where the kernel picks that very port (free ports are in its
@@ -171,6 +170,7 @@ def _last_row_t(trace: Path) -> float:
 STALL_AT_S = 1.0  # (s: some 750 periods after the first rows are due, to write them in)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("taken_by", ["the process", "another thread"])
 def test_a_signal_ends_a_real_time_stall_at_once(tmp_path, taken_by):
     """The stall used to sleep through SIGINT and SIGTERM: the signal now cuts it short, also

@@ -6,7 +6,7 @@ import functools
 import importlib
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar, cast
 
@@ -161,9 +161,17 @@ COMMAND_MODULES = {
 }
 
 
-#: What a command starts first, before its module's imports: ``hil run``'s recording process,
-#: which then imports rerun on the other core while the run's own imports go on.
-COMMAND_HELPERS = {"run": "hil.data.recorder:prestart"}
+def prestart_recording(args: Sequence[str]) -> None:
+    """``hil run ARGS``'s recording process, started before the run's own imports (unless ARGS
+    say ``--no-record``), so that it imports rerun on the other core meanwhile."""
+    if "--no-record" not in args:
+        from hil.data.recorder import prestart
+
+        prestart()
+
+
+#: What a command starts first, with its arguments, before its module's imports.
+COMMAND_HELPERS = {"run": "hil.cli.options:prestart_recording"}
 
 
 @click.group(

@@ -13,9 +13,6 @@ from hil.bench.signals import StopRunError
 from hil.cli.options import PORT, bad_input_exits_2, main
 from hil.config import ConfigError
 
-#: A run folder's recording.
-RUN_RECORDING = "run.rrd"
-
 
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
@@ -42,11 +39,9 @@ def view(recording: Path, web: bool, port: int, grpc_port: int) -> None:
     from hil.data.recording import read_rrd, viewer_command
 
     if recording.is_dir():
-        folder, recording = recording, recording / RUN_RECORDING
+        folder, recording = recording, recording / "run.rrd"
         if not recording.is_file():
-            raise ConfigError(
-                f"{folder}: no {RUN_RECORDING} in this folder (a run with --no-record writes none)"
-            )
+            raise ConfigError(f"{folder}: no run.rrd in this folder (a run with --no-record writes none)")
     if not recording.is_file():
         raise ConfigError(f"{recording}: no such file")
     read_rrd(recording)  # a clear error for a file that is not a recording

@@ -33,7 +33,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
@@ -152,13 +152,10 @@ def _take() -> _Process:
     return _Process()
 
 
-def prestart(args: Sequence[str] = ()) -> None:
+def prestart() -> None:
     """Start the next :class:`Recorder`'s process now, so that it imports rerun while the run
-    is still being set up (``hil run ARGS`` starts it before its own imports, unless ARGS say
-    ``--no-record``: :data:`hil.cli.options.COMMAND_HELPERS`); unused, it ends with this
-    process."""
-    if "--no-record" in args:
-        return
+    is still being set up (``hil run`` starts it before its own imports:
+    :data:`hil.cli.options.COMMAND_HELPERS`); unused, it ends with this process."""
     with _IDLE_LOCK:
         if not _IDLE:
             _IDLE.append(_Process())
