@@ -22,7 +22,13 @@ _OWN_CACHE = "HIL_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["HIL_CACHE_DIR"] = tempfile.mkdtemp(prefix="hil-test-cache-")
 
-from helpers import BENCH_FILE  # noqa: E402  (after the environment it reads)
+#: The socket of this worker's warm ``hil`` process (``hil_zygote.py``, ``hil_client.py``), in
+#: the environment of every process the worker starts (:func:`_start_warm_hil`).
+ZYGOTE = "HIL_TEST_ZYGOTE"
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ[ZYGOTE] = str(Path(tempfile.mkdtemp(prefix="hil-test-zygote-")) / "socket")
+
+from helpers import BENCH_FILE, HIL_ENV, ROOT  # noqa: E402  (after the environment it reads)
 
 #: pytest's own fixture for testing a plugin in a pytest of its own (hil's, tests/test_pytest_plugin.py).
 pytest_plugins = ["pytester"]
@@ -65,6 +71,8 @@ def pytest_configure(config: pytest.Config) -> None:
         )
         os.environ[KERNELS_WARM] = f"{folder / 'warm'}:{warming.pid}"
         config.stash[_WARMING] = (folder, warming)
+    else:
+        _start_warm_hil()  # (its imports meanwhile: :func:`pytest_runtest_setup`)
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -95,9 +103,12 @@ def _running(pid: int) -> bool:
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The session's analysis cache and warming process go with the session (removed by the
     controller, not a worker)."""
-    if hasattr(config, "workerinput"):
-        return
     import shutil
+
+    if hasattr(config, "workerinput"):
+        _stop_warm_hil()
+        shutil.rmtree(Path(os.environ[ZYGOTE]).parent, ignore_errors=True)
+        return
 
     if _WARMING in config.stash:
         folder, warming = config.stash[_WARMING]
@@ -202,13 +213,53 @@ def pytest_runtest_setup(item):
     the worker whose first test is a real-time one runs them all. Where there are more workers
     than CPUs (``-n auto``: :func:`pytest_xdist_auto_num_workers`), each of the others runs
     niced from its first test on, its processes too: to the real-time tests they are the
-    machine's background load, which yields the CPU whenever a real-time test wants it."""
-    if _WORKER_PART or not hasattr(item.config, "workerinput"):
+    machine's background load, which yields the CPU whenever a real-time test wants it.
+
+    Each worker's warm ``hil`` (:func:`_start_warm_hil`), started as it collects, is niced
+    with it. The real-time worker's ends at its first test, and starts again at its first
+    test that is not a real-time one, once the group is done."""
+    if not hasattr(item.config, "workerinput"):
         return
     realtime = item.get_closest_marker("xdist_group") is not None
-    _WORKER_PART.append("realtime" if realtime else "background")
-    if not realtime and item.config.workerinput["workercount"] > _cpus():
-        os.nice(BACKGROUND_NICENESS)
+    if not _WORKER_PART:
+        _WORKER_PART.append("realtime" if realtime else "background")
+        if realtime:
+            _stop_warm_hil()
+        elif item.config.workerinput["workercount"] > _cpus():
+            os.nice(BACKGROUND_NICENESS)
+            for warm in _ZYGOTE_PROCESS:
+                os.setpriority(os.PRIO_PROCESS, warm.pid, os.getpriority(os.PRIO_PROCESS, 0))
+    if not realtime and not _ZYGOTE_PROCESS:
+        _start_warm_hil()
+
+
+#: This worker's warm ``hil`` process, once started.
+_ZYGOTE_PROCESS: list[subprocess.Popen[bytes]] = []
+
+
+def _start_warm_hil() -> None:
+    """This worker's warm ``hil`` process: the ``hil`` commands its tests run to their end
+    (``helpers.HIL``) are its children (``hil_zygote.py``): a ``hil run paper-tf2`` so
+    took a quarter of the CPU of one started anew. Until its imports are done, ``hil`` starts as a user starts it, and so it
+    does for the real-time tests (:func:`pytest_runtest_setup`): a real-time run would copy
+    the pages it writes of the warm process's memory, inside its loop."""
+    socket = Path(os.environ[ZYGOTE])
+    socket.unlink(missing_ok=True)
+    command = [sys.executable, "-P", str(ROOT / "tests" / "hil_zygote.py"), str(socket)]
+    with (socket.parent / "log").open("ab") as log:  # (its own errors, if any)
+        warm = subprocess.Popen(
+            command, cwd=socket.parent, env=HIL_ENV, stdin=subprocess.DEVNULL, stdout=log, stderr=log
+        )
+    _ZYGOTE_PROCESS.append(warm)
+
+
+def _stop_warm_hil() -> None:
+    """This worker's warm ``hil`` ends (with it, any command it still runs)."""
+    for warm in _ZYGOTE_PROCESS:
+        warm.kill()
+        warm.wait()
+    _ZYGOTE_PROCESS.clear()
+    Path(os.environ[ZYGOTE]).unlink(missing_ok=True)
 
 
 @pytest.fixture(autouse=True)

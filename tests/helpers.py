@@ -20,8 +20,12 @@ BENCH_FILE = ROOT / "bench.toml"
 #: 20 ms, so that a stall of the shared CI machine does not end a run.
 CI_BENCH = ROOT / "tests" / "ci_bench.toml"
 #: ``hil`` as a user starts it, from the installed package: ``-P`` keeps the current folder
-#: (perhaps the checkout) off the module path.
-HIL = [sys.executable, "-P", "-m", "hil"]
+#: (perhaps the checkout) off the module path. For tests that look at the process itself or
+#: at its start-up (its threads, children and signal handling, a signal sent mid-way).
+HIL_EXEC = [sys.executable, "-P", "-m", "hil"]
+#: ``hil`` for a test that runs a command to its end: a child of its worker's warm ``hil``
+#: process (``hil_zygote.py``) where it can be, else :data:`HIL_EXEC` in this process's place.
+HIL = [sys.executable, "-I", "-S", str(ROOT / "tests" / "hil_client.py")]
 #: The environment of a ``hil`` process started by a test.
 HIL_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 
@@ -135,7 +139,7 @@ def passed_in_real_time(
 def hil_process(*args: str, env: dict[str, str] | None = None, **kwargs: Any) -> subprocess.Popen[str]:
     """``hil ...`` in its own OS process, as a user would start it."""
     return subprocess.Popen(
-        [*HIL, *args],
+        [*HIL_EXEC, *args],
         env=env if env is not None else HIL_ENV,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import CI_BENCH, HIL, HIL_ENV, ROOT, wait_for_rows
+from helpers import CI_BENCH, HIL, HIL_ENV, HIL_EXEC, ROOT, wait_for_rows
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -84,7 +84,7 @@ def test_perf_with_a_bad_local_bench_is_one_line(tmp_path):
 def test_soak_stopped_by_sigterm_still_writes_its_report(tmp_path):
     out = tmp_path / "soak"
     proc = subprocess.Popen(
-        [*HIL, "soak", "--hours", "1", "--out", str(out)],
+        [*HIL_EXEC, "soak", "--hours", "1", "--out", str(out)],
         cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     wait_for_rows(out, timeout=120)  # the soak's loop runs (a fixed sleep raced start-up under load)
@@ -145,7 +145,7 @@ def test_signal_mid_run_stops_safely_with_complete_files(tmp_path, sig):
     out = tmp_path / "run"
     env = HIL_ENV
     proc = subprocess.Popen(
-        [*HIL, "run", "paper-tf3", "--realtime", "--out", str(out)],
+        [*HIL_EXEC, "run", "paper-tf3", "--realtime", "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     wait_for_rows(out)  # then interrupt it mid-move
@@ -217,7 +217,7 @@ def test_ctrl_c_stops_the_whole_suite(tmp_path):
     out = tmp_path / "suite"
     args = ["suite", "paper-tf3", "paper-tf2", "paper-tf2.5", "--drive", "can", "--bus", "virtual:s"]
     proc = subprocess.Popen(
-        [*HIL, *args, "--bench", str(CI_BENCH), "--out", str(out)],
+        [*HIL_EXEC, *args, "--bench", str(CI_BENCH), "--out", str(out)],
         cwd=tmp_path, env=HIL_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     wait_for_rows(out / "paper-tf3", timeout=60)

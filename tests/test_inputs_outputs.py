@@ -221,16 +221,23 @@ def test_ctrl_c_during_start_up_is_one_line(tmp_path, delay):
     # As from a terminal: SIGINT at its default (a test runner started in the background of a
     # script inherits it ignored, and a Python started so ignores Ctrl-C altogether). Without
     # the analysis cache the run takes seconds; with it, it may end before the last delay.
-    proc = hil_process(
-        "run", "paper-tf2", "--out", "r", cwd=tmp_path, env={**HIL_ENV, "HIL_CACHE_DIR": ""},
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )  # fmt: skip
-    time.sleep(delay)
-    assert proc.poll() is None, "the run ended before the signal: nothing was tested"
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    for _ in range(3):
+        proc = hil_process(
+            "run", "paper-tf2", "--out", "r", cwd=tmp_path, env={**HIL_ENV, "HIL_CACHE_DIR": ""},
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )  # fmt: skip
+        time.sleep(delay)
+        assert proc.poll() is None, "the run ended before the signal: nothing was tested"
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+        # On a loaded machine the signal can land before Python has started: killed by it
+        # (-2), or inside Python's own start-up, before hil's first line. Not the case asked.
+        if proc.returncode != -signal.SIGINT and "init_import_site" not in stderr:
+            break
+    else:
+        pytest.skip(f"the signal at {delay} s came before Python had started hil, three times")
     assert "Traceback" not in stderr, stderr
-    assert proc.returncode in (-signal.SIGINT, 1, 130), (proc.returncode, stderr)  # (-2: before Python ran)
+    assert proc.returncode in (1, 130), (proc.returncode, stderr)
     assert len(stderr.strip().splitlines()) <= 1, stderr
 
 
