@@ -239,10 +239,11 @@ _ZYGOTE_PROCESS: list[subprocess.Popen[bytes]] = []
 
 def _start_warm_hil() -> None:
     """This worker's warm ``hil`` process: the ``hil`` commands its tests run to their end
-    (``helpers.HIL``) are its children (``hil_zygote.py``): a ``hil run paper-tf2`` so
-    took a quarter of the CPU of one started anew. Until its imports are done, ``hil`` starts as a user starts it, and so it
-    does for the real-time tests (:func:`pytest_runtest_setup`): a real-time run would copy
-    the pages it writes of the warm process's memory, inside its loop."""
+    (``helpers.HIL``) are its children (``hil_zygote.py``), and a ``hil run paper-tf2`` so
+    took a quarter of the CPU of one started anew. Until its imports are done, ``hil``
+    starts as a user starts it, and so it does for the real-time tests
+    (:func:`pytest_runtest_setup`): a real-time run would copy the pages it writes of the
+    warm process's memory, inside its loop."""
     socket = Path(os.environ[ZYGOTE])
     socket.unlink(missing_ok=True)
     command = [sys.executable, "-P", str(ROOT / "tests" / "hil_zygote.py"), str(socket)]
