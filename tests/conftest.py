@@ -102,7 +102,7 @@ def _running(pid: int) -> bool:
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The session's analysis cache and warming process go with the session (removed by the
-    controller, not a worker)."""
+    controller), a worker's warm ``hil`` with the worker."""
     import shutil
 
     if hasattr(config, "workerinput"):

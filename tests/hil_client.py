@@ -53,7 +53,8 @@ def main() -> None:
         _start_hil_here()
     request = _request()
     socket.send_fds(conn, [json.dumps(request).encode()], [0, 1, 2])
-    reply = json.loads(conn.recv(4096))
+    said = conn.recv(4096)
+    reply = json.loads(said) if said else {"exec": "the warm process ended"}
     if "exec" in reply:
         _start_hil_here()
     pid = reply["pid"]

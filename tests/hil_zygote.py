@@ -130,6 +130,11 @@ def _serve(path: str) -> dict[str, Any]:
             continue
         conn, _ = listener.accept()
         message, fds, _, _ = socket.recv_fds(conn, MAX_REQUEST, 3)
+        if not message:  # (its client ended before it asked)
+            conn.close()
+            for fd in fds:
+                os.close(fd)
+            continue
         request = json.loads(message)
         differs = _differs(request) or ("" if len(fds) == 3 else "standard streams")
         if not differs and (pid := os.fork()) == 0:
