@@ -28,7 +28,7 @@ ZYGOTE = "HIL_TEST_ZYGOTE"
 if "PYTEST_XDIST_WORKER" in os.environ:
     os.environ[ZYGOTE] = str(Path(tempfile.mkdtemp(prefix="hil-test-zygote-")) / "socket")
 
-from helpers import BENCH_FILE, HIL_ENV, ROOT  # noqa: E402  (after the environment it reads)
+from helpers import BENCH_FILE, HIL_ENV, WARM_HIL  # noqa: E402  (after the environment it reads)
 
 #: pytest's own fixture for testing a plugin in a pytest of its own (hil's, tests/test_pytest_plugin.py).
 pytest_plugins = ["pytester"]
@@ -246,11 +246,11 @@ def _start_warm_hil() -> None:
     warm process's memory, inside its loop."""
     socket = Path(os.environ[ZYGOTE])
     socket.unlink(missing_ok=True)
-    command = [sys.executable, "-P", str(ROOT / "tests" / "hil_zygote.py"), str(socket)]
     with (socket.parent / "log").open("ab") as log:  # (its own errors, if any)
         warm = subprocess.Popen(
-            command, cwd=socket.parent, env=HIL_ENV, stdin=subprocess.DEVNULL, stdout=log, stderr=log
-        )
+            [*WARM_HIL, str(socket)], cwd=socket.parent, env=HIL_ENV, stdin=subprocess.DEVNULL,
+            stdout=log, stderr=log,
+        )  # fmt: skip
     _ZYGOTE_PROCESS.append(warm)
 
 

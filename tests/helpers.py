@@ -26,6 +26,8 @@ HIL_EXEC = [sys.executable, "-P", "-m", "hil"]
 #: ``hil`` for a test that runs a command to its end: a child of its worker's warm ``hil``
 #: process (``hil_zygote.py``) where it can be, else :data:`HIL_EXEC` in this process's place.
 HIL = [sys.executable, "-I", "-S", str(ROOT / "tests" / "hil_client.py")]
+#: The warm ``hil`` process itself, but for its socket's path (``hil_zygote.py``).
+WARM_HIL = [sys.executable, "-P", str(ROOT / "tests" / "hil_zygote.py")]
 #: The environment of a ``hil`` process started by a test.
 HIL_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
 

@@ -31,6 +31,7 @@ import importlib.abc
 import json
 import os
 import pkgutil
+import resource
 import select
 import signal
 import socket
@@ -86,7 +87,6 @@ def _preload() -> None:
 def _differs(request: dict[str, Any]) -> str:
     """What of the client's a child would not have (or ``""``): what the imports read from the
     environment, and what a process is started with (resource limits, niceness, umask)."""
-    import resource
 
     def comparable(env: dict[str, str]) -> dict[str, str]:
         return {k: v for k, v in env.items() if not k.startswith(RUN_TIME_VARIABLES)}

@@ -8,12 +8,11 @@ import json
 import resource
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from helpers import HIL, HIL_ENV, HIL_EXEC, ROOT, wait_for_rows
+from helpers import HIL, HIL_ENV, HIL_EXEC, WARM_HIL, wait_for_rows
 
 #: The lines of ``hil run``'s summary that say what the clock said.
 CLOCK_LINES = ("  step time", "  wall time")
@@ -27,9 +26,8 @@ def warm(tmp_path_factory):
     folder = tmp_path_factory.mktemp("warm")
     env = {**HIL_ENV, "HIL_TEST_ZYGOTE": str(folder / "socket")}
     proc = subprocess.Popen(
-        [sys.executable, "-P", str(ROOT / "tests" / "hil_zygote.py"), env["HIL_TEST_ZYGOTE"]],
-        env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        [*WARM_HIL, env["HIL_TEST_ZYGOTE"]], env=env, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     deadline = time.monotonic() + 120
     while not (folder / "socket").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.stderr and proc.stderr.read()
