@@ -71,6 +71,9 @@ class Measurement(NamedTuple):
         Active faults.
     age : float
         How old the sample is when read (s).
+    codes : str
+        The drive's own names of its active faults, as its DBC or EDS gives them
+        (``"CHECKSUM_ERROR"``), beside the bench's fault bits; ``""`` for none.
     """
 
     t: float
@@ -78,6 +81,7 @@ class Measurement(NamedTuple):
     current: float | None
     faults: Fault = Fault.NONE
     age: float = 0.0
+    codes: str = ""
 
 
 class DriveState(enum.Enum):
@@ -130,6 +134,17 @@ class DriveConnectionError(DriveError):
 
 class DriveTimeoutError(DriveError):
     """The drive's status is older than its timeout (or never came)."""
+
+
+class DriveLostError(DriveTimeoutError):
+    """The drive answered, then stopped answering (a power cut, an emergency stop, a cable
+    pulled): a run that fails, not a set-up to correct. Its message says when, on the loop's
+    clock: ``the drive stopped answering at t = ... s: ...``."""
+
+
+def lost_message(t: float, detail: str) -> str:
+    """The line of a :class:`DriveLostError`: when the drive last answered (s), and how that shows."""
+    return f"the drive stopped answering at t = {t:.3f} s: {detail}"
 
 
 @runtime_checkable

@@ -44,6 +44,9 @@ class CanConfig:
         Drive side: no valid command for this long -> 0 V, brake, fault (s).
     status_timeout : float
         Bench side: no fresh status for this long stops the run (s).
+    enable_timeout : float
+        Bench side: the drive's state must show enabled this long after enable, or the run
+        does not start (s).
     bitrate : int
         For the bus-load figure (bit/s).
     map : str
@@ -62,6 +65,7 @@ class CanConfig:
     status_period: Annotated[float, quantity("s", gt=0, le=1.0)] = 1e-3
     watchdog_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
     status_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.02
+    enable_timeout: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.5
     bitrate: Annotated[int, count(ge=10_000, le=8_000_000)] = 500_000
     # A name or file, or (as a bench file gives it, before the bench resolves it) a table.
     map: Annotated[str, Field(strict=True, min_length=1)] | dict[str, Any] = "actuator"

@@ -19,6 +19,7 @@ the frame it rejected, so one lost frame costs one frame, not the link.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
@@ -133,13 +134,55 @@ def open_bus(config: CanConfig, **extra: Any) -> can.BusABC:
     return bus
 
 
+def shutdown_bus(bus: can.BusABC) -> None:
+    """Shut ``bus`` down, even where its far end is gone (python-can-remote's client raises
+    ``OSError`` on a socket its server closed, then again from ``__del__``)."""
+    with contextlib.suppress(OSError, can.CanError):
+        bus.shutdown()
+    bus._is_shutdown = True  # (python-can's own flag: its __del__ does not try again)
+
+
+class BusGoneError(can.CanError):
+    """The bus went away under a running drive or emulator (its server stopped, a cable)."""
+
+
+class _BusWatch(can.Listener):
+    """Stops a ``Notifier`` whose bus failed: python-can's receiving thread would otherwise
+    print its traceback and end, or, with the error handled, spin on it. Why it failed stays
+    in the notifier's ``exception`` (:func:`bus_gone`)."""
+
+    def __init__(self, notifier: can.Notifier) -> None:
+        self._notifier = notifier
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        self._notifier._stopped = True  # (from its own thread: stop() would join itself)
+
+
+def watch_bus(notifier: can.Notifier) -> can.Notifier:
+    """``notifier``, stopped quietly if its bus fails (see :func:`bus_gone`)."""
+    notifier.add_listener(_BusWatch(notifier))
+    return notifier
+
+
+def bus_gone(notifier: can.Notifier | None) -> str | None:
+    """Why a bus's ``Notifier`` stopped receiving (its far end went away), else ``None``."""
+    exc = notifier.exception if notifier is not None else None
+    return None if exc is None else f"{type(exc).__name__}: {exc}".rstrip(": ")
+
+
 def send_frame(bus: can.BusABC, msg: can.Message) -> None:
     """Send ``msg`` stamped with the wall-clock time it goes on the bus (see :func:`open_bus`).
 
     :raises can.CanError: it cannot be sent.
     """
     msg.timestamp = time.time()
-    bus.send(msg)
+    try:
+        bus.send(msg)
+    except OSError as exc:  # (python-can-remote: its server gone)
+        raise can.CanError(f"the bus is gone: {exc}") from None
 
 
 #: A frame's stamp further than this (s) from now is not believed (a sender that does not stamp).

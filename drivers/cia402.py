@@ -20,7 +20,11 @@ A step that fails raises :class:`StartupError`: one line naming the step and the
 
 Each period the loop's ``read`` sends SYNC (with a counter) and waits for TPDO1 until
 ``dt - spin_s`` after it (when the loop spins for its next tick); ``command`` sends RPDO1
-(controlword and target torque, per mille of the rated torque). canopen's ``BaseNode402`` is
+(controlword and target torque, per mille of the rated torque). A TPDO that comes after that
+deadline is not thrown away: the next ``read`` takes it, at the time of the SYNC it answers
+(the loop predicts across its lag), and counts it as late; only a real absence for
+``[can] status_timeout`` stops the run. The SYNC -> TPDO latencies count every TPDO, late ones
+included. canopen's ``BaseNode402`` is
 not used: its controlword setter does not transmit a synchronous RPDO, and SDO must never run
 in the notifier's callbacks.
 
@@ -28,11 +32,19 @@ Supervision: the bench produces a heartbeat (its own thread; python-can-remote's
 task cannot be modified) and consumes the drive's with a timeout; missing TPDOs are counted
 and, for ``[can] status_timeout``, stop the run; an EMCY becomes a :class:`Fault` bit and an
 event; a drive in FAULT trips the supervisor. Stopping: torque 0, disable operation (0x07),
-disable voltage (0x00), PRE-OPERATIONAL.
+disable voltage (0x00), PRE-OPERATIONAL, the bench's heartbeat announced off (1016.1 = 0).
+
+Every exchange has a deadline: an SDO is tried once (canopen's ``MAX_RETRIES = 1``; 0 would
+retry for ever) within ``sdo_timeout``, each state within ``state_timeout``, and a stop waits
+for each TPDO no longer than ``status_timeout``. A drive that answered and then went silent (a
+power cut, an emergency stop, a cable pulled) raises :class:`~drivers.base.DriveLostError`
+("the drive stopped answering at t = ... s"); its stop then sends torque 0, disable and
+PRE-OPERATIONAL once, unconfirmed, and asks nothing more of it.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import struct
@@ -41,7 +53,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import canopen
@@ -58,23 +70,28 @@ from drivers.base import (
     DriveError,
     DriveHandle,
     DriveKind,
+    DriveLostError,
     DriveSetup,
     DriveTimeoutError,
     Fault,
     Measurement,
     TimeSource,
+    lost_message,
 )
 from drivers.can_protocol import (
     NOTIFIER_TIMEOUT,
     CanConfig,
     CanLog,
     arrival,
+    bus_gone,
     frame_bits,
     latency_figures,
     open_bus,
     parse_bus_spec,
     send_frame,
     serving,
+    shutdown_bus,
+    watch_bus,
 )
 from drivers.cia402_config import Cia402Config, eds_path
 from drivers.current_loop import DriveConfig
@@ -89,6 +106,12 @@ EMCY_CLASSES = {0x2: Fault.OVERCURRENT, 0x3: Fault.UNDERVOLTAGE, 0x8: Fault.WATC
 RPDO_OBJECTS = (0x6040, 0x6071)
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6078)
 TPDO2_OBJECTS = (0x606C, 0x6077, 0x6061)
+#: The SDO answer a stop waits for at most (s): a drive that answers does so in milliseconds.
+STOP_SDO_TIMEOUT = 0.25
+#: Late TPDOs in a row after which a read takes the late answer waiting without waiting for its own.
+LATE_STREAK = 3
+#: The SYNCs remembered to match a late TPDO with the SYNC it answers.
+SYNC_HISTORY = 16
 #: struct formats of the CiA 301 data types a PDO may map whole (BOOLEAN, INTEGER8-32, UNSIGNED8-32).
 PDO_STRUCT = {0x2: "b", 0x3: "h", 0x4: "i", 0x5: "B", 0x6: "H", 0x7: "I", 0x1: "?"}
 
@@ -121,6 +144,24 @@ def load_eds(path: Path, node_id: int) -> canopen.ObjectDictionary:
 
 class StartupError(DriveError):
     """A start-up step failed; the message names the step and the object."""
+
+
+class Sync(NamedTuple):
+    """A SYNC the bench sent: when, on the wall clock, the monotonic clock and the loop's (s)."""
+
+    wall: float
+    monotonic: float
+    t: float
+
+
+class Tpdo(NamedTuple):
+    """A TPDO1 received: the SYNC it answers, when it came (monotonic s), its bytes, and its
+    number in the order received."""
+
+    sync: Sync
+    received: float
+    data: bytes
+    serial: int
 
 
 def _state_of(statusword: int) -> str:
@@ -177,6 +218,18 @@ class StampingNetwork(canopen.Network):
             send_frame(bus, msg)
         if self._log is not None:
             self._log(msg, False)
+
+    def disconnect(self) -> None:
+        """canopen's disconnect, for a bus whose far end may be gone (:func:`shutdown_bus`)."""
+        for node in self.nodes.values():
+            if hasattr(node, "pdo"):
+                with contextlib.suppress(Exception):
+                    node.pdo.stop()
+        if self.notifier is not None:
+            self.notifier.stop(self.NOTIFIER_SHUTDOWN_TIMEOUT)
+        if self.bus is not None:
+            shutdown_bus(self.bus)
+        self.bus = None
 
 
 class Cia402Drive(DriveBase):
@@ -239,8 +292,12 @@ class Cia402Drive(DriveBase):
         self._node: canopen.RemoteNode | None = None
         self._can_log: CanLog | None = None
         self._tpdo = threading.Event()
-        # TPDO1: (sent by the drive, received here: monotonic s; its data)
-        self._status: tuple[float, float, bytes] | None = None
+        self._status: Tpdo | None = None  # the latest TPDO1
+        self._syncs: collections.deque[Sync] = collections.deque(maxlen=SYNC_HISTORY)
+        self._cyclic = False  # the loop reads: from now on a TPDO after the deadline is late
+        self._booted = False  # the drive has answered once: silence from now on is a loss
+        self._answered_at: float | None = None  # the last answer of any kind (monotonic s)
+        self._lost: str | None = None  # why the drive counts as gone (then the stop asks nothing)
         self._mode_display: int | None = None  # 6061, where TPDO2 carries it
         self._mode_at: int | None = None  # its place in TPDO2
         self._extra_objects: tuple[int, ...] = ()
@@ -261,14 +318,18 @@ class Cia402Drive(DriveBase):
         self._emcy: list[tuple[float, int, int]] = []  # (t, code, register); code 0 = reset
         self._emcy_bits = 0
         self._latest: Measurement | None = None
-        self._last_fresh = 0.0
+        self._last_fresh = -math.inf  # the monotonic time of the SYNC the latest sample answers
+        self._taken = 0  # the serial of the TPDO1 taken last
+        self._late_streak = 0  # TPDO1s in a row that came after their deadline
+        self._missed_at_take = 0  # tpdo_missed when the latest sample was taken
         self._unanswered_since: float | None = None  # the first SYNC since the last TPDO1 came
         self._scale_position = 1.0 / config.counts_per_metre
         self._scale_current = drive.rated_current / 1000.0
         self._limit_permille = round(1000.0 * drive.max_current / drive.rated_current)
-        self.latencies: list[float] = []  # SYNC -> TPDO1 (s)
-        self.tpdo_missed = 0  # TPDO1 not in by the deadline
-        self.tpdo_late = 0  # TPDO1 that came after the next SYNC went out
+        self._peak_permille = round(1000.0 * drive.drive_peak_current / drive.rated_current)
+        self.latencies: list[float] = []  # SYNC -> TPDO1 (s), every TPDO1 (late ones too)
+        self.tpdo_missed = 0  # periods without a new sample by the deadline
+        self.tpdo_late = 0  # TPDO1 that came after the deadline of their period (then used)
         self.tpdo_received = 0
         self._sync_wall = 0.0
         self.syncs_sent = 0
@@ -288,12 +349,14 @@ class Cia402Drive(DriveBase):
             network.listeners.append(self._can_log)  # type: ignore[arg-type]
         node = self._node = canopen.RemoteNode(self.node_id, self.od)
         node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout
-        node.sdo.MAX_RETRIES = 0
+        node.sdo.MAX_RETRIES = 1  # one try (canopen 2.4: 0 retries for ever)
         network.add_node(node)
         node.nmt.add_heartbeat_callback(self._on_heartbeat)
         node.emcy.add_callback(self._on_emcy)
         try:
             network.connect()
+            assert network.notifier is not None
+            watch_bus(network.notifier)
             self._start_heartbeat()
             self._start_up(node)
         except BaseException:
@@ -320,6 +383,7 @@ class Cia402Drive(DriveBase):
                 f"start-up, reset communication: no boot-up from node {self.node_id} "
                 f"(COB-ID {0x700 + self.node_id:#x}) within {cfg.boot_timeout:g} s{hint}"
             )
+        self._booted = True
         self._check_identity()
         node.nmt.state = "PRE-OPERATIONAL"
         self._map_pdos(node)
@@ -355,7 +419,7 @@ class Cia402Drive(DriveBase):
         except SdoAbortedError as exc:
             raise StartupError(f"start-up, {what}: reading {index:04X}.{subindex}: SDO abort {exc}") from None
         except SdoCommunicationError as exc:
-            raise StartupError(f"start-up, {what}: reading {index:04X}.{subindex}: {exc}") from None
+            raise self._silent(f"start-up, {what}: reading {index:04X}.{subindex}: {exc}") from None
 
     def _sdo_write(self, index: int, subindex: int, value: int, what: str) -> None:
         assert self._node is not None
@@ -368,9 +432,29 @@ class Cia402Drive(DriveBase):
                 f"start-up, {what}: the drive refused {index:04X}.{subindex} = {value}: SDO abort {exc}"
             ) from None
         except SdoCommunicationError as exc:
-            raise StartupError(f"start-up, {what}: writing {index:04X}.{subindex}: {exc}") from None
+            raise self._silent(f"start-up, {what}: writing {index:04X}.{subindex}: {exc}") from None
         except (ValueError, struct.error, OverflowError) as exc:
             raise StartupError(f"start-up, {what}: {index:04X}.{subindex} = {value}: {exc}") from None
+
+    def _silent(self, what: str) -> DriveError:
+        """The error for a drive that did not answer during ``what``: lost, if it had answered
+        before and its heartbeat has stopped too (a power cut: a failed run); else a start-up
+        step the drive will not do (one line, bad set-up)."""
+        beat = self._heartbeat_at
+        beating = beat is not None and time.monotonic() - beat < self.config.heartbeat_timeout
+        if self._booted and not beating:
+            return self._lose(what)
+        return StartupError(what)
+
+    def _answering(self) -> bool:
+        """Whether the drive still counts as there (a step of the stop may have found it gone)."""
+        return self._lost is None
+
+    def _lose(self, detail: str) -> DriveLostError:
+        """The drive counts as gone from now on (the stop asks nothing of it): the error."""
+        answered = self._answered_at if self._answered_at is not None else time.monotonic()
+        self._lost = lost_message(self._now() - (time.monotonic() - answered), detail)
+        return DriveLostError(self._lost)
 
     def _check_identity(self) -> None:
         info = self.od.device_information
@@ -422,7 +506,7 @@ class Cia402Drive(DriveBase):
                     f"start-up, PDO mapping: the drive refused {label} = {names}: SDO abort {exc}"
                 ) from None
             except SdoCommunicationError as exc:
-                raise StartupError(f"start-up, PDO mapping {label}: {exc}") from None
+                raise self._silent(f"start-up, PDO mapping {label}: {exc}") from None
         used = {0x1400, 0x1800} | ({0x1801} if extra else set())
         for base in (0x1400, 0x1800):
             for index in range(base, base + 0x200):
@@ -461,14 +545,19 @@ class Cia402Drive(DriveBase):
                 self.notes.append(f"6075 reads {rated:g} A, not [drive] rated_current: scaled by the drive's")
             self._scale_current = rated / 1000.0
             self._limit_permille = round(1000.0 * drive.max_current / rated)
+            self._peak_permille = round(1000.0 * drive.drive_peak_current / rated)
         else:
             self.notes.append("6075 (rated current) is not in the EDS: [drive] rated_current assumed")
-        if self._limit_permille > 0xFFFF:
-            raise StartupError(f"start-up, max current: {drive.max_current:g} A is beyond 6073's range")
+        if self._peak_permille > 0xFFFF:
+            raise StartupError(
+                f"start-up, peak current: {drive.drive_peak_current:g} A is beyond 6073's range "
+                f"({0xFFFF} per mille of the drive's rated current)"
+            )
         consumer = (cfg.bench_node_id << 16) | round(cfg.heartbeat_timeout * 1000.0)
         required = [
-            (0x6073, 0, self._limit_permille, "max current"),
-            (0x6072, 0, self._limit_permille, "max torque"),
+            # The drive's peak, above what the bench commands: a saturated command is not its trip.
+            (0x6073, 0, self._peak_permille, "max current"),
+            (0x6072, 0, self._peak_permille, "max torque"),
             (0x1017, 0, round(cfg.heartbeat_period * 1000.0), "producer heartbeat"),
             (0x1016, 1, consumer, "consumer heartbeat"),
         ]
@@ -524,11 +613,20 @@ class Cia402Drive(DriveBase):
         status = self._status
         return self._tpdo_unpack.unpack_from(status[2])[0] if status is not None else 0
 
-    def _walk(self, controlword: int, targets: tuple[str, ...], step: str) -> None:
-        """Send ``controlword`` each SYNC until the statusword shows one of ``targets``."""
+    def _walk(self, controlword: int, targets: tuple[str, ...], step: str, stopping: bool = False) -> None:
+        """Send ``controlword`` each SYNC until the statusword shows one of ``targets``.
+
+        A drive that answers no SYNC for ``status_timeout`` while stopping (``state_timeout``
+        while starting) is lost: :class:`~drivers.base.DriveLostError`.
+        """
         deadline = time.monotonic() + self.config.state_timeout
+        wait = self.can_config.status_timeout if stopping else self.config.state_timeout
         while True:
-            got = self._cycle(controlword, 0)
+            got = self._cycle(controlword, 0, wait)
+            if not got and (stopping or self._booted):
+                raise self._lose(
+                    f"{step}: no TPDO1 from node {self.node_id} within {wait * 1e3:.0f} ms of a SYNC"
+                )
             state = _state_of(self._statusword())
             if got and state in targets:
                 return
@@ -539,25 +637,30 @@ class Cia402Drive(DriveBase):
                 )
             time.sleep(self.dt)
 
-    def _cycle(self, controlword: int, torque: int) -> bool:
-        """RPDO1, SYNC, and the wait for TPDO1 (up to ``state_timeout``)."""
+    def _cycle(self, controlword: int, torque: int, wait: float | None = None) -> bool:
+        """RPDO1, SYNC, and the wait for TPDO1 (up to ``wait``, default ``state_timeout``)."""
         self._send_rpdo(controlword, torque)
         self._sync()
-        got = self._tpdo.wait(self.config.state_timeout)
+        got = self._tpdo.wait(self.config.state_timeout if wait is None else wait)
         if got and self._status is not None:
             self._take(self._status)  # (a first read that misses its deadline has this one)
         return got
 
-    def _take(self, status: tuple[float, float, bytes]) -> None:
-        """A fresh TPDO1 as the latest measurement."""
-        sent, _received, data = status
-        statusword, counts, permille = self._tpdo_unpack.unpack_from(data)
-        self._last_fresh = sent
-        age = max(0.0, time.monotonic() - sent)
+    def _take(self, status: Tpdo) -> None:
+        """A TPDO1 as the latest measurement, sampled at the SYNC it answers (CiA 301: a
+        synchronous TPDO samples at its SYNC), on the loop's clock."""
+        statusword, counts, permille = self._tpdo_unpack.unpack_from(status.data)
+        self._last_fresh = status.sync.monotonic
+        self._taken = status.serial
+        self._missed_at_take = self.tpdo_missed
+        age = max(0.0, time.monotonic() - status.sync.monotonic)
+        t = status.sync.t
+        last = self._latest
+        if last is not None and t <= last.t:  # (two answers put on one SYNC: a sender without stamps)
+            t = last.t + 1e-6
         self._latest = Measurement(
-            self._now() - age, counts * self._scale_position, permille * self._scale_current,
-            self._faults(statusword), age,
-        )  # fmt: skip
+            t, counts * self._scale_position, permille * self._scale_current, self._faults(statusword), age
+        )
 
     # Each period ------------------------------------------------------------------------
     def _sync(self) -> None:
@@ -572,6 +675,7 @@ class Cia402Drive(DriveBase):
         if self._unanswered_since is None:
             self._unanswered_since = self._sync_sent
         self._sync_wall = time.time()  # (frames carry wall-clock stamps)
+        self._syncs.append(Sync(self._sync_wall, self._sync_sent, self._now()))
         try:
             self._network.send_message(self._network.sync.cob_id, data)
         except can.CanError as exc:
@@ -590,13 +694,25 @@ class Cia402Drive(DriveBase):
     def read(self) -> Measurement:
         if not self._ready:
             raise self._not_ready("read")
+        self._cyclic = True
+        gone = bus_gone(self._network.notifier if self._network is not None else None)
+        if gone is not None:
+            raise DriveConnectionError(f"the bus {self.can_config.bus} went away: {gone}")
         self._sync()
         now = time.monotonic()
-        fresh = self._tpdo.wait(self._deadline)
         status = self._status
-        if fresh and status is not None:
-            self.latencies.append(status[1] - self._sync_sent)  # until the bench has it
+        # A drive whose answers have all come late lately will not answer this SYNC in time
+        # either: the late answer waiting now is the newest there will be (waiting for the
+        # deadline would only take the period's time).
+        waiting_late = status is not None and status.serial > self._taken
+        if not (waiting_late and self._late_streak >= LATE_STREAK):
+            self._tpdo.wait(self._deadline)
+            status = self._status
+        # The newest answer: this SYNC's, or a late one to an earlier SYNC, used at its own time.
+        if status is not None and status.serial > self._taken:
             self._take(status)
+            if status.sync.monotonic < self._sync_sent:
+                self.tpdo_missed += 1
         else:
             self.tpdo_missed += 1
         self._supervise(now)
@@ -616,13 +732,13 @@ class Cia402Drive(DriveBase):
         since = self._unanswered_since
         waiting = now - since if since is not None else 0.0
         if waiting > self.can_config.status_timeout:
-            raise DriveTimeoutError(
+            raise self._lose(
                 f"TPDO timeout: no TPDO1 from node {self.node_id} for {waiting * 1e3:.1f} ms of "
-                f"SYNCs ({self.tpdo_missed} missed)"
+                f"SYNCs ({self.tpdo_missed - self._missed_at_take} periods without a new sample)"
             )
         beat = self._heartbeat_at
         if self._heartbeat_supervised and beat is not None and now - beat > self.config.heartbeat_timeout:
-            raise DriveTimeoutError(
+            raise self._lose(
                 f"heartbeat lost: none from node {self.node_id} for {(now - beat) * 1e3:.0f} ms "
                 f"(timeout {self.config.heartbeat_timeout * 1e3:g} ms)"
             )
@@ -658,26 +774,18 @@ class Cia402Drive(DriveBase):
 
     def _disable(self) -> None:
         self._enabled = False
+        if self._lost is not None:  # said once, unconfirmed: nobody answers
+            with contextlib.suppress(DriveError):
+                self._cycle(0x07, 0, 0.0)
+            return
         with contextlib.suppress(DriveError):  # a drive already out of operation stays so
-            self._walk(
-                0x07, (state402.SWITCHED_ON, state402.SWITCH_ON_DISABLED, state402.FAULT), "disable operation"
-            )
+            off = (state402.SWITCHED_ON, state402.SWITCH_ON_DISABLED, state402.FAULT)
+            self._walk(0x07, off, "disable operation", stopping=True)
 
     def _close(self) -> None:
         network, node = self._network, self._node
         if network is not None and node is not None and network.bus is not None:
-            with contextlib.suppress(Exception):
-                if self._status is not None:
-                    self._walk(0x00, (state402.SWITCH_ON_DISABLED, state402.FAULT), "disable voltage")
-            with contextlib.suppress(Exception):
-                if self._emcy_bits and 0x603F in self.od:
-                    code = int(node.sdo[0x603F].raw)
-                    self.events.append((self._now(), f"603F error code {code:#06x} at stop"))
-            with contextlib.suppress(Exception):
-                node.nmt.state = "PRE-OPERATIONAL"
-            with contextlib.suppress(Exception):
-                if 0x1016 in self.od and self._heartbeat_at is not None:
-                    node.sdo[0x1016][1].raw = 0  # the bench's heartbeat stops now: not a loss
+            self._stop_drive(node)
         self._heartbeat_stop.set()
         if self._heartbeat_thread is not None:
             self._heartbeat_thread.join(2.0)
@@ -689,6 +797,28 @@ class Cia402Drive(DriveBase):
         if self._can_log is not None:
             self._can_log.stop()
             self._can_log = None
+
+    def _stop_drive(self, node: canopen.RemoteNode) -> None:
+        """Disable voltage, the error code, PRE-OPERATIONAL and 1016.1 = 0; to a lost drive
+        only the frames, once: each step within its deadline, each runs if one before failed."""
+        if self._lost is not None or self._status is None:
+            with contextlib.suppress(Exception):
+                self._cycle(0x00, 0, 0.0)
+            with contextlib.suppress(Exception):
+                node.nmt.send_command(0x80)
+            return
+        with contextlib.suppress(Exception):
+            self._walk(0x00, (state402.SWITCH_ON_DISABLED, state402.FAULT), "disable voltage", stopping=True)
+        node.sdo.RESPONSE_TIMEOUT = min(self.config.sdo_timeout, STOP_SDO_TIMEOUT)
+        with contextlib.suppress(Exception):
+            if self._answering() and self._emcy_bits and 0x603F in self.od:
+                code = int(node.sdo[0x603F].raw)
+                self.events.append((self._now(), f"603F error code {code:#06x} at stop"))
+        with contextlib.suppress(Exception):
+            node.nmt.send_command(0x80)  # PRE-OPERATIONAL (NMT is unconfirmed)
+        with contextlib.suppress(Exception):
+            if self._answering() and 0x1016 in self.od and self._heartbeat_at is not None:
+                node.sdo[0x1016][1].raw = 0  # the bench's heartbeat stops now: not a loss
 
     # The bench's heartbeat --------------------------------------------------------------
     def _start_heartbeat(self) -> None:
@@ -711,16 +841,25 @@ class Cia402Drive(DriveBase):
 
     # Notifier thread --------------------------------------------------------------------
     def _on_status(self, pdo: Any) -> None:
-        stamp = pdo.timestamp or 0.0
-        self._status = (arrival(stamp), time.monotonic(), bytes(pdo.data))
+        received = time.monotonic()
+        syncs = list(self._syncs)  # (one copy under the GIL: the loop appends meanwhile)
+        if not syncs:
+            return  # not an answer to a SYNC of ours
+        sync = answered_sync(syncs, pdo.timestamp or 0.0)
+        newest = sync is syncs[-1]
         self.tpdo_received += 1
+        self._status = Tpdo(sync, received, bytes(pdo.data), self.tpdo_received)
+        self._answered_at = received
         self._unanswered_since = None  # (late or not, the drive answers)
-        # The answer to the last SYNC was put on the bus after it; one stamped before answers
-        # an earlier SYNC, late (a sender without stamps cannot be told apart: taken).
-        if not stamp or stamp >= self._sync_wall:
+        if self._cyclic:
+            self.latencies.append(received - sync.monotonic)  # until the bench has it
+            if not newest or received - sync.monotonic > self._deadline:
+                self.tpdo_late += 1
+                self._late_streak += 1
+            else:
+                self._late_streak = 0
+        if newest:
             self._tpdo.set()
-        else:
-            self.tpdo_late += 1
 
     def _on_extra(self, pdo: Any) -> None:
         if self._mode_at is not None:
@@ -728,7 +867,7 @@ class Cia402Drive(DriveBase):
 
     def _on_heartbeat(self, state: int) -> None:
         assert self._node is not None
-        self._heartbeat_at = arrival(self._node.nmt.timestamp or 0.0)
+        self._heartbeat_at = self._answered_at = arrival(self._node.nmt.timestamp or 0.0)
         self._heartbeat_state = 127 if state == 0 else state
         if state == 0:
             self._bootup.set()
@@ -772,6 +911,14 @@ class Cia402Drive(DriveBase):
             "bus_errors": self.bus_errors[:10],
             "bus_load": cia402_bus_load(self.can_config, 1.0 / self.dt, len(self._extra_objects) > 0),
         }
+
+
+def answered_sync(syncs: list[Sync], stamp: float) -> Sync:
+    """The SYNC a TPDO stamped ``stamp`` (wall clock, s) answers: the last one sent before it
+    went on the bus (``syncs`` oldest first); the newest where the sender does not stamp."""
+    if not stamp or abs(time.time() - stamp) >= 1.0:
+        return syncs[-1]
+    return next((sync for sync in reversed(syncs) if sync.wall <= stamp), syncs[0])
 
 
 def cia402_bus_load(config: CanConfig, rate_hz: float, tpdo2: bool) -> dict[str, float]:

@@ -16,8 +16,9 @@ this module does what it leaves to the application:
   a master that skipped SYNCs held its torque, and the actuator moved on in real time) and
   sends the TPDOs due;
 - the heartbeat is produced from the emulator's own thread (NmtSlave's periodic task needs
-  ``modify_data``, which python-can-remote breaks) and the master's is consumed (1016): on its
-  loss EMCY 0x8130 and the 6007 action;
+  ``modify_data``, which python-can-remote breaks), only as 1017 says (none with 1017 = 0,
+  and none right after the boot-up), and the master's is consumed (1016): on its loss EMCY
+  0x8130 and the 6007 action;
 - an overcurrent is EMCY 0x2310 and FAULT; a fault reset (controlword bit 7) clears it;
 - exceptions in callbacks are kept and printed (canopen swallows them).
 """
@@ -43,7 +44,7 @@ from canopen.sdo import SdoAbortedError
 
 from drivers import state402
 from drivers.base import Fault
-from drivers.can_protocol import CanConfig, arrival, open_bus
+from drivers.can_protocol import BusGoneError, CanConfig, arrival, bus_gone, open_bus, watch_bus
 from drivers.cia402 import CST, PDO_STRUCT, Cia402Config, StampingNetwork, load_eds, variable
 from drivers.current_loop import DriveConfig
 from drivers.plant import Limits, PlantParams
@@ -278,7 +279,8 @@ class Cia402Emulator:
             elif command in (0x81, 0x82):
                 self._leave_operational()
                 self._boot(application=command == 0x81)
-        self._send_heartbeat()
+        # No heartbeat here: after a reset the boot-up alone (a heartbeat a moment later hid it
+        # from canopen's wait_for_bootup), and heartbeats only as 1017 says.
 
     def _on_rpdo(self, pdo: Any) -> None:
         """An RPDO's data: into the dictionary at the next SYNC (or now, if asynchronous)."""
@@ -513,6 +515,8 @@ class Cia402Emulator:
         sync_id = (variable(self.od, 0x1005).default or 0x80) & 0x7FF if 0x1005 in self.od else 0x80
         network.subscribe(sync_id, self._guard(self._on_sync))
         network.connect()
+        assert network.notifier is not None
+        watch_bus(network.notifier)
         start = time.monotonic()
         try:
             with self._lock:
@@ -520,6 +524,9 @@ class Cia402Emulator:
             if on_ready is not None:
                 on_ready()
             while not stop.wait(1e-3) and (duration is None or time.monotonic() - start < duration):
+                gone = bus_gone(network.notifier)
+                if gone is not None:
+                    raise BusGoneError(f"the bus {self.can_config.bus} went away: {gone}")
                 self._heartbeats()
         finally:
             with self._lock:

@@ -31,6 +31,9 @@ from typing import Annotated, ClassVar, Literal
 from drivers.plant import EnergyLedger, Limits, PlantIntegrator, PlantParams
 from drivers.units import FORBID_EXTRA, FieldError, quantity
 
+#: The largest share of the drive's peak current that the bench may command.
+PEAK_MARGIN = 0.9
+
 
 @dataclass(frozen=True, slots=True)
 class DriveConfig:
@@ -50,8 +53,13 @@ class DriveConfig:
         The motor's rated current (A): the unit (per mille) of CiA 402's torque and current
         objects (6071, 6073, 6077, 6078; written to 6075).
     max_current : float
-        The current the drive may command (A), at most the clutch current: the input limit of
-        a current-commanded plant, in place of the supply (written to 6073).
+        The current the bench may command (A), at most the clutch current: the controller's
+        input limit of a current-commanded plant, in place of the supply.
+    peak_current : float or None
+        The drive's own peak current (A), where it limits or trips: written to 6073 (max
+        current) and 6072 (max torque). ``max_current`` must stay at most
+        :data:`PEAK_MARGIN` of it, so that a saturated command does not sit at the drive's
+        trip point. ``None``: ``max_current / PEAK_MARGIN``.
     rated_torque : float
         The motor's rated torque (N m), written to 6076; torque and current are proportional,
         so 6071 per mille of it is the same per mille of the rated current.
@@ -64,6 +72,7 @@ class DriveConfig:
     current_loop_rate: Annotated[float, quantity("Hz", ge=100.0, le=200e3)] = 10e3
     rated_current: Annotated[float, quantity("A", gt=0, le=1000.0)] = 5.0
     max_current: Annotated[float, quantity("A", gt=0, le=1000.0)] = 10.0
+    peak_current: Annotated[float, quantity("A", gt=0, le=1000.0)] | None = None
     rated_torque: Annotated[float, quantity("N m", gt=0, le=1e4)] = 0.1
 
     def __post_init__(self) -> None:
@@ -72,9 +81,25 @@ class DriveConfig:
                 "current_loop_rate",
                 f"must be at least twice current_bandwidth ({2 * self.current_bandwidth:g} Hz)",
             )
-        if self.max_current > 65.535 * self.rated_current:
+        peak = self.drive_peak_current
+        if self.peak_current is not None and self.max_current > PEAK_MARGIN * peak + 1e-12:
+            raise FieldError(
+                "max_current",
+                f"{self.max_current:g} A leaves no margin below the drive's peak_current {peak:g} A: at "
+                f"most {PEAK_MARGIN:.0%} of it ({PEAK_MARGIN * peak:g} A), or the saturated command "
+                "sits at the drive's trip point",
+            )
+        if peak > 65.535 * self.rated_current:
             # 6073 is UNSIGNED16 per mille of 6075.
-            raise FieldError("max_current", "must be at most 65.535 x rated_current (6073 is per mille)")
+            key = "peak_current" if self.peak_current is not None else "max_current"
+            raise FieldError(
+                key, "the drive's peak must be at most 65.535 x rated_current (6073 is per mille)"
+            )
+
+    @property
+    def drive_peak_current(self) -> float:
+        """The drive's peak current (A): ``peak_current``, or ``max_current`` over the margin."""
+        return self.peak_current if self.peak_current is not None else self.max_current / PEAK_MARGIN
 
     @property
     def omega_c(self) -> float:

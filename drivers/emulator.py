@@ -6,8 +6,8 @@ real drive does:
 
 - a command watchdog: no valid command for ``watchdog_timeout`` -> 0 V, brake engaged, the
   ``fault_watchdog`` bit latched;
-- latched faults keep the drive disabled until a command with ``clear_faults`` arrives, and
-  then until ``enable`` rises again (0 -> 1);
+- latched faults keep the drive disabled until ``clear_faults`` rises (0 -> 1, as an ECU that
+  acknowledges on the edge), and then until ``enable`` rises again (0 -> 1);
 - the supply limit (saturation), end stops, clutch and brake of the simulated plant;
 - rejected commands are never applied and raise ``fault_command_rejected`` in the next status.
 """
@@ -26,12 +26,16 @@ from drivers.base import Fault
 from drivers.can_protocol import (
     COMMAND,
     NOTIFIER_TIMEOUT,
+    BusGoneError,
     CanConfig,
     Receiver,
     arrival,
+    bus_gone,
     open_bus,
     send_frame,
+    shutdown_bus,
     signal_map_of,
+    watch_bus,
 )
 from drivers.current_loop import DriveConfig
 from drivers.plant import Limits, PlantParams
@@ -114,6 +118,7 @@ class DriveEmulator:
         self._rejected_since_status = False
         self._last_valid = time.monotonic()
         self._enable_seen = False  # the previous valid command's enable bit
+        self._clear_seen = False  # the previous valid command's clear_faults bit
         self._command_counter = 0
         self._lock = threading.Lock()
 
@@ -135,8 +140,9 @@ class DriveEmulator:
             # from when this thread got round to it (a stall of this process is not the bench's).
             self._last_valid = arrival(msg.timestamp)
             self._command_counter = int(values[counter]) if counter is not None else 0
-            if clear_faults:
+            if clear_faults and not self._clear_seen:  # on the rising edge, as an ECU acknowledges
                 self.faults &= ~LATCHING
+            self._clear_seen = clear_faults
             rising = enable and not self._enable_seen
             self._enable_seen = enable
             if not enable or self.faults & LATCHING:
@@ -159,7 +165,7 @@ class DriveEmulator:
         """
         bus = open_bus(self.config)
         self._t0 = time.monotonic()
-        notifier = can.Notifier(bus, [self.on_message], timeout=NOTIFIER_TIMEOUT)
+        notifier = watch_bus(can.Notifier(bus, [self.on_message], timeout=NOTIFIER_TIMEOUT))
         period = self.config.status_period
         counter = 0
         try:
@@ -167,6 +173,9 @@ class DriveEmulator:
                 on_ready()
             k = 0
             while not stop.is_set() and (duration is None or k * period < duration):
+                gone = bus_gone(notifier)
+                if gone is not None:
+                    raise BusGoneError(f"the bus {self.config.bus} went away: {gone}")
                 k += 1
                 deadline = self._t0 + k * period
                 remaining = deadline - time.monotonic()
@@ -196,7 +205,7 @@ class DriveEmulator:
             notifier.stop()
             with self._lock:
                 self.drive.disable()
-            bus.shutdown()
+            shutdown_bus(bus)
 
     def describe(self) -> str:
         """Its frames and what it has done, in one line."""

@@ -132,6 +132,7 @@ class FaultCodes:
     signal: str
     none: int
     codes: dict[int, Fault]
+    names: dict[int, str] = field(default_factory=dict)  # the DBC's name of each value
 
 
 @dataclass(frozen=True)
@@ -349,6 +350,32 @@ class SignalMap:
             enabled = int(values[signals["enabled"]]) == 1
         echo = signals.get("command_counter")
         return position, current, faults, enabled, None if echo is None else int(values[echo])
+
+    def fault_code_name(self, values: dict[str, float]) -> str:
+        """The drive's own name of the fault code a decoded status carries (``""``: none, or no
+        fault code mapped); a value without a name in the DBC is given as a number."""
+        code = self.fault_code
+        if code is None:
+            return ""
+        value = int(values[code.signal])
+        return "" if value == code.none else code.names.get(value, str(value))
+
+    def state_name(self, values: dict[str, float]) -> str:
+        """The drive's state as the status gives it: the DBC's name of the state value, or
+        ``enabled = 0/1``."""
+        if self.state is None:
+            return f"{self.status.signals['enabled']} = {int(values[self.status.signals['enabled']])}"
+        value = int(values[self.state.signal])
+        choices: dict[Any, Any] = self.status.message.get_signal_by_name(self.state.signal).choices or {}
+        return str(choices.get(value, value))
+
+    def command_address_hint(self) -> str:
+        """What sets the address of the bench's commands, for a drive that ignores them."""
+        if self.ids == "j1939":
+            return f"is the map's bench_address ({self.bench_address:#04x}) right, and [can] node_id?"
+        if self.ids == "dbc":
+            return f"is {self.command.message.name}'s frame ID in the DBC the drive's?"
+        return "are [can] node_id and command_base_id right?"
 
     def check_ranges(
         self, stroke: tuple[float, float], supply: float, clutch: float, max_current: float = math.inf
@@ -611,10 +638,13 @@ def _fault_code(message: cantools.database.can.Message, spec: Any, where: str) -
     codes = spec.get("codes")
     if not isinstance(codes, dict) or not codes:
         raise MapError(f"{where}: status.fault_code.codes: a table of {signal} value = fault")
+    sig = message.get_signal_by_name(signal)
+    names = {int(k): str(v) for k, v in (sig.choices or {}).items()}
     return FaultCodes(
         signal,
         none,
-        {
+        names=names,
+        codes={
             _value(message, signal, value, where, f"status.fault_code.codes.{value}"): _fault(
                 fault, where, f"status.fault_code.codes.{value}"
             )

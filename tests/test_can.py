@@ -292,7 +292,7 @@ def test_an_emulator_in_the_benchs_process_sleeps_to_each_status_and_does_not_sp
 
 def test_no_drive_on_the_bus_is_a_clear_drive_error():
     drive = CanDrive(CanConfig(bus=f"virtual:empty-{os.getpid()}"), time.monotonic)
-    with pytest.raises(DriveError, match="no status from the drive"):
+    with pytest.raises(DriveError, match="no valid status from the drive .* the bus was silent"):
         drive.open()
     drive.close()
 

@@ -114,7 +114,8 @@ def test_a_bus_that_cannot_open_is_bad_input(tmp_path, bus):
 def test_a_drive_that_never_answers_leaves_nothing(tmp_path, remote_bus):
     """The bus opens but no drive is on it: one line, exit 2, no run folder."""
     r = hil("run", "paper-tf3", "--drive", "can", "--bus", remote_bus, "--out", "r", cwd=tmp_path)
-    one_line_exit_2(r, "no status from the drive")
+    one_line_exit_2(r, "no valid status from the drive")
+    assert "the bus was silent" in r.stderr
     assert not (tmp_path / "r").exists()
 
 

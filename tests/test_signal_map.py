@@ -140,7 +140,9 @@ def test_a_drive_at_another_source_address_is_never_taken_for_ours():
     thread.start()
     try:
         drive = CanDrive(dataclasses.replace(ECU, bus=bus), time.monotonic)
-        with pytest.raises(DriveTimeoutError, match="no status from the drive"):
+        # The start-up says what the bus showed: the status PGN from another source address.
+        with pytest.raises(DriveTimeoutError, match=r"status PGN 0x[0-9a-f]+ \(ACT_STAT\) seen from 0x81, not "
+                           r"from 0x80: is \[can\] node_id right\?"):  # fmt: skip
             drive.open()
     finally:
         stop.set()

@@ -25,7 +25,7 @@ import time
 import traceback
 from collections.abc import Callable
 
-from drivers.base import Drive, DriveError, Measurement, TrueStateSource
+from drivers.base import Drive, DriveError, DriveLostError, Measurement, TrueStateSource
 from estimators.base import Estimator
 from hil.bench.clock import Clock
 from hil.bench.safety import REACQUIRE, Supervisor, estimate_cause
@@ -87,6 +87,8 @@ def run_loop(
             drive.open()
             first_measurement = drive.read()
             drive.enable()
+        except DriveLostError:
+            raise  # (it answered, then went silent: the rig failed, the run fails)
         except DriveError as exc:
             result.setup_error = str(exc)
             raise
@@ -125,11 +127,16 @@ def run_loop(
             t1 = perf()
             if k:  # (after a skip: the last of the periods predicted through)
                 estimator.predict(u)
-            use = supervisor.use_measurement(t, m, float(estimator.state[0]))
+            x_pred, v_pred = estimator.state[:2].tolist()
+            use = supervisor.use_measurement(t, m, x_pred)
             if use:
                 if use is REACQUIRE:
                     estimator.reset(m.position)
-                estimator.update(m.position)
+                lag = t - m.t
+                # A sample that came a period or more late (a drive's TPDO after its deadline)
+                # is where the stroke was then: carried to t_k at the predicted speed.
+                z = m.position + v_pred * lag if lag > LATE_SAMPLE * dt else m.position
+                estimator.update(z)
             x_hat = estimator.state
             xh, vh, ih = x_hat.tolist()  # floats for the loop's own checks (numpy scalars are slow)
             t2 = perf()
@@ -213,6 +220,8 @@ def run_loop(
     return result
 
 
+#: A sample older than this many periods is late: the update carries it to the period's time.
+LATE_SAMPLE = 0.5
 #: A collection this many times past its threshold runs at the end of the period, slack or not.
 OVERDUE = 10
 

@@ -84,23 +84,7 @@ def start_emulator(
         stderr=subprocess.PIPE,
         text=True,
     )
-    ready = threading.Event()
-    seen: list[str] = []
-
-    def watch() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            seen.append(line)
-            if EMULATOR_READY in line:
-                ready.set()
-                return
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    if not ready.wait(timeout):
-        stop_process(proc)
-        raise TimeoutError(f"hil emulate did not come up on {bus} in {timeout:g} s: {''.join(seen)[-500:]}")
-    watcher.join()
+    _wait_for_line(proc, EMULATOR_READY, timeout, f"hil emulate on {bus}")
     return proc
 
 
@@ -147,3 +131,43 @@ def stop_process_group(proc: subprocess.Popen, timeout: float = 10.0) -> None:
                 break
             time.sleep(0.05)
     proc.wait(timeout)
+
+
+#: The line ``hil wire`` writes to stderr once both sides are up.
+WIRE_READY = "wire up"
+
+
+def start_wire(
+    bench_bus: str, plan: Path | None = None, timeout: float = 30.0
+) -> tuple[subprocess.Popen[str], str]:
+    """``hil wire --bus BENCH_BUS --port P [--plan PLAN]`` in its own process, returned once both
+    sides are up, with the bus spec the drive connects to. Its stderr stays a pipe (its last
+    line, after :func:`stop_process`, is the wire's report)."""
+    port = free_port()
+    args = [sys.executable, "-P", "-m", "hil.cli", "wire", "--bus", bench_bus, "--port", str(port)]
+    if plan is not None:
+        args += ["--plan", str(plan)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_line(proc, WIRE_READY, timeout, f"hil wire on {bench_bus}")
+    return proc, f"remote:ws://127.0.0.1:{port}/"
+
+
+def _wait_for_line(proc: subprocess.Popen[str], line: str, timeout: float, what: str) -> None:
+    """Wait until ``proc`` writes ``line`` to its stderr; stop it and raise if it does not."""
+    ready = threading.Event()
+    seen: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for text in proc.stderr:
+            seen.append(text)
+            if line in text:
+                ready.set()
+                return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    if not ready.wait(timeout):
+        stop_process(proc)
+        raise TimeoutError(f"{what} did not come up in {timeout:g} s: {''.join(seen)[-500:]}")
+    watcher.join()

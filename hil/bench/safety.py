@@ -53,9 +53,10 @@ def fault_bits(overcurrent: bool, end_stop: bool) -> int:
     return (Fault.OVERCURRENT.value if overcurrent else 0) | (Fault.END_STOP.value if end_stop else 0)
 
 
-def drive_fault_cause(bits: int) -> str:
-    """The drive's tripping fault bits, named."""
-    return f"the drive reports {(Fault(bits) & TRIPPING).describe()}"
+def drive_fault_cause(bits: int, codes: str = "") -> str:
+    """The drive's tripping fault bits, named, with the drive's own names of them (``codes``)."""
+    own = f" (the drive's code: {codes})" if codes else ""
+    return f"the drive reports {(Fault(bits) & TRIPPING).describe()}{own}"
 
 
 def overcurrent_cause(current: float, limits: Limits) -> str:
@@ -185,7 +186,7 @@ class Supervisor:
         if self.state == "braked":
             return
         if int(m.faults) & _TRIPPING_MASK:  # int: IntFlag's own "&" costs microseconds
-            self.trip(t, "drive-fault", drive_fault_cause(int(m.faults)))
+            self.trip(t, "drive-fault", drive_fault_cause(int(m.faults), m.codes))
             return
         if m.current is not None and abs(m.current) > self.limits.clutch_current:
             self.trip(t, "overcurrent", overcurrent_cause(m.current, self.limits))

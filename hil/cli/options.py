@@ -155,7 +155,7 @@ COMMAND_MODULES = {
     "list": "hil.cli.listing",
     "perf": "hil.cli.perf",
     **dict.fromkeys(("plot", "report", "compare"), "hil.cli.report"),
-    **dict.fromkeys(("emulate", "dbc"), "hil.cli.rig"),
+    **dict.fromkeys(("emulate", "dbc", "wire"), "hil.cli.rig"),
     "sweep": "hil.cli.sweep",
     "view": "hil.cli.view",
 }

@@ -1,4 +1,5 @@
-"""``hil emulate``: the simulated actuator served as a drive on a CAN bus."""
+"""``hil emulate``, ``hil dbc`` and ``hil wire``: a drive served on a CAN bus, its DBC, and a cable
+between bench and drive that misbehaves on purpose."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 import can
 import click
 
-from drivers.can_protocol import CanConfig
+from drivers.can_protocol import BusGoneError, CanConfig
 from hil.bench.rig import EMULATOR_READY
 from hil.bench.signals import StopRunError
 from hil.cli.options import (
@@ -71,6 +72,9 @@ def emulate(
             emulator.serve(stop, duration, on_ready=announce)
     except StopRunError:
         pass
+    except BusGoneError as exc:  # (it served, then lost its bus: not bad input)
+        click.echo(f"error: {exc}; stopped: {emulator.describe()}", err=True)
+        sys.exit(1)
     except can.CanError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
@@ -131,3 +135,44 @@ def dbc(bench_file: Path | None, node: int | None, out: Path | None, force: bool
     click.echo(
         f"node {config.node_id}: commands {config.command_id:#x}, status {config.status_id:#x} -> {out}"
     )
+
+
+@main.command()
+@click.option(
+    "--bus", "bench_bus", required=True, help="The bench's bus, INTERFACE:CHANNEL (remote:ws://127.0.0.1:P/)."
+)
+@click.option(
+    "--port",
+    type=click.IntRange(1, 65535),
+    required=True,
+    help="Serve the drive's side as python-can-remote on 127.0.0.1:PORT.",
+)
+@click.option(
+    "--plan",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="The faults, a TOML file of [[fault]] tables (default: none, a good cable).",
+)
+@bad_input_exits_2
+def wire(bench_bus: str, port: int, plan: Path | None) -> None:
+    """Stand between the bench's bus and a drive as a CAN cable that misbehaves on purpose:
+    drop, delay, reorder or corrupt frames, pull the cable, cut the drive's power."""
+    import threading
+
+    from hil.bench.signals import stop_on_signals
+    from hil.bench.wire import load_plan, serve_wire
+    from hil.net import listens
+
+    check_bus(bench_bus)
+    faults = load_plan(plan) if plan is not None else ()
+    if listens(port):
+        raise ConfigError(f"--port {port}: in use on 127.0.0.1")
+    stop = threading.Event()
+    try:
+        with stop_on_signals():
+            serve_wire(bench_bus, port, faults, stop)
+    except StopRunError:
+        stop.set()
+    except can.CanError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)

@@ -32,6 +32,10 @@ def _command_row(m: dict[str, Any]) -> tuple[str, str]:
     return "max |u|", _fmt(peak, "V") + f"  (supply {limit:g} V)"
 
 
+#: The drive's own events the summary lists (the rest are in ``metrics.json``'s ``can``).
+DRIVE_EVENTS_SHOWN = 8
+
+
 def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
     """The summary of a run's ``metrics.json`` as (label, text) rows."""
     loop, steps = m["loop"], m["step_time_us"]
@@ -92,6 +96,11 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         rows.append(("scheduling", scheduling["note"]))
     for fault in m["faults"]:
         rows.append(("FAULT", fault))
+    drive_events = (m.get("can") or {}).get("events", [])
+    for event in drive_events[:DRIVE_EVENTS_SHOWN]:
+        rows.append(("drive event", f"{event['t_s']:.3f} s {event['text']}"))
+    if len(drive_events) > DRIVE_EVENTS_SHOWN:
+        rows.append(("drive event", f"(and {len(drive_events) - DRIVE_EVENTS_SHOWN} more in metrics.json)"))
     for c in m.get("measurements", []):
         source = f"  <- {c['source']}" if c.get("source") else ""
         rows.append((c["outcome"], describe(c) + source))
