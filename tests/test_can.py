@@ -404,7 +404,8 @@ def test_status_timeout_stops_the_run_safely(tmp_path, remote_bus):
     assert "Traceback" not in stderr
     assert "status timeout" in stdout
     m = json.loads((out / "metrics.json").read_text())
-    assert m["end_reason"].startswith("drive fault: status timeout")
+    assert m["end_reason"].startswith("drive fault: the drive stopped answering at t = ")
+    assert "status timeout" in m["end_reason"]
     tr = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1, usecols=(0, 4))
     assert tr[-1, 1] == 0.0 and len(tr) == m["loop"]["steps"] + 1
 

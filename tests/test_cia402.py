@@ -283,7 +283,7 @@ def test_a_drive_at_another_node_id_is_named() -> None:
 #: drive's EDS edits, whether the bench has the same EDS, the one line it must give).
 REFUSALS = [
     ("an SDO abort", {"6073": {"AccessType": "ro"}}, False,
-     r"max current: the drive refused 6073\.0 = 2000: SDO abort.*0x06010002"),
+     r"max current: the drive refused 6073\.0 = 2222: SDO abort.*0x06010002"),
     ("no CST", {"6502": {"DefaultValue": "0x00000080"}}, True,
      r"6502 supported drive modes 0x00000080 lacks cyclic synchronous torque"),
     ("a mapping refused", {"6078": {"PDOMapping": "0"}}, False,
@@ -586,7 +586,10 @@ def test_the_current_is_scaled_by_the_rated_current_the_drive_keeps(tmp_path: Pa
         periods(drive, 1.5, 0.2)
         assert any(n.startswith("6075 reads 2 A") for n in drive.notes)
         assert emulator._raw(0x6071) == 750  # 1.5 A of 2 A
-        assert emulator._raw(0x6073) == 5000  # [drive] max_current 10 A of 2 A
+        # The drive's peak, 10 A / 0.9 (no [drive] peak_current) of 2 A; the bench's limit below it.
+        assert emulator._raw(0x6073) == round(1000 * 10 / 0.9 / 2)
+        periods(drive, 12.0, 0.01)  # (beyond max_current)
+        assert emulator._raw(0x6071) == 5000  # the bench's own limit, max_current 10 A of 2 A
         assert abs(drive.read().current - emulator.drive.true_state()[2]) < 0.05
 
 

@@ -63,6 +63,18 @@ def measured_energy(
     return float(np.nansum(held * during * lasts)), float(np.nansum(R * during * during * lasts)), lag
 
 
+def current_drive_energy(
+    t: np.ndarray, i: np.ndarray, v: np.ndarray, R: float, ke: float, dt: float
+) -> tuple[float, float]:
+    """Energy delivered and copper loss (J) of a drive that closes its own current loop, from
+    its measured current ``i`` (A) and the estimated speed ``v`` (m/s): the terminal voltage is
+    the quasi-static ``R i + ke v`` (the winding's L/R is shorter than a period), held from each
+    row to the next."""
+    lasts = np.append(np.diff(t), dt)
+    copper = R * i * i * lasts
+    return float(np.nansum(copper + ke * np.nan_to_num(v) * i * lasts)), float(np.nansum(copper))
+
+
 def move_cost(
     t: np.ndarray,
     x: np.ndarray,
@@ -221,6 +233,21 @@ def compute_metrics(
     by_current = bench.drive.interface == "current"
     v_est = col["v"] if has_truth else col["v_hat"]
     measured = measured_energy(t, u, cur, v_est, bench.plant.R, bench.plant.ke, dt)
+    motor = bench.simulated_plant  # (the motor's R and ke: a current drive's model has neither)
+    no_current = bool(np.all(np.isnan(cur)))
+    by_drive = (
+        None
+        if energy or not by_current or no_current
+        else current_drive_energy(t, cur, v_est, motor.R, motor.ke, dt)
+    )
+    # The state J (7) is taken of: the true one where simulated; else the measured position
+    # (the estimate where a period had none), the estimated speed and the measured current.
+    if has_truth:
+        cost_state = np.column_stack([col["x"], col["v"], col["i"]])
+    else:
+        position = np.where(np.isfinite(col["x_meas"]), col["x_meas"], col["x_hat"])
+        current = col["i_hat"] if no_current else np.where(np.isfinite(cur), cur, col["i_hat"])
+        cost_state = np.column_stack([position, col["v_hat"], current])
 
     moves = []
     for m in scenario.moves:
@@ -233,9 +260,7 @@ def compute_metrics(
             "target_m": m.target,
             "final_position_error_m": float(abs(pos[end] - m.target)),
         }
-        if has_truth:
-            x = np.column_stack([col["x"], col["v"], col["i"]])
-            entry["cost_j"] = move_cost(t, x, u, m, w.Q, w.R, w.S, dt)
+        entry["cost_j"] = move_cost(t, cost_state, u, m, w.Q, w.R, w.S, dt)
         if design is not None:
             start = int(np.argmin(np.abs(t - m.t_start)))
             src = ("x", "v", "i") if has_truth else ("x_hat", "v_hat", "i_hat")
@@ -274,18 +299,38 @@ def compute_metrics(
         # Exact (the plant's own integrals over every period) where the drive is simulated;
         # from the measured current (:func:`measured_energy`) over CAN.
         # Without the simulated drive's ledger, from u and i; a current set-point is no voltage.
-        "energy_delivered_j": (energy["delivered_j"] if energy else None if by_current else measured[0]),
-        "copper_loss_j": energy["copper_j"] if energy else None if by_current else measured[1],
+        "energy_delivered_j": (
+            energy["delivered_j"]
+            if energy
+            else (by_drive[0] if by_drive else None)
+            if by_current
+            else measured[0]
+        ),
+        "copper_loss_j": (
+            energy["copper_j"]
+            if energy
+            else (by_drive[1] if by_drive else None)
+            if by_current
+            else measured[1]
+        ),
         # (the lag, in periods, of the current samples those two came from, when they did)
         "current_lag_periods": None if energy or by_current else measured[2],
         "energy": energy,
-        "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if has_truth and moves else None,
+        "cost_j": float(sum(m.get("cost_j", 0.0) for m in moves)) if moves else None,
+        "cost_state": "true" if has_truth else "measured position and current, estimated speed",
+        # Why a figure is missing, where one is.
+        "not_computed": {
+            **(
+                {k: "the drive reports no current" for k in ("energy_delivered_j", "copper_loss_j")}
+                if no_current and not energy
+                else {}
+            ),
+            **({"cost_j": "no move started"} if not moves else {}),
+        },
         # J* of every move (analysis), and the run's J against it (moves whose J* exists).
         "optimal_cost_j": optimal_cost,
         "cost_ratio": (
-            sum(m["cost_j"] for m in moves if m.get("cost_ratio")) / optimal_cost
-            if has_truth and optimal_cost
-            else None
+            sum(m["cost_j"] for m in moves if m.get("cost_ratio")) / optimal_cost if optimal_cost else None
         ),
         "tf_feasible": (
             all(m["tf_feasible"] for m in moves)

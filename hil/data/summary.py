@@ -32,6 +32,12 @@ def _command_row(m: dict[str, Any]) -> tuple[str, str]:
     return "max |u|", _fmt(peak, "V") + f"  (supply {limit:g} V)"
 
 
+def _why(m: dict[str, Any], key: str) -> str:
+    """Why ``key`` was not computed, where the metrics say (older ones do not)."""
+    why = (m.get("not_computed") or {}).get(key)
+    return f"  ({why})" if why else ""
+
+
 #: The drive's own events the summary lists (the rest are in ``metrics.json``'s ``can``).
 DRIVE_EVENTS_SHOWN = 8
 
@@ -47,11 +53,12 @@ def summary_rows(m: dict[str, Any]) -> list[tuple[str, str]]:
         ("final position error", _fmt(m["final_position_error_m"], "mm", 1e3)),
         _command_row(m),
         ("max |i|", _fmt(m["max_abs_current_a"], "A")),
-        ("energy delivered", _fmt(m["energy_delivered_j"], "J")),
-        ("copper loss", _fmt(m["copper_loss_j"], "J")),
+        ("energy delivered", _fmt(m["energy_delivered_j"], "J") + _why(m, "energy_delivered_j")),
+        ("copper loss", _fmt(m["copper_loss_j"], "J") + _why(m, "copper_loss_j")),
         (
             "cost J (7)",
             _fmt(m["cost_j"])
+            + _why(m, "cost_j")
             + (
                 f"  (optimum J* {_fmt(m.get('optimal_cost_j'))}:"
                 f" J/J* = {_fmt(m.get('cost_ratio'), digits=5)})"
