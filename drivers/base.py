@@ -142,9 +142,11 @@ class DriveLostError(DriveTimeoutError):
     clock: ``the drive stopped answering at t = ... s: ...``."""
 
 
-def lost_message(t: float, detail: str) -> str:
-    """The line of a :class:`DriveLostError`: when the drive last answered (s), and how that shows."""
-    return f"the drive stopped answering at t = {t:.3f} s: {detail}"
+def lost_message(t: float | None, detail: str) -> str:
+    """The line of a :class:`DriveLostError`: when the drive last answered, on the loop's clock
+    (s; ``None``: before the loop's clock started, during the start-up), and how that shows."""
+    when = f"at t = {t:.3f} s" if t is not None else "during the start-up"
+    return f"the drive stopped answering {when}: {detail}"
 
 
 @runtime_checkable
@@ -392,11 +394,16 @@ class DriveKind:
         The backend runs on its own time, so the loop must run in real time.
     uses_bus : bool
         It talks over ``--bus``.
+    check : callable or None
+        ``check(can, limits, drive, cia402)``: what the backend refuses of the bench's tables
+        before a bus opens (a map too narrow for the limits, an EDS it cannot read); raises
+        ``ValueError`` (one line).
     """
 
     start: Callable[[DriveSetup], AbstractContextManager[DriveHandle]]
     realtime: bool = False
     uses_bus: bool = False
+    check: Callable[[CanConfig, Limits, DriveConfig | None, Cia402Config | None], None] | None = None
 
 
 #: Drive backends by ``--drive`` name, found in the modules of ``drivers``; the built-in ones'

@@ -68,6 +68,7 @@ from drivers.can_protocol import (
 )
 from drivers.current_loop import DriveConfig
 from drivers.emulator import DriveEmulator
+from drivers.plant import Limits
 from drivers.signal_map import LATCHED
 
 _FIRST_STATUS_WAIT = 2.0  # s to wait for the drive's first status on open
@@ -227,6 +228,10 @@ class CanDrive(DriveBase):
             latest = self._latest
             if latest is not None and latest[0] > asked and latest[2][3]:
                 return
+            if latest is not None and time.monotonic() - latest[0] > self.config.status_timeout:
+                self._enabled = False
+                silent = (time.monotonic() - latest[0]) * 1e3
+                raise DriveLostError(lost_message(None, f"enable: no valid status for {silent:.1f} ms"))
             if time.monotonic() > deadline:
                 break
             time.sleep(self.config.status_period)
@@ -368,12 +373,8 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
     """The CAN drive on ``setup.can.bus``. On a ``virtual`` bus (one process) the drive emulator
     runs in a thread of this process, and its simulated plant is the handle's plant."""
     config = setup.can
-    lim = setup.limits
-    # Before the bus opens: a signal too narrow for the bench's limits (MapError).
     drive = setup.drive or DriveConfig()
-    signal_map_of(config).check_ranges(
-        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, drive.max_current
-    )
+    _check(config, setup.limits, drive, None)
     interface, _ = parse_bus_spec(config.bus)
     with contextlib.ExitStack() as stack:
         plant = None
@@ -389,6 +390,15 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
         yield DriveHandle(CanDrive(config, setup.now, log), plant)
 
 
+def _check(config: CanConfig, lim: Limits, drive: DriveConfig | None, _cia402: object) -> None:
+    """Before a bus opens: the map and its DBC, and a signal too narrow for the bench's limits
+    (:class:`~drivers.map_files.MapError`)."""
+    peak = (drive or DriveConfig()).max_current
+    signal_map_of(config).check_ranges(
+        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, peak
+    )
+
+
 DRIVES.register(
     "can", "a drive on a CAN bus speaking its DBC through a signal map (python-can), in real time"
-)(DriveKind(_start, realtime=True, uses_bus=True))
+)(DriveKind(_start, realtime=True, uses_bus=True, check=_check))

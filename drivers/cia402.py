@@ -294,7 +294,7 @@ class Cia402Drive(DriveBase):
         self._tpdo = threading.Event()
         self._status: Tpdo | None = None  # the latest TPDO1
         self._syncs: collections.deque[Sync] = collections.deque(maxlen=SYNC_HISTORY)
-        self._cyclic = False  # the loop reads: from now on a TPDO after the deadline is late
+        self._cyclic = False  # the loop's periods have begun: a TPDO after the deadline is late
         self._booted = False  # the drive has answered once: silence from now on is a loss
         self._answered_at: float | None = None  # the last answer of any kind (monotonic s)
         self._lost: str | None = None  # why the drive counts as gone (then the stop asks nothing)
@@ -453,7 +453,8 @@ class Cia402Drive(DriveBase):
     def _lose(self, detail: str) -> DriveLostError:
         """The drive counts as gone from now on (the stop asks nothing of it): the error."""
         answered = self._answered_at if self._answered_at is not None else time.monotonic()
-        self._lost = lost_message(self._now() - (time.monotonic() - answered), detail)
+        t = self._now() - (time.monotonic() - answered) if self._cyclic else None
+        self._lost = lost_message(t, detail)
         return DriveLostError(self._lost)
 
     def _check_identity(self) -> None:
@@ -694,7 +695,7 @@ class Cia402Drive(DriveBase):
     def read(self) -> Measurement:
         if not self._ready:
             raise self._not_ready("read")
-        self._cyclic = True
+        self._cyclic = self._cyclic or self._enabled  # (the loop's periods: after the enable)
         gone = bus_gone(self._network.notifier if self._network is not None else None)
         if gone is not None:
             raise DriveConnectionError(f"the bus {self.can_config.bus} went away: {gone}")
@@ -957,6 +958,17 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
         yield DriveHandle(drive, plant)
 
 
+def _check(can_config: CanConfig, _limits: object, _drive: object, config: Cia402Config | None) -> None:
+    """Before a bus opens: the node ID, and the EDS read and checked (``ValueError``)."""
+    config = config or Cia402Config()
+    if can_config.node_id > 127:
+        raise ValueError(f"[can] node_id {can_config.node_id}: a CANopen node ID is 1 to 127")
+    try:
+        load_eds(eds_path(config.eds), can_config.node_id)
+    except ValueError as exc:
+        raise ValueError(f"[cia402] eds: {exc}") from None
+
+
 DRIVES.register(
     "cia402", "a CANopen CiA 402 servo drive in cyclic synchronous torque mode (canopen), in real time"
-)(DriveKind(_start, realtime=True, uses_bus=True))
+)(DriveKind(_start, realtime=True, uses_bus=True, check=_check))

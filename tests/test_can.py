@@ -15,7 +15,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from helpers import CI_BENCH, HIL_ENV, hil_process, passed_in_real_time
+from helpers import CI_BENCH, HIL_ENV, hil_process, passed_in_real_time, run_hil
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -292,7 +292,7 @@ def test_an_emulator_in_the_benchs_process_sleeps_to_each_status_and_does_not_sp
 
 def test_no_drive_on_the_bus_is_a_clear_drive_error():
     drive = CanDrive(CanConfig(bus=f"virtual:empty-{os.getpid()}"), time.monotonic)
-    with pytest.raises(DriveError, match="no valid status from the drive .* the bus was silent"):
+    with pytest.raises(DriveError, match=r"no valid status from the drive .* the bus was silent"):
         drive.open()
     drive.close()
 
@@ -446,9 +446,124 @@ def test_a_fault_latched_before_the_run_is_cleared_at_open_or_refused(clears):
             drive.open()
             assert not drive.read().faults & Fault.WATCHDOG
         else:
-            with pytest.raises(DriveError, match="reports watchdog and does not clear it"):
+            with pytest.raises(
+                DriveError, match=r"reports watchdog and does not clear it on [0-9]+ clear_faults pulses"
+            ):
                 drive.open()
     finally:
         drive.close()
         stop.set()
         thread.join(5)
+
+
+class _LatchesAgain(DriveEmulator):
+    """An ECU that acknowledges on the edge, and whose fault comes back once after the first
+    acknowledge: only a second edge clears it (a level held at 1 never gives one)."""
+
+    relatched = False
+
+    def on_message(self, msg: can.Message) -> None:
+        had = bool(self.faults & Fault.WATCHDOG)
+        super().on_message(msg)
+        if had and not self.faults & Fault.WATCHDOG and not self.relatched:
+            self.relatched = True
+            self.faults |= Fault.WATCHDOG
+
+
+def _serving(emulator: DriveEmulator) -> tuple[threading.Event, threading.Thread]:
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop, None, ready.set), daemon=True)
+    thread.start()
+    assert ready.wait(5)
+    return stop, thread
+
+
+def test_an_edge_triggered_acknowledge_gets_a_pulse_an_attempt():
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(bus=f"virtual:edge-{time.monotonic_ns()}", watchdog_timeout=0.1, status_timeout=0.1)
+    emulator = _LatchesAgain(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+    emulator.faults = Fault.WATCHDOG
+    stop, thread = _serving(emulator)
+    drive = CanDrive(config, time.monotonic)
+    try:
+        drive.open()
+        assert emulator.relatched and not drive.read().faults & Fault.WATCHDOG
+    finally:
+        drive.close()
+        stop.set()
+        thread.join(5)
+
+
+def test_the_drives_own_fault_code_name_is_in_the_line_the_measurement_and_the_metrics():
+    """The J1939 ECU reports its fault code OVERCURRENT (the DBC's name), which the map gives
+    the bench's overcurrent bit: both appear, in the refusal, the events and metrics."""
+    from drivers.plant import Limits, PlantParams
+    from drivers.simulated import SensorConfig
+
+    config = CanConfig(
+        bus=f"virtual:code-{time.monotonic_ns()}", map="spreader-ecu", node_id=0x80,
+        watchdog_timeout=0.1, status_timeout=0.1,
+    )  # fmt: skip
+    emulator = _FaultyForever(PlantParams(), Limits(), SensorConfig(), config, (0.05, 0.0, 0.0))
+    emulator.faults = Fault.OVERCURRENT
+    stop, thread = _serving(emulator)
+    drive = CanDrive(config, time.monotonic)
+    try:
+        with pytest.raises(DriveError, match=r"reports overcurrent.* \(the drive's code: OVERCURRENT\)"):
+            drive.open()
+        figures = drive.can_metrics()
+        assert figures["drive_fault_codes"].get("OVERCURRENT", 0) >= 1
+        assert any("drive fault code OVERCURRENT" in e["text"] for e in figures["events"])
+    finally:
+        drive.close()
+        stop.set()
+        thread.join(5)
+
+
+def test_the_drives_code_names_the_trip_of_the_supervisor():
+    from drivers.base import Measurement
+    from hil.bench.safety import drive_fault_cause
+
+    m = Measurement(0.0, 0.0, 0.0, Fault.OVERCURRENT, 0.0, "PHASE_SHORT")
+    assert (
+        drive_fault_cause(int(m.faults), m.codes)
+        == "the drive reports overcurrent (the drive's code: PHASE_SHORT)"
+    )
+
+
+def test_a_map_too_narrow_is_refused_before_any_bus_opens(tmp_path):
+    """The actuator map's set-point spans +-300 V: a 400 V supply is refused by the map, before
+    the bus (no server at port 1) is tried."""
+    from helpers import MOVE_SCENARIO
+
+    scenario = tmp_path / "high.toml"
+    scenario.write_text(MOVE_SCENARIO.replace("supply_voltage = 100.0", "supply_voltage = 400.0"))
+    nowhere = "remote:ws://127.0.0.1:1/"
+    r = run_hil("run", str(scenario), "--drive", "can", "--bus", nowhere, "--out", "r", cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--drive can" in lines[0] and "voltage" in lines[0], lines
+    assert "--bus" not in lines[0]
+
+
+@pytest.mark.parametrize("kind", ["can", "cia402"])
+def test_hil_emulate_whose_bus_server_goes_away_says_so_and_exits_1(kind):
+    """The server killed under a running emulator: one line, exit 1, no traceback, within 5 s."""
+    from hil.bench.rig import start_emulator as start
+    from hil.bench.rig import start_remote_bus
+
+    server, bus = start_remote_bus("gone")
+    emulator = start(bus, drive=kind)
+    server.kill()
+    server.wait()
+    try:
+        emulator.wait(5)
+    finally:
+        if emulator.poll() is None:
+            emulator.kill()
+    assert emulator.stderr is not None
+    err = emulator.stderr.read()
+    assert emulator.returncode == 1, err
+    assert "went away" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err

@@ -619,3 +619,33 @@ def test_a_drive_that_leaves_cst_is_a_drive_fault() -> None:
         seen = periods(drive, 1.0, 0.05)
         assert seen[-1].faults & Fault.DRIVE_FAULT
         assert not emulator.drive.enabled  # and the drive applies no torque outside CST
+
+
+def test_the_controllers_limit_keeps_a_margin_below_the_drives_peak() -> None:
+    assert DriveConfig(max_current=9.0, peak_current=10.0).drive_peak_current == 10.0
+    assert DriveConfig(max_current=9.0).drive_peak_current == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="10 A leaves no margin below the drive's peak_current 10 A"):
+        DriveConfig(max_current=10.0, peak_current=10.0)
+
+
+def test_the_emulator_boots_with_its_boot_up_alone_and_canopen_waits_for_it(tmp_path: Path) -> None:
+    """With 1017 = 0 a reset gives the boot-up and nothing after it on 0x701 (a heartbeat a
+    moment later hid the boot-up from canopen's ``wait_for_bootup``); an outside master waits for
+    it five times of five."""
+    quiet = eds_variant(tmp_path, "no-producer", {"1017": {"DefaultValue": "0"}})
+    with rig(drive_eds=quiet, bench_eds=quiet, emulate=True) as (drive, emulator):
+        assert emulator is not None
+        network = canopen.Network()
+        network.connect(interface="virtual", channel=drive.can_config.bus.partition(":")[2])
+        seen: list[tuple[float, bytes]] = []
+        network.subscribe(0x701, lambda _id, data, _t: seen.append((time.monotonic(), bytes(data))))
+        node = network.add_node(1, str(quiet))
+        try:
+            for _ in range(5):
+                seen.clear()
+                node.nmt.send_command(0x82)
+                node.nmt.wait_for_bootup(2.0)
+                time.sleep(0.2)
+                assert [data for _, data in seen] == [b"\x00"], seen
+        finally:
+            network.disconnect()

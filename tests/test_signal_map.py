@@ -141,8 +141,10 @@ def test_a_drive_at_another_source_address_is_never_taken_for_ours():
     try:
         drive = CanDrive(dataclasses.replace(ECU, bus=bus), time.monotonic)
         # The start-up says what the bus showed: the status PGN from another source address.
-        with pytest.raises(DriveTimeoutError, match=r"status PGN 0x[0-9a-f]+ \(ACT_STAT\) seen from 0x81, not "
-                           r"from 0x80: is \[can\] node_id right\?"):  # fmt: skip
+        seen = (
+            r"status PGN 0x[0-9a-f]+ \(ACT_STAT\) seen from 0x81, not from 0x80: is \[can\] node_id right\?"
+        )
+        with pytest.raises(DriveTimeoutError, match=seen):
             drive.open()
     finally:
         stop.set()

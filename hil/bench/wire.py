@@ -17,7 +17,7 @@ and each fault of the plan acts on the frames of its direction within its window
   if given, is killed with SIGKILL, as a power cut takes the drive's state with it.
 
 A window starts ``after_s`` after the first frame from the bench, or at the ``after_frame``-th
-frame of its direction (counted from 1), and lasts ``duration_s`` (``None``: to the end). A
+frame of its direction (counted from 1; a cut's, the bench's frames), and lasts ``duration_s`` (``None``: to the end). A
 plan is a TOML file of ``[[fault]]`` tables, read once, checked, before the wire serves::
 
     [[fault]]
@@ -29,20 +29,20 @@ plan is a TOML file of ``[[fault]]`` tables, read once, checked, before the wire
     ids = [0x181]             # only these frame IDs (default: all)
 
 What crossed and what each fault did is counted, and written as one JSON line to stderr when
-the wire stops.
+the wire stops, with the moment of a power cut on the monotonic clock (the system's, the same
+in every process: a test compares it with when the bench stopped).
 """
 
 from __future__ import annotations
 
 import contextlib
-import heapq
 import json
 import os
 import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -182,20 +182,21 @@ class Wire:
         self.crossed: Counter[str] = Counter()
         self.done: Counter[str] = Counter()  # what the faults did, "kind direction"
         self.dark = False  # a power cut: the drive's side is gone for ever
+        self.cut_at: float | None = None  # when the power went (the clock's s)
         self._windows = {d: [_Window(f) for f in faults if f.acts_on(d)] for d in (TO_DRIVE, TO_BENCH)}
         self._cut = [_Window(f) for f in faults if f.kind in ("cut", "power-cut")]
         self._held: dict[str, Any] = {}  # reorder: the frame held back, by direction
-        self._later: dict[str, list[tuple[float, int, Any]]] = {TO_DRIVE: [], TO_BENCH: []}
-        self._serial = 0
+        self._later: dict[str, deque[tuple[float, Any]]] = {TO_DRIVE: deque(), TO_BENCH: deque()}
         self._lock = threading.Lock()
 
     def _cut_now(self, now: float) -> bool:
         """A cut or a power cut is on (checked on every frame, whichever way it goes)."""
         for window in self._cut:
-            total = self.frames[TO_DRIVE] + self.frames[TO_BENCH]
-            if window.open_for(now, self.origin, total):
+            # (counted in the bench's frames: a drive may talk before the bench starts)
+            if window.open_for(now, self.origin, self.frames[TO_DRIVE]):
                 if window.fault.kind == "power-cut" and not self.dark:
                     self.dark = True
+                    self.cut_at = now
                     if window.fault.kill_pid is not None:
                         with contextlib.suppress(ProcessLookupError):
                             os.kill(window.fault.kill_pid, signal.SIGKILL)
@@ -235,13 +236,10 @@ class Wire:
                 elif fault.kind == "reorder" and direction not in self._held:
                     self._held[direction] = msg
                     return
-            if delay:
-                self._serial += 1
-                heapq.heappush(self._later[direction], (now + delay, self._serial, msg))
-                return
-            if self._later[direction]:  # (in order: behind what is delayed)
-                self._serial += 1
-                heapq.heappush(self._later[direction], (now, self._serial, msg))
+            later = self._later[direction]
+            if delay or later:  # (in order: a frame is never sent before one delayed before it)
+                due = max(now + delay, later[-1][0] if later else now)
+                later.append((due, msg))
                 return
         self._send(direction, msg)
         held = self._held.pop(direction, None)
@@ -255,7 +253,7 @@ class Wire:
                 later = self._later[direction]
                 if not later or later[0][0] > self._now():
                     return
-                _, _, msg = heapq.heappop(later)
+                _, msg = later.popleft()
             self._send(direction, msg)
 
     def _send(self, direction: str, msg: Any) -> None:
@@ -274,7 +272,7 @@ class Wire:
             "frames": dict(self.frames),
             "crossed": dict(self.crossed),
             "faults": dict(self.done),
-            "power_cut": self.dark,
+            "power_cut_at": self.cut_at,
         }
 
 

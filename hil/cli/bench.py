@@ -17,7 +17,7 @@ from hil.cli.options import (
     bad_input_exits_2,
     bench_option,
     bus_option,
-    check_bus,
+    check_drive,
     controller_option,
     drive_option,
     estimator_option,
@@ -183,8 +183,7 @@ def run(
     )
     kind = drive_kind(drive)
     realtime = realtime or kind.realtime
-    if kind.uses_bus:
-        check_bus(bus or scen.bench.can.bus)
+    check_drive(drive, scen.bench, bus)
     n_steps = round(scen.duration * scen.bench.loop.rate_hz)
     if realtime and sys.stderr.isatty():  # (a log file gets no bar)
         with click.progressbar(length=n_steps, label=f"{scen.name} (real time)", file=sys.stderr) as bar:
@@ -248,8 +247,8 @@ def suite(
     parsed = [with_dut(s, dut_serial, dut_firmware) for s in parsed]
     for scen in parsed:
         with_controller(RunOptions(controller=controller), scen)  # refused before any run
-    if drive_kind(drive).uses_bus:
-        check_bus(bus or bench.can.bus)
+    drive_kind(drive)  # (an unknown one is refused first)
+    check_drive(drive, bench, bus)
     origin = bench_origin(bench_file)
     from hil.data.provenance import records
 

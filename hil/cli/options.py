@@ -293,6 +293,22 @@ def with_dut(scenario: Scenario, serial: str | None, firmware: str | None) -> Sc
     return dataclasses.replace(scenario, bench=bench.replace(dut=dataclasses.replace(bench.dut, **changes)))
 
 
+def check_drive(name: str, bench: Any, bus: str | None) -> None:
+    """What ``--drive NAME`` refuses of the bench (its map, its EDS), then its bus
+    (:func:`check_bus`): bad input, one line, before any bus opens."""
+    from drivers.base import DRIVES
+    from hil.config import ConfigError
+
+    kind = DRIVES.get(name)
+    if kind.check is not None:
+        try:
+            kind.check(bench.can.with_bus(bus), bench.limits, bench.drive, bench.cia402)
+        except ValueError as exc:
+            raise ConfigError(f"--drive {name}: {exc}") from None
+    if kind.uses_bus:
+        check_bus(bus or bench.can.bus)
+
+
 def check_bus(spec: str) -> None:
     """A bus that python-can knows and can open here, else a :class:`ConfigError` (before
     anything starts: a missing interface, driver or server is bad input, not a failed test).
