@@ -480,6 +480,76 @@ def can_benchmark(seconds: float, protocol: str = "actuator") -> dict[str, objec
                 stop_process(proc)
 
 
+def cia402_pass_rate(
+    runs: int, scenario: str = "paper-tf3", bench_file: Path | None = None
+) -> dict[str, Any]:
+    """The paper move over CiA 402 across three processes, ``runs`` times: python-can-remote,
+    ``hil emulate --drive cia402`` and ``hil run --drive cia402`` as a user starts them (the
+    packaged bench, 1 kHz, its 20 ms timeouts, unless ``bench_file``). Each run completes or
+    ends in a safe stop; returned: how many completed, each run's end, and the TPDOs lost and
+    late and the SYNC -> TPDO latencies (us) of every run."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    from hil.bench.rig import start_emulator, start_remote_bus, stop_process
+
+    server, spec = start_remote_bus("pass-rate")
+    emulator = None
+    ends: list[str] = []
+    lost: list[int] = []
+    late: list[int] = []
+    p50: list[float] = []
+    p99: list[float] = []
+    try:
+        emulator = start_emulator(spec, scenario, bench=bench_file, drive="cia402")
+        with tempfile.TemporaryDirectory() as folder:
+            for k in range(runs):
+                out = Path(folder) / f"run{k}"
+                args = [
+                    sys.executable,
+                    "-P",
+                    "-m",
+                    "hil",
+                    "run",
+                    scenario,
+                    "--drive",
+                    "cia402",
+                    "--bus",
+                    spec,
+                ]
+                args += ["--out", str(out), "--no-record", "--no-analysis"]
+                args += ["--bench", str(bench_file)] if bench_file is not None else []
+                subprocess.run(args, capture_output=True, text=True, timeout=300)
+                try:
+                    metrics = json.loads((out / "metrics.json").read_text())
+                except (OSError, ValueError):
+                    ends.append("no metrics.json")
+                    continue
+                ends.append(metrics["end_reason"])
+                figures = metrics.get("can") or {}
+                lost.append(int(figures.get("tpdo_lost") or 0))
+                late.append(int(figures.get("tpdo_late") or 0))
+                latency = figures.get("sync_to_tpdo_us") or {}
+                if latency.get("p50") is not None:
+                    p50.append(latency["p50"])
+                    p99.append(latency["p99"])
+    finally:
+        for proc in (emulator, server):
+            if proc is not None:
+                stop_process(proc)
+    return {
+        "runs": runs,
+        "completed": sum(end == "completed" for end in ends),
+        "ends": ends,
+        "tpdo_lost": lost,
+        "tpdo_late": late,
+        "latency_p50_us": p50,
+        "latency_p99_us": p99,
+    }
+
+
 def can_summary(figures: dict[str, Any]) -> dict[str, Any]:
     """The figures of :func:`can_benchmark` that compare across protocols: frames lost, the
     exchange's latency (command -> status, or SYNC -> TPDO) p50/p99 (us), overruns, bus load."""

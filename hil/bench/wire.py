@@ -17,8 +17,9 @@ and each fault of the plan acts on the frames of its direction within its window
   if given, is killed with SIGKILL, as a power cut takes the drive's state with it.
 
 A window starts ``after_s`` after the first frame from the bench, or at the ``after_frame``-th
-frame of its direction (counted from 1; a cut's, the bench's frames), and lasts ``duration_s`` (``None``: to the end). A
-plan is a TOML file of ``[[fault]]`` tables, read once, checked, before the wire serves::
+frame of its direction (counted from 1; a cut's, the bench's frames), and lasts ``duration_s``
+(``None``: to the end). A plan is a TOML file of ``[[fault]]`` tables, read once, checked,
+before the wire serves::
 
     [[fault]]
     kind = "delay"

@@ -39,6 +39,14 @@ def _count(name: str, default: int, help: str) -> Any:
     help="With --can: the protocols, side by side (signal maps of the can drive, and cia402).",
 )
 @click.option(
+    "--pass-rate",
+    "pass_runs",
+    type=click.IntRange(min=1),
+    default=None,
+    help="With --can: also run the paper move over CiA 402 across three processes this many times, "
+    "and report how many completed.",
+)
+@click.option(
     "--batch",
     "batch_sizes",
     default="1,10,100,1000",
@@ -63,6 +71,7 @@ def perf(
     starts: int,
     can_seconds: float | None,
     protocol_list: str,
+    pass_runs: int | None,
     batch_sizes: str,
     batch_only: bool,
     rounds: int,
@@ -75,6 +84,7 @@ def perf(
         batch_benchmark,
         can_benchmark,
         can_summary,
+        cia402_pass_rate,
         run_benchmarks,
         workers_benchmark,
     )
@@ -117,6 +127,25 @@ def perf(
     for key in next(iter(summaries.values())):
         cells = "".join(f"{_cell(s[key]):>14}" for s in summaries.values())
         click.echo(f"  {key:<24}{cells}")
+    if pass_runs is not None:
+        _print_pass_rate(cia402_pass_rate(pass_runs))
+
+
+def _print_pass_rate(rate: dict[str, Any]) -> None:
+    import numpy as np
+
+    click.echo(
+        f"paper-tf3 over CiA 402 at 1 kHz, three processes (the packaged bench), {rate['runs']} runs: "
+        f"{rate['completed']} of {rate['runs']} completed"
+    )
+    for key in ("tpdo_lost", "tpdo_late", "latency_p50_us", "latency_p99_us"):
+        values = np.asarray(rate[key], dtype=float)
+        if values.size:
+            median, top, total = np.median(values), values.max(), values.sum()
+            click.echo(f"  {key:<16} median {median:9.4g}, max {top:9.4g}, total {total:9.4g}")
+    for n, end in enumerate(rate["ends"]):
+        if end != "completed":
+            click.echo(f"  run {n}: {end}")
 
 
 def _cell(value: Any) -> str:
