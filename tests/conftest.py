@@ -155,7 +155,14 @@ class_remote_bus = pytest.fixture(_remote_bus, name="class_remote_bus", scope="c
 
 
 #: Test modules that run the loop in real time or talk over a bus, every test of them.
-REALTIME_MODULES = {"test_can", "test_cia402", "test_drive_contract", "test_stalls", "test_signal_map"}
+REALTIME_MODULES = {
+    "test_can",
+    "test_cia402",
+    "test_drive_contract",
+    "test_stalls",
+    "test_signal_map",
+    "test_rig_faults",
+}
 
 
 #: The workers other than the real-time one run at this niceness, and so do their processes.
