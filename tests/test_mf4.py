@@ -59,12 +59,12 @@ def test_the_trace_mf4_is_the_trace_with_units_and_its_inputs(sim_run: Path) -> 
 def test_a_can_run_logs_its_frames_as_asam_bus_logging(tmp_path: Path) -> None:
     can_run = ["--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4", "--no-analysis"]
     out = hil_run(tmp_path, *can_run)
-    asc = list(can.LogReader(str(out / "can.asc")))
+    asc = list(can.ASCReader(str(out / "can.asc"), relative_timestamp=False))
     mf4 = list(can.io.MF4Reader(str(out / "can.mf4")))  # python-can's own reader
     assert len(asc) == len(mf4) > 1000
     for a, b in zip(asc, mf4, strict=True):
         assert (a.arbitration_id, bytes(a.data), a.is_rx) == (b.arbitration_id, bytes(b.data), b.is_rx)
-        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-5)
+        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-5)  # absolute, as the frames were
     with MDF(str(out / "can.mf4")) as mdf:  # and asammdf: the ASAM bus logging channels
         ids = mdf.get("CAN_DataFrame.ID").samples
         assert len(ids) == len(asc) and set(ids.tolist()) == {m.arbitration_id for m in asc}
@@ -118,3 +118,42 @@ def test_the_csv_reader_agrees_with_numpy_and_pyarrow(tmp_path: Path) -> None:
         column = pa.chunked_array(chunks, type=pa.float64())
         expected = column.to_numpy(zero_copy_only=False) if len(column) else np.empty(0)
         np.testing.assert_array_equal(_floats(column), expected)
+
+
+@pytest.mark.realtime
+def test_the_trace_and_the_can_log_line_up_in_asammdf_alone(tmp_path: Path) -> None:
+    """Each header starts at an absolute time, each time axis at 0 (the can.mf4 of a run had
+    its frames at -1.8e9 s, and trace.mf4 started when it was written). Lined up by
+    ``start_time + t``, the commands of can.mf4 fall at the end of their rows' steps in
+    trace.mf4 (half a period at the median on a loaded machine); the headers name
+    the DUT and the operator."""
+    args = ["--drive", "can", "--bench", str(CI_BENCH), "--bus", "virtual:mf4-align", "--no-analysis"]
+    out = hil_run(tmp_path, *args, "--dut-serial", "SN-42", "--operator", "ann")
+    dt = 1e-3
+    with MDF(str(out / "trace.mf4")) as trace, MDF(str(out / "can.mf4")) as bus:
+        assert trace.header.author == bus.header.author == "ann" and "SN-42" in trace.header.subject
+        u = trace.get("u")
+        assert u.timestamps[0] == 0.0
+        start = trace.header.start_time.timestamp()
+        read, step = trace.get("wall_time").samples[:-1], trace.get("step_us").samples[:-1] * 1e-6
+        ids = bus.get("CAN_DataFrame.ID")
+        assert ids.timestamps[0] == 0.0
+        frames = bus.header.start_time.timestamp() + ids.timestamps
+    assert abs(start - read[0]) < 1e-5  # the header starts at the first period's read
+    commands = frames[(ids.samples == 0x201) & (frames >= read[0]) & (frames <= read[-1])]
+    assert len(commands) > 1000
+    k = np.searchsorted(read, commands) - 1  # the row each command was computed in
+    # Each command goes out at the end of its row's step after the row's read (the trace's
+    # wall time; the log stamps a frame as it writes it, a lock's wait later under load).
+    sent = commands - (read[k] + step[k])
+    assert abs(np.median(sent)) < dt / 2 and np.percentile(sent, 90) < 3 * dt, np.percentile(sent, [50, 90])
+
+
+def test_hil_validate_reads_a_runs_trace_mf4(sim_run: Path) -> None:
+    from hil.ident.experiment import load_experiment
+
+    from_mf4, from_csv = (
+        load_experiment(str(sim_run / "trace.mf4")),
+        load_experiment(str(sim_run / "trace.csv")),
+    )
+    np.testing.assert_array_equal(from_mf4.position, from_csv.position)

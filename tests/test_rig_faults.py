@@ -31,11 +31,15 @@ from hil.bench.rig import start_emulator, start_wire, stop_process
 from hil.bench.wire import Wire, WireFault
 
 #: The rig's tolerances for these runs: a shared 2-core machine with four processes of the rig
-#: (and one CPU hog beside them, as checked), at 500 Hz; start-up exchanges kept short.
+#: (and two CPU hogs beside them, as checked: a third of the periods skipped), at 500 Hz;
+#: start-up exchanges kept short.
 BENCH_TEXT = """
 [loop]
 rate_hz = 500.0
 max_stall_s = 0.1
+skipped_max = 0.6
+overruns_max = 0.6
+longest_stall_max_s = 0.1
 [can]
 watchdog_timeout = 0.1
 status_timeout = 0.1

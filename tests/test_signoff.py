@@ -447,3 +447,54 @@ def test_compare_names_the_scenario_once_and_keeps_coinciding_curves_visible(tmp
     assert len(styles) == 2  # the second curve drawn differently, so the first shows under it
     assert any(line.get_label() == "target" for line in position)
     assert fig.axes[1].get_ylabel() == "speed (mm/s)"
+
+
+BRAKE_ON_SENSOR_LOSS = """
+[[assessments]]
+kind = "trigger_response"
+name = "brake on sensor loss"
+trigger = { signal = "stale", above = 0.5 }
+response = { signal = "u", above = -0.01, below = 0.01 }
+within = 0.03
+hold = 0.5
+requirements = ["SAF-4"]
+"""
+
+
+@pytest.mark.parametrize(("base", "event"), [("paper-tf3", False), ("fault-sensor-dropout", True)])
+def test_the_brake_on_sensor_loss_check_judges_only_a_run_with_sensor_loss(tmp_path, base, event):
+    """docs/signoff.md's example: without a fault the trigger never comes, and the check fails
+    (the stop row, the final 0 V with its sample marked stale, had answered it at once); with
+    the dropout it answers the one trigger, not two."""
+    from helpers import BENCH_FILE
+
+    from hil.config import load_scenario
+
+    source = (ROOT / "scenarios" / f"{base}.toml").read_text()
+    scenario_file = tmp_path / f"{base}-saf4.toml"
+    scenario_file.write_text(source + BRAKE_ON_SENSOR_LOSS)
+    scenario = load_scenario(str(scenario_file), load_bench(BENCH_FILE))
+    m = run_scenario(scenario, RunOptions(out=tmp_path / "run", record=False, analysis=False)).metrics
+    check = next(c for c in m["measurements"] if c["name"] == "brake on sensor loss")
+    if event:
+        assert check["outcome"] == "PASS" and check["detail"].startswith("1 trigger(s)"), check
+    else:
+        assert check["outcome"] == "FAIL" and "never became true" in check["detail"], check
+
+
+def test_the_cost_of_a_run_with_skipped_periods_counts_their_time_and_stays_above_the_optimum(tmp_path):
+    """paper-tf3 with 40 stalls of 30 ms (each under max_stall_s, so skipped and counted): J
+    counts each row for the time it covers; counted by rows it fell to 0.675 J*."""
+    from helpers import BENCH_FILE
+
+    from hil.config import load_scenario
+
+    stalls = "".join(
+        f'\n[[faults]]\nkind = "loop-stall"\nt = {0.05 + 0.07 * k:.2f}\nstall = 0.03\n' for k in range(40)
+    )
+    scenario_file = tmp_path / "stalled.toml"
+    scenario_file.write_text((ROOT / "scenarios" / "paper-tf3.toml").read_text() + stalls)
+    scenario = load_scenario(str(scenario_file), load_bench(BENCH_FILE))
+    m = run_scenario(scenario, RunOptions(out=tmp_path / "run", record=False)).metrics
+    assert m["loop"]["skipped_periods"] > 1000
+    assert m["cost_j"] >= m["optimal_cost_j"], (m["cost_j"], m["optimal_cost_j"])

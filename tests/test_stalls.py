@@ -26,6 +26,7 @@ initial_state = [0.1, 0.0, 2.5]
 supply_voltage = 100.0
 [loop]
 max_stall_s = {max_stall}
+longest_stall_max_s = {max_stall}  # (the loop's health: the stall is the test's own)
 [[moves]]
 t = 0.0
 target = 0.0
@@ -65,6 +66,23 @@ def test_a_stall_below_the_limit_is_skipped_counted_and_harmless(tmp_path):
     # 33 mm/s would be 20 um off).
     around = slice(jumps[0] - 3, jumps[0] + 4)
     assert np.max(np.abs(tr["x_hat"][around] - tr["x"][around])) < 10e-6
+
+
+def test_the_loops_health_fails_a_stall_the_bench_does_not_allow(tmp_path):
+    """The same 30 ms stall against the packaged bench's loop health (a longest stall of 10 ms):
+    the move is fine, and the run fails on the loop, in a measurement that says so."""
+    path = tmp_path / "stall.toml"
+    path.write_text(
+        STALL_SCENARIO.format(stall=0.030, max_stall=0.05).replace("longest_stall_max_s = 0.05", "")
+    )
+    m = run_scenario(
+        load_scenario(str(path), load_bench()), RunOptions(out=tmp_path / "run", record=False)
+    ).metrics
+    failed = {f["name"]: f for f in m["measurements"] if not f["passed"]}
+    assert list(failed) == ["longest stall"] and m["verdict"] == "FAIL"
+    assert (
+        failed["longest stall"]["value"] == pytest.approx(0.029) and failed["longest stall"]["high"] == 0.01
+    )
 
 
 @pytest.mark.no_bus
@@ -112,6 +130,7 @@ def realtime_scenario(tmp_path: Path, max_stall: float) -> Path:
     path.write_text(
         'description = "real-time move for stall tests"\nduration = 3.0\ninitial_state = [0.1, 0.0, 2.5]\n'
         f"[limits]\nsupply_voltage = 100.0\n[loop]\nmax_stall_s = {max_stall}\n"
+        f"skipped_max = 0.5\noverruns_max = 0.5\nlongest_stall_max_s = {max_stall}\n"
         "[[moves]]\nt = 0.0\ntarget = 0.0\ntf = 2.5\n"
     )
     return path

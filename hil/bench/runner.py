@@ -504,7 +504,7 @@ def run_scenario(
             if options.optimum and rig.truth is not None:
                 write_optimum(out, scenario, trace, rec)
             if options.mf4:
-                write_mf4(out, scenario, trace)
+                write_mf4(out, scenario, trace, options.operator)
             if rec is not None:
                 try:
                     rec.events(run_events(trace, result, parts.events, parts.injected))
@@ -700,21 +700,30 @@ def write_optimum(out: Path, scenario: Scenario, trace: TraceBuffer, rec: Record
         rec.series("/optimal/u", rows[:, 0], rows[:, 4])
 
 
-def write_mf4(out: Path, scenario: Scenario, trace: TraceBuffer) -> None:
-    """``trace.mf4`` with the resolved inputs attached, and ``can.mf4`` from ``can.asc``; a file
-    that cannot be written is a trace error (the metrics are kept)."""
-    from hil.data.mf4 import can_log_to_mf4, write_trace_mf4
+def write_mf4(out: Path, scenario: Scenario, trace: TraceBuffer, operator: str | None = None) -> None:
+    """``trace.mf4`` with the resolved inputs attached, and ``can.mf4`` from ``can.asc``, their
+    headers naming the DUT, station and operator; a file that cannot be written is a trace
+    error (the metrics are kept)."""
+    from hil.data.mf4 import Mf4Header, can_log_to_mf4, write_trace_mf4
 
     unit = scenario.bench.command_unit
+    kept = records(scenario.bench, operator)
+    dut, station = kept["dut"], kept["station"]
+    header = Mf4Header(
+        author=kept["operator"]["name"],
+        project=scenario.name,
+        subject=" ".join(f"{k} {v}" for k, v in dut.items() if v and isinstance(v, str)),
+        comment=f"station {station['name'] or '-'} {station['location']}".strip(),
+    )
     inputs = {
         n: (out / n).read_text()
         for n in ("bench.resolved.toml", "scenario.resolved.toml")
         if (out / n).is_file()
     }
     try:
-        write_trace_mf4(out / "trace.mf4", trace.table(), unit, inputs)
+        write_trace_mf4(out / "trace.mf4", trace.table(), unit, inputs, header)
         if (out / "can.asc").is_file():
-            can_log_to_mf4(out / "can.asc", out / "can.mf4")
+            can_log_to_mf4(out / "can.asc", out / "can.mf4", header)
     except OSError as exc:
         trace.errors.append(f"MF4: {exc}")
 

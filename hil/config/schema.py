@@ -46,6 +46,13 @@ class LoopConfig:
     priority : int
         Real-time priority (SCHED_FIFO, 1-99, with the memory locked); 0 for the ordinary
         scheduler. Where the OS refuses it, the run says so in one line and goes on.
+    skipped_max : float
+        The loop's health, a measurement of every run: the share of its periods the loop may
+        skip after stalls (0-1).
+    overruns_max : float
+        The share of its periods that may come late (0-1).
+    longest_stall_max_s : float
+        The longest stall that passes (s); ``max_stall_s`` is where a stall stops the run.
     """
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
@@ -54,6 +61,9 @@ class LoopConfig:
     spin_s: Annotated[float, quantity("s", ge=0, le=0.01)] = 200e-6
     max_stall_s: Annotated[float, quantity("s", gt=0, le=10.0)] = 0.05
     priority: Annotated[int, Field(strict=True, ge=0, le=99)] = 0
+    skipped_max: Annotated[float, quantity("1", ge=0, le=1.0)] = 0.01
+    overruns_max: Annotated[float, quantity("1", ge=0, le=1.0)] = 0.01
+    longest_stall_max_s: Annotated[float, quantity("s", ge=0, le=10.0)] = 0.01
 
     def __post_init__(self) -> None:
         if self.spin_s >= self.dt:

@@ -137,6 +137,7 @@ def evaluate_criteria(
         limit = getattr(c, key)
         if limit is not None:
             checks.append(_peak(name, values, unit, limit, key, rep.get(key, Reporting()), signal, t))
+    checks += loop_health(scenario, result, len(t))
     if c.no_overrun:
         checks.append(
             Measurement(
@@ -228,6 +229,41 @@ def evaluate_criteria(
             )
         )
     return checks
+
+
+def loop_health(scenario: Scenario, result: LoopResult, rows: int) -> list[Measurement]:
+    """Whether the loop ran as configured: the share of periods skipped and late, and the
+    longest stall, against ``[loop]``'s ``skipped_max``, ``overruns_max`` and
+    ``longest_stall_max_s`` (a scenario's ``[loop]`` relaxes them). A run whose loop lost a
+    third of its periods passed without a word about it."""
+    loop = scenario.bench.loop
+    periods = max(rows - 1, 1) + result.skipped_periods  # (the rows less the stop, and those skipped)
+    source = "[loop] {}"
+    return [
+        Measurement(
+            "skipped periods",
+            result.skipped_periods / periods,
+            "",
+            high=loop.skipped_max,
+            source=source.format("skipped_max"),
+            detail=f"{result.skipped_periods} of {periods} periods",
+        ),
+        Measurement(
+            "late periods",
+            result.overruns / periods,
+            "",
+            high=loop.overruns_max,
+            source=source.format("overruns_max"),
+            detail=f"{result.overruns} overruns in {periods} periods",
+        ),
+        Measurement(
+            "longest stall",
+            result.longest_stall_s,
+            "s",
+            high=loop.longest_stall_max_s,
+            source=source.format("longest_stall_max_s"),
+        ),
+    ]
 
 
 def _peak(

@@ -85,13 +85,20 @@ def move_cost(
     S: np.ndarray,
     dt: float,
 ) -> float:
-    """The paper's cost J (7) over one move, in error coordinates, J in the weights' units."""
-    in_move = (t >= move.t_start - 1e-12) & (t < move.t_end - 1e-12)
+    """The paper's cost J (7) over one move, in error coordinates, J in the weights' units.
+
+    The running cost of each row counts for the time the row covers, to the next row: one
+    period, or more where the loop skipped periods after a stall (the drive held the command
+    through them; counted as one period, they dropped out of J, which fell below J*). The last
+    row, the stop, is no period.
+    """
+    lasts = np.append(np.diff(t), dt)
+    in_move = (t >= move.t_start - 1e-12) & (t < move.t_end - 1e-12) & (np.arange(len(t)) < len(t) - 1)
     e = x[in_move] - np.array([move.target, 0.0, 0.0])
     running = np.einsum("ki,ij,kj->k", e, Q, e) + R[0, 0] * u[in_move] ** 2
     end = int(np.argmin(np.abs(t - move.t_end)))
     e_f = x[end] - np.array([move.target, 0.0, 0.0])
-    return float(0.5 * e_f @ S @ e_f + 0.5 * np.sum(running) * dt)
+    return float(0.5 * e_f @ S @ e_f + 0.5 * np.sum(running * lasts[in_move]))
 
 
 #: Per-move figures of :func:`analyse_move` (``None`` where not analysed).

@@ -5,11 +5,20 @@
 - ``can.mf4``: a bus run's frames as ASAM bus logging (``CAN_DataFrame``), written by
   python-can's MF4 writer from the run's ``can.asc`` once the run is over: at about 0.1 ms a
   frame the writer is too slow for the loop's own threads.
+
+Both headers start at an absolute time and both time axes at 0 from there: ``trace.mf4`` at
+the first period's wall time, ``can.mf4`` at its first frame's; so the two line up in any MDF
+tool by ``header.start_time + t``. (python-can's writer takes absolute stamps and starts its
+header when it is created: fed the ASC's relative stamps, a file written after the run had
+its frames at -1.8e9 s.) Each header names the DUT, the station and the operator.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,9 +47,45 @@ CHANNELS: dict[str, tuple[str, str]] = {
 }
 
 
-def write_trace_mf4(path: Path, table: np.ndarray, command_unit: str, attachments: dict[str, str]) -> None:
+@dataclass(frozen=True)
+class Mf4Header:
+    """What an MF4 file's header says of its run: who measured what, where.
+
+    Attributes
+    ----------
+    author : str
+        The operator.
+    project : str
+        The scenario.
+    subject : str
+        The device under test (serial, part, firmware).
+    comment : str
+        The station and anything else.
+    """
+
+    author: str = ""
+    project: str = ""
+    subject: str = ""
+    comment: str = ""
+
+    def apply(self, mdf: Any, start: float) -> None:
+        """Set ``mdf``'s header: these fields, and its start at ``start`` (UNIX time, s)."""
+        header = mdf.header
+        header.start_time = datetime.fromtimestamp(start, tz=UTC)
+        header.comment = self.comment  # (first: asammdf's comment holds the fields below too)
+        header.author, header.project, header.subject = self.author, self.project, self.subject
+
+
+def write_trace_mf4(
+    path: Path,
+    table: np.ndarray,
+    command_unit: str,
+    attachments: dict[str, str],
+    header: Mf4Header | None = None,
+) -> None:
     """``table`` (rows of :data:`~hil.data.trace.COLUMNS`) as MDF 4.10 at ``path``, whole or not
-    at all, with ``attachments`` (file name -> text) embedded.
+    at all, with ``attachments`` (file name -> text) embedded; the header starts at the first
+    row's wall time.
 
     Raises
     ------
@@ -59,6 +104,9 @@ def write_trace_mf4(path: Path, table: np.ndarray, command_unit: str, attachment
             unit = command_unit
         signals.append(Signal(table[:, INDEX[name]].astype(float), t, name=name, unit=unit, comment=comment))
     mdf = MDF(version="4.10")
+    walls = table[:, INDEX["wall_time"]]
+    start = float(walls[0]) if len(walls) and np.isfinite(walls[0]) else float(np.nan)
+    (header or Mf4Header()).apply(mdf, start if np.isfinite(start) else datetime.now(UTC).timestamp())
     mdf.append(signals, comment="hil run: the control loop's periods")
     for file_name, text in attachments.items():
         mdf.attach(text.encode(), file_name=file_name, comment=file_name, embedded=True)
@@ -71,9 +119,10 @@ def write_trace_mf4(path: Path, table: np.ndarray, command_unit: str, attachment
         tmp.unlink(missing_ok=True)
 
 
-def can_log_to_mf4(log: Path, path: Path) -> int:
+def can_log_to_mf4(log: Path, path: Path, header: Mf4Header | None = None) -> int:
     """The frames of the python-can log ``log`` as ASAM bus logging at ``path``, by python-can's
-    own reader and MF4 writer; returns how many.
+    own reader and MF4 writer; returns how many. The header starts at the first frame's
+    absolute time (the ASC read with absolute stamps), the frames' time from 0.
 
     Raises
     ------
@@ -86,9 +135,16 @@ def can_log_to_mf4(log: Path, path: Path) -> int:
 
     tmp = path.with_name(path.name + ".tmp.mf4")
     count = 0
+    # (absolute stamps: the writer subtracts its start from each)
+    reader = (
+        can.ASCReader(str(log), relative_timestamp=False) if log.suffix == ".asc" else can.LogReader(str(log))
+    )
     try:
-        with can.LogReader(str(log)) as reader, mf4_module().MF4Writer(str(tmp)) as writer:
+        with reader, mf4_module().MF4Writer(str(tmp)) as writer:
             for msg in reader:
+                if not count:  # the measurement starts with its first frame (python-can's own fields)
+                    writer._start_time = writer.last_timestamp = msg.timestamp
+                    (header or Mf4Header()).apply(writer._mdf, msg.timestamp)
                 writer.on_message_received(msg)
                 count += 1
         tmp.replace(path)

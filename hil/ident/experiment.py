@@ -291,9 +291,14 @@ class ExperimentFile:
     identify: IdentifyTable = field(default_factory=IdentifyTable)
 
 
+#: The files of a run that are data of their own (:func:`~hil.ident.run_data.experiment_from_run`):
+#: the trace (``trace.csv``, ``trace.mf4``) and the CAN log (``.asc``, ``.blf``, ``can.mf4``).
+RUN_DATA_SUFFIXES = (".csv", ".mf4", ".asc", ".blf")
+
+
 def load_experiment(name_or_path: str) -> Experiment:
     """Read an experiment file and its data, checked, in SI units; or, directly, the bench's
-    own data: a run folder, its ``trace.csv`` or a CAN log (:func:`experiment_from_run`).
+    own data: a run folder, its trace or its CAN log (:data:`RUN_DATA_SUFFIXES`).
 
     Raises
     ------
@@ -301,7 +306,7 @@ def load_experiment(name_or_path: str) -> Experiment:
         One line naming the file and the key, or the data file and what is wrong in it.
     """
     direct = Path(name_or_path)
-    if direct.is_dir() or (direct.is_file() and direct.suffix in (".csv", ".asc", ".blf")):
+    if direct.is_dir() or (direct.is_file() and direct.suffix in RUN_DATA_SUFFIXES):
         from hil.ident.run_data import experiment_from_run
 
         return experiment_from_run(direct)

@@ -82,9 +82,13 @@ class RunView:
 
     @classmethod
     def of(cls, columns: dict[str, np.ndarray], command_unit: str) -> RunView:
-        """The view of trace ``columns`` (``command_unit``: ``"V"``, or ``"A"`` for a current set-point)."""
+        """The view of a run's trace ``columns`` (``command_unit``: ``"V"``, or ``"A"`` for a
+        current set-point), less its last row: the stop, the final zero command with the sample
+        marked stale, is no control period (taken for one, it answered a trigger that never
+        came: a brake-on-sensor-loss check passed a run without sensor loss)."""
         units = dict(SIGNALS, u=command_unit, u_demand=command_unit)
-        return cls(derived(columns), units)
+        periods = {name: values[:-1] for name, values in columns.items()}
+        return cls(derived(periods), units)
 
     @property
     def t(self) -> np.ndarray:
@@ -96,7 +100,7 @@ class RunView:
         return float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.0
 
     def rows(self, window: Window) -> np.ndarray:
-        """The rows in ``window`` (a boolean mask); the last row, the stop, is a row like the others."""
+        """The rows in ``window`` (a boolean mask); the run's periods only (not its stop)."""
         end = np.inf if window.t_end is None else window.t_end
         return (self.t >= window.t_start - 1e-9) & (self.t <= end + 1e-9)
 
