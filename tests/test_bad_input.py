@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import subprocess
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -229,3 +230,35 @@ def test_ctrl_c_stops_the_whole_suite(tmp_path):
     cases = ET.parse(out / "junit.xml").getroot().iter("testcase")
     assert [c.get("name") for c in cases] == ["paper-tf3"]
     assert not (out / "paper-tf2").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_a_case_writes_its_outputs_stops_the_suite_at_once(tmp_path, sig):
+    """A signal that came while a case finished its outputs was noted and nothing more: the
+    suite ran on to its end and exited 0 (5 of 17 tries). The signal lands at the end of the
+    first case here (its metrics.json appears), whenever that is: the suite stops after it,
+    exits 1 within 2 s, without the report (hil report writes it), the JUnit file of what ran."""
+    out = tmp_path / "suite"
+    args = ["suite", "paper-tf2", "paper-tf2.5", "paper-tf3", "--out", str(out)]
+    proc = subprocess.Popen(
+        [*HIL_EXEC, *args],
+        cwd=tmp_path,
+        env=HIL_ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    first = out / "paper-tf2" / "metrics.json.tmp"
+    deadline = time.monotonic() + 120
+    while (
+        not (first.exists() or (out / "paper-tf2" / "metrics.json").exists()) and time.monotonic() < deadline
+    ):
+        time.sleep(0.0005)
+    proc.send_signal(sig)
+    sent = time.monotonic()
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "Traceback" not in stderr, stdout + stderr
+    assert time.monotonic() - sent < 2.0 + 1.0  # (a process's exit beside the others of the suite)
+    names = [c.get("name") for c in ET.parse(out / "junit.xml").getroot().iter("testcase")]
+    assert names and names[0] == "paper-tf2" and len(names) < 3, names
+    assert not (out / "report.html").exists() and "hil report" in stderr

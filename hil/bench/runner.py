@@ -145,6 +145,9 @@ class RunOutcome:
     out: Path
     metrics: dict[str, Any]
     result: LoopResult
+    #: The stop signal the run received (``"SIGTERM"``), at any moment of it, else ``None``: one
+    #: that came while it wrote its outputs was noted and nothing more (a suite ran on).
+    signal: str | None = None
 
 
 def estimator_setup(
@@ -550,7 +553,7 @@ def run_scenario(
         if claimed and not loop_ran:
             shutil.rmtree(out, ignore_errors=True)
         raise
-    return RunOutcome(out, metrics, result)
+    return RunOutcome(out, metrics, result, signals.received)
 
 
 @dataclass

@@ -96,6 +96,9 @@ class SignalGuard:
         self.requested: str | None = None
         #: The name of the first signal that arrived while deferred (not acted on), else ``None``.
         self.late: str | None = None
+        #: The name of the first signal that arrived at all, whatever was done with it: a signal
+        #: that cut the analysis short was raised and noted nowhere else (a suite ran on).
+        self.received: str | None = None
         #: Called when a signal is recorded: it cuts short what would delay the loop's stop
         #: (the clock's injected stall). It runs in the handler, so it takes no lock.
         self.on_request: Callable[[], None] | None = None
@@ -112,6 +115,7 @@ class SignalGuard:
 
     def handler(self, signum: int, frame: FrameType | None) -> None:
         name = signal.Signals(signum).name
+        self.received = self.received or name
         if self.deferred:
             self.late = self.late or name
             return

@@ -63,7 +63,7 @@ def run_case(scenario: Scenario, options: RunOptions) -> CaseResult:
         failed,
         time.perf_counter() - t0,
         outcome.out,
-        interrupted=outcome.result.reason.startswith("interrupted"),
+        interrupted=outcome.signal is not None or outcome.result.reason.startswith("interrupted"),
         metrics=outcome.metrics,
         description=scenario.description,
         classname=classname,

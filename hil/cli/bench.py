@@ -267,15 +267,21 @@ def suite(
     )
     results = []
     interrupted = False
-    # Signals between cases (and in a case's set-up) stop the suite here, cleanly.
+    # A signal in a case is the case's (its run stops safely) and then the suite's; one between
+    # cases is noted and stops the suite before the next (raised there, it lost the case that
+    # had just ended); one in a case's set-up ends that case without a run.
     try:
         with (
-            stop_on_signals(),
+            stop_on_signals() as between,
             click.progressbar(
                 parsed, label="suite", file=sys.stderr, item_show_func=lambda s: s.name if s else ""
             ) as bar,
         ):
+            between.poll()
             for scen in bar:
+                if between.requested:
+                    interrupted = True
+                    break
                 options = RunOptions(
                     controller=controller,
                     estimator=estimator,
@@ -287,7 +293,7 @@ def suite(
                     operator=operator,
                 )
                 results.append(run_case(scen, options))
-                if results[-1].interrupted:
+                if results[-1].interrupted or between.requested:
                     interrupted = True
                     break  # Ctrl-C or SIGTERM stops the suite, not only the case it hit
     except StopRunError:  # a signal outside a case's loop (a case stopped in set-up left no folder)
@@ -296,13 +302,16 @@ def suite(
         click.echo("interrupted before the first run started", err=True)
         sys.exit(1)
     junit_xml(results, folder / "junit.xml")
-    try:
-        from hil.data.files import write_atomic
-        from hil.data.reports import render
+    if interrupted:  # a stop is quick: the report (seconds a case) is hil report's to write
+        click.echo(f"report: not written, the suite was stopped (hil report {folder})", err=True)
+    else:
+        try:
+            from hil.data.files import write_atomic
+            from hil.data.reports import render
 
-        write_atomic(folder / "report.html", render(folder))
-    except ConfigError as exc:  # the JUnit file and the run folders stand without it
-        click.echo(f"report: {exc}", err=True)
+            write_atomic(folder / "report.html", render(folder))
+        except ConfigError as exc:  # the JUnit file and the run folders stand without it
+            click.echo(f"report: {exc}", err=True)
     width = max(len(r.scenario) for r in results)
     for r in results:
         detail = r.error or "; ".join(r.failed)
