@@ -7,15 +7,18 @@ Registered under the ``pytest11`` entry point, so an installed ``hil`` is a pyte
   item; ``--hil-scenarios`` collects every scenario file under the paths given, and
   ``--hil-suite`` the packaged scenarios. An item runs its scenario on the bench
   (``--hil-bench``, ``--hil-drive``, ``--hil-controller``, ...) into a folder of pytest's
-  temporary directory, passes unless a measurement fails (MARGINAL passes), and records the
-  verdict, the requirement IDs, the DUT serial and every measurement with ``record_property``
-  (``--junitxml`` writes them as ``<properties>``).
+  temporary directory (``--hil-keep DIR``: in ``DIR``, kept), passes unless a measurement
+  fails, and records the verdict, the requirement IDs, the DUT serial and every measurement
+  with ``record_property`` (``--junitxml`` writes them as ``<properties>``). A MARGINAL run
+  passes as ``MARGINAL`` on the terminal (``-v``) and in the ``verdict`` property, or fails
+  with ``--hil-marginal=fail``; a bad scenario is one line with its file's name.
 - **Fixtures.** ``hil_bench`` (the bench, once a session) and ``hil_run(scenario,
   **overrides)``, which runs a scenario (a packaged name or a path) with run options
   (``controller``, ``estimator``, ``drive``, ``bus``, ``realtime``) and overrides of its tables
   or keys (``duration=2.0``, ``limits={"supply_voltage": 48.0}``, ``criteria={...}``) and
   returns a :class:`HilResult`: measurements, metrics, trace and verdict.
-- **Markers.** Every scenario item is marked ``hil`` and ``hil_<drive>`` (``hil_sim``,
+- **Markers.** Every scenario item, and every test that uses ``hil_run``, is marked ``hil``;
+  a scenario item also ``hil_<drive>`` (``hil_sim``,
   ``hil_cia402``, ...), and ``realtime`` where it runs on the wall clock; ``@pytest.mark.hil(
   drive=..., controller=..., ...)`` on a test sets ``hil_run``'s defaults (and marks it
   ``realtime`` where that runs on the wall clock). ``-k`` and ``-m`` select as usual; a rerun
@@ -59,6 +62,18 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="hil: collect every scenario .toml under the paths given.",
     )
     group.addoption("--hil-suite", action="store_true", help="hil: collect the packaged scenarios.")
+    group.addoption(
+        "--hil-keep",
+        default=None,
+        metavar="DIR",
+        help="hil: write the run folders under DIR and keep them (default: pytest's temporary folder).",
+    )
+    group.addoption(
+        "--hil-marginal",
+        choices=("pass", "fail"),
+        default="pass",
+        help="hil: a MARGINAL run passes, shown as MARGINAL (default), or fails.",
+    )
     parser.addini(
         "hil_scenario_files", "hil: glob patterns of scenario files to collect", default=DEFAULT_FILES
     )
@@ -149,10 +164,12 @@ class ScenarioItem(pytest.Item):
             )
 
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException], style: Any = None) -> str:
-        from hil.config import ConfigError
+        from hil.cli.options import is_bad_input
 
-        if isinstance(excinfo.value, ScenarioFailedError | ConfigError):
+        if isinstance(excinfo.value, ScenarioFailedError):
             return str(excinfo.value)
+        if is_bad_input(excinfo.value):  # (a bad map, a design that fails: one line, its file)
+            return f"{self.path}: {excinfo.value}"
         return str(super().repr_failure(excinfo))
 
     def reportinfo(self) -> tuple[Path, int, str]:
@@ -168,7 +185,7 @@ def _drive_is_realtime(drive: str) -> bool:
         return False  # an unknown drive: the run says so
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(repr=False)
 class HilResult:
     """What ``hil_run`` returns.
 
@@ -204,6 +221,19 @@ class HilResult:
         from hil.data.measurements import describe
 
         return [describe(m) for m in self.measurements.values() if not m["passed"]]
+
+    @property
+    def marginal(self) -> list[str]:
+        """Each marginal measurement as one line."""
+        from hil.data.measurements import MARGINAL, describe
+
+        return [describe(m) for m in self.measurements.values() if m["outcome"] == MARGINAL]
+
+    def __repr__(self) -> str:
+        """One line (an assertion on a result shows it: the metrics and the trace were 771
+        characters of a JUnit failure)."""
+        failed = f", failed: {'; '.join(self.failures)}" if self.failures else ""
+        return f"<HilResult {self.verdict} {self.folder}{failed}>"
 
 
 _BENCHES: dict[str | None, Any] = {}
@@ -241,15 +271,15 @@ def _run(
     from hil.bench.runner import RunOptions, run_scenario
     from hil.cli.options import with_dut
     from hil.config import load_toml, parse_scenario, resolve_scenario
+    from hil.control import check_design
     from hil.data.report import read_run
 
     path = resolve_scenario(scenario)
     bench = _bench(config)
     scen = parse_scenario(_merge(load_toml(path), overrides), path, bench)
     scen = with_dut(scen, config.getoption("hil_dut_serial"), None)
-    # pytest's own temporary directory (kept for the last few sessions); a rerun gets a new one.
-    factory: pytest.TempPathFactory = config._tmp_path_factory  # type: ignore[attr-defined]
-    folder = factory.mktemp(f"hil-{scen.name}", numbered=True) / "run"
+    check_design(scen.bench)  # (as hil run does: a design that fails is bad input, before any run)
+    folder = _run_folder(config, node, scen.name)
     run_options = RunOptions(
         out=folder,
         bench_file=bench.source,
@@ -260,7 +290,51 @@ def _run(
     run = read_run(outcome.out)
     measured = {m["name"]: m for m in outcome.metrics.get("measurements", [])}
     _record(node, outcome.metrics, outcome.out)
-    return HilResult(outcome.out, outcome.metrics, measured, run.trace)
+    result = HilResult(outcome.out, outcome.metrics, measured, run.trace)
+    node.stash.setdefault(_VERDICTS, []).append(result)
+    return result
+
+
+#: The runs of a test, for its report (MARGINAL on the terminal, ``--hil-marginal=fail``).
+_VERDICTS = pytest.StashKey[list[HilResult]]()
+
+
+def _run_folder(config: pytest.Config, node: pytest.Item, scenario: str) -> Path:
+    """A new run folder: under ``--hil-keep DIR`` (``DIR/<test>/<scenario>-N``, kept), else in
+    pytest's own temporary directory (kept for the last few sessions); a rerun gets a new one."""
+    keep = config.getoption("hil_keep")
+    if keep is None:
+        factory: pytest.TempPathFactory = config._tmp_path_factory  # type: ignore[attr-defined]
+        return factory.mktemp(f"hil-{scenario}", numbered=True) / "run"
+    import re
+
+    base = Path(keep).expanduser().resolve() / re.sub(r"[^\w.\-\[\]]+", "_", node.name)
+    n = 0
+    while (base / f"{scenario}-{n}").exists():
+        n += 1
+    return base / f"{scenario}-{n}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    """A test whose runs were MARGINAL: failed with ``--hil-marginal=fail``."""
+    outcome = yield
+    report: pytest.TestReport = outcome.get_result()  # type: ignore[attr-defined]
+    runs = item.stash.get(_VERDICTS, [])
+    marginal = [line for r in runs if r.verdict == "MARGINAL" for line in r.marginal]
+    if report.when == "call" and report.passed and marginal:
+        if item.config.getoption("hil_marginal") == "fail":
+            report.outcome = "failed"
+            report.longrepr = "MARGINAL (--hil-marginal=fail):\n" + "\n".join(marginal)
+        else:
+            report.user_properties.append(("hil_outcome", "MARGINAL"))
+
+
+def pytest_report_teststatus(report: pytest.TestReport, config: pytest.Config) -> tuple[str, str, str] | None:
+    """A passed test whose runs were MARGINAL says so: ``M`` and ``MARGINAL``."""
+    if report.when == "call" and report.passed and ("hil_outcome", "MARGINAL") in report.user_properties:
+        return "marginal", "M", "MARGINAL"
+    return None
 
 
 def _record(node: pytest.Item, metrics: dict[str, Any], folder: Path) -> None:
@@ -302,6 +376,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """A test marked ``@pytest.mark.hil(drive=..., realtime=...)`` that runs on the wall clock
     is ``realtime`` too (so that ``-m "not realtime"`` leaves it out)."""
     for item in items:
+        if "hil_run" in getattr(item, "fixturenames", ()) and item.get_closest_marker("hil") is None:
+            item.add_marker("hil")  # (pytest -m hil selects the README's own example)
         marker = item.get_closest_marker("hil")
         if marker is not None and not isinstance(item, ScenarioItem):
             drive = marker.kwargs.get("drive", "sim")

@@ -83,3 +83,68 @@ def test_a_bad_scenario_file_is_one_line(pytester):
     result.assert_outcomes(failed=1)
     result.stdout.fnmatch_lines(["*criteria.final_eror_max: unknown key; did you mean 'final_error_max'?*"])
     assert "Traceback" not in result.stdout.str()
+
+
+#: The move with a marginal band on its final error that it lands in (PASS with a margin of 1 mm,
+#: MARGINAL above 1 um).
+MARGINAL_MOVE = MOVE.replace("limit = 1e-3", "limit = 1e-3, marginal_high = 1e-6")
+MARGINAL_TEST = """
+def test_a_marginal_move(hil_run):
+    run = hil_run("scenario_marginal.toml")
+    assert run.verdict == "MARGINAL" and run.passed
+
+def test_a_failing_move_says_only_what_failed(hil_run):
+    run = hil_run("scenario_marginal.toml", criteria={"final_error_max": 1e-9})
+    assert run.passed, run.failures
+"""
+
+
+@pytest.fixture
+def marginal(pytester: pytest.Pytester) -> pytest.Pytester:
+    pytester.makefile(".toml", scenario_marginal=MARGINAL_MOVE)
+    pytester.makepyfile(test_marginal=MARGINAL_TEST)
+    return pytester
+
+
+def test_marginal_shows_on_the_terminal_and_in_junit_and_fails_when_asked(marginal):
+    """MARGINAL and its band everywhere a verdict is: the terminal (``-v``), the JUnit property;
+    ``--hil-marginal=fail`` fails a MARGINAL item; a failure prints its lines, not the result."""
+    result = marginal.runpytest_subprocess("-p", "no:cacheprovider", "-v", "--junitxml=j.xml", "-m", "hil")
+    result.stdout.fnmatch_lines(["*scenario_marginal*MARGINAL*", "*test_a_marginal_move MARGINAL*"])
+    outcomes = result.parseoutcomes()
+    assert outcomes.get("failed") == 1 and outcomes.get("marginal") == 2, outcomes  # (-m hil: both tests)
+    props = properties(marginal.path / "j.xml")
+    final = props["scenario_marginal"]["measurement:final error at t_f"]
+    assert "(MARGINAL; limit <= 0.001 m, marginal above 1e-06 m)" in final, final
+    failure = (
+        ET.parse(marginal.path / "j.xml")
+        .getroot()
+        .find(".//testcase[@name='test_a_failing_move_says_only_what_failed']/failure")
+    )
+    assert failure is not None and len(failure.get("message", "")) < 400, failure.get("message")
+    assert "trace" not in failure.get("message", "") and "<HilResult FAIL" in failure.get("message", "")
+    strict = marginal.runpytest_subprocess(
+        "-p", "no:cacheprovider", "--hil-marginal=fail", "-k", "a_marginal_move or scenario_marginal"
+    )
+    strict.assert_outcomes(failed=2)
+    strict.stdout.fnmatch_lines(["*MARGINAL (--hil-marginal=fail)*"])
+
+
+def test_run_folders_are_kept_where_asked(marginal, tmp_path):
+    keep = tmp_path / "evidence"
+    result = marginal.runpytest_subprocess(
+        "-p", "no:cacheprovider", f"--hil-keep={keep}", "-k", "a_marginal_move"
+    )
+    assert result.parseoutcomes() == {"marginal": 1, "deselected": 2}  # (a MARGINAL pass)
+    assert (keep / "test_a_marginal_move" / "scenario_marginal-0" / "metrics.json").is_file()
+
+
+def test_a_scenario_whose_design_fails_is_one_line_with_its_file(pytester):
+    """A controller design that fails (an indefinite Q) in a scenario item: one line naming the
+    file, not a 1,019-line traceback."""
+    bad = MOVE + '\n[controller]\nQ = [0, -1.0, "R"]\n'
+    pytester.makefile(".toml", scenario_design=bad)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider")
+    result.assert_outcomes(failed=1)
+    assert "Traceback" not in result.stdout.str()
+    result.stdout.fnmatch_lines(["*scenario_design.toml: *"])

@@ -88,6 +88,8 @@ def test_weights_checks_flag_the_printed_S_and_reject_bad_R():
     assert check_weights(Q, R, S) == []
     with pytest.raises(DesignError, match="positive definite"):
         check_weights(Q, np.array([[0.0]]), S)
+    with pytest.raises(DesignError, match="Q is indefinite"):  # (it warned, and ran)
+        check_weights(np.diag([0.0, -1.0, 9.75]), R, S)
     with pytest.raises(DesignError, match="positive definite"):
         check_weights(Q, np.array([[-1.0]]), S)
 

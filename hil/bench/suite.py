@@ -11,7 +11,7 @@ from typing import Any
 
 from hil.bench.runner import DEFAULT_CONTROLLER, RunOptions, run_scenario
 from hil.config import Scenario
-from hil.data.measurements import describe
+from hil.data.measurements import describe, limits_text
 
 
 @dataclass
@@ -106,7 +106,7 @@ def run_properties(m: dict[str, Any], verdict: str, description: str) -> list[tu
         value = x["value"]
         shown = f"{value:.6g}" if isinstance(value, float) else str(value)
         unit = f" {x['unit']}" if x.get("unit") else ""
-        props.append((f"measurement:{x['name']}", f"{shown}{unit} ({x['outcome']}; limit {x['limit']})"))
+        props.append((f"measurement:{x['name']}", f"{shown}{unit} ({x['outcome']}; limit {limits_text(x)})"))
     return props
 
 

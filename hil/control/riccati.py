@@ -50,13 +50,19 @@ def check_controllable(A: np.ndarray, B: np.ndarray) -> None:
 
 
 def check_weights(Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None) -> list[str]:
-    """Check the weights of cost (7); raise on a non-positive-definite R.
+    """Check the weights of cost (7); raise on a non-positive-definite R or an indefinite Q.
 
     Returns
     -------
     list of str
-        Warnings (an indefinite ``Q`` or ``S`` is allowed but stated: the paper's printed ``S``
-        is indefinite).
+        Warnings (an indefinite ``S`` is allowed but stated: the paper's printed ``S`` is
+        indefinite, and ``paper-printed-weights`` shows what it does).
+
+    Raises
+    ------
+    DesignError
+        ``R`` not positive definite, or ``Q`` indefinite (a running cost that rewards an error
+        has no paper behind it: ``Q = diag(0, beta, R)`` there).
     """
     if not np.allclose(R, R.T) or np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0.0:
         raise DesignError("R must be symmetric positive definite")
@@ -65,6 +71,11 @@ def check_weights(Q: np.ndarray, R: np.ndarray, S: np.ndarray | None = None) -> 
         if W is None:
             continue
         eig = np.linalg.eigvalsh(0.5 * (W + W.T))
+        if name == "Q" and eig.min() < -1e-12 * max(1.0, abs(eig).max()):
+            raise DesignError(
+                f"Q is indefinite (eigenvalues {np.array2string(eig, precision=3)}): the running cost "
+                "would reward an error; Q must be positive semidefinite"
+            )
         if eig.min() < -1e-12 * max(1.0, abs(eig).max()):
             warnings.append(
                 f"{name} is indefinite (eigenvalues {np.array2string(eig, precision=3)}): "

@@ -146,8 +146,28 @@ def verdict(measurements: list[dict[str, Any]]) -> str:
     return FAIL if FAIL in outcomes else MARGINAL if MARGINAL in outcomes else PASS
 
 
+def marginal_text(m: dict[str, Any]) -> str:
+    """A measurement's marginal band in words (``"marginal above 5 A"``, ``"marginal outside
+    [0.049, 0.051] m"``), or ``""`` where it has none."""
+    lo, hi = m.get("marginal_low"), m.get("marginal_high")
+    unit = f" {m['unit']}" if m.get("unit") else ""
+    if lo is not None and hi is not None:
+        return f"marginal outside [{lo:.6g}, {hi:.6g}]{unit}"
+    if hi is not None:
+        return f"marginal above {hi:.6g}{unit}"
+    if lo is not None:
+        return f"marginal below {lo:.6g}{unit}"
+    return ""
+
+
+def limits_text(m: dict[str, Any]) -> str:
+    """The limit and the marginal band of a measurement, in words: ``<= 6 A, marginal above 5 A``."""
+    band = marginal_text(m)
+    return f"{m['limit']}, {band}" if band else str(m["limit"])
+
+
 def describe(m: dict[str, Any]) -> str:
-    """A measurement as one line: ``name: value unit (limit L; where)``."""
+    """A measurement as one line: ``name: value unit (limit L, marginal M; where)``."""
     value = m["value"]
     if isinstance(value, float):
         shown = f"{value:.4g}" + (f" {m['unit']}" if m["unit"] else "")
@@ -155,4 +175,4 @@ def describe(m: dict[str, Any]) -> str:
         shown = str(value)
     extra = f"; {m['detail']}" if m.get("detail") and m["outcome"] != PASS else ""
     reqs = f" [{', '.join(m['requirements'])}]" if m.get("requirements") else ""
-    return f"{m['name']}: {shown} (limit {m['limit']}{extra}){reqs}"
+    return f"{m['name']}: {shown} (limit {limits_text(m)}{extra}){reqs}"

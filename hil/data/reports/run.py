@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from hil.data.measurements import marginal_text
 from hil.data.reports import (
     REPORTS,
     ReportKind,
@@ -32,8 +33,7 @@ def measurement_rows(metrics: dict[str, Any]) -> tuple[list[list[Any]], list[str
     is not a number has its expected value in the ``low`` column."""
     rows, classes = [], []
     for m in metrics.get("measurements", []):
-        lo, hi = m.get("marginal_low"), m.get("marginal_high")
-        band = "-" if lo is None and hi is None else f"[{_edge(lo, '-inf')}, {_edge(hi, 'inf')}]"
+        band = marginal_text(m).removeprefix("marginal ") or "-"
         value = m["value"]
         at = f"at {m['at_s']:.4g} s" if m.get("at_s") is not None else ""
         where = " ".join(x for x in (at, m.get("detail") or "") if x)
@@ -55,10 +55,6 @@ def measurement_rows(metrics: dict[str, Any]) -> tuple[list[list[Any]], list[str
         )
         classes.append(m["outcome"])
     return rows, classes
-
-
-def _edge(value: float | None, none: str) -> str:
-    return none if value is None else f"{value:.6g}"
 
 
 def run_sections(folder: Path, metrics: dict[str, Any], level: int = 2, dpi: int = 90) -> str:
