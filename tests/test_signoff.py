@@ -498,3 +498,53 @@ def test_the_cost_of_a_run_with_skipped_periods_counts_their_time_and_stays_abov
     m = run_scenario(scenario, RunOptions(out=tmp_path / "run", record=False)).metrics
     assert m["loop"]["skipped_periods"] > 1000
     assert m["cost_j"] >= m["optimal_cost_j"], (m["cost_j"], m["optimal_cost_j"])
+
+
+STATION_WITH_PROBE = """
+[station]
+name = "bench-3"{policy}
+[[station.instruments]]
+name = "current probe"
+model = "TCP0030A"
+serial = "C012345"
+calibration_due = {due}
+"""
+
+
+def test_an_expired_calibration_marks_the_run_or_refuses_it(tmp_path):
+    """Due 2026-01-31, run later: MARGINAL (it was accepted without a word), its date in the
+    JUnit record; with ``expired_calibration = "refuse"`` one line, exit 2, no run."""
+    import datetime
+
+    from hil.bench.suite import run_properties
+    from hil.data.criteria import calibrations
+
+    bench_file = tmp_path / "bench.toml"
+    bench_file.write_text(STATION_WITH_PROBE.format(policy="", due="2026-01-31"))
+    r = run_hil("run", "paper-tf2", "--bench", str(bench_file), "--out", "run", "--no-record", cwd=tmp_path)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    today = datetime.datetime.now(datetime.UTC).date()
+    expired = today > datetime.date(2026, 1, 31)
+    check = next(x for x in m["measurements"] if x["name"] == "calibration of current probe")
+    assert check["value"] == (datetime.date(2026, 1, 31) - today).days
+    assert check["outcome"] == (MARGINAL if expired else PASS) and r.returncode == 0
+    props = dict(run_properties(m, m["verdict"], ""))
+    assert props["instrument:current probe"] == "TCP0030A C012345 calibration due 2026-01-31"
+    bench_file.write_text(
+        STATION_WITH_PROBE.format(policy='\nexpired_calibration = "refuse"', due="2026-01-31")
+    )
+    refused = run_hil("run", "paper-tf2", "--bench", str(bench_file), "--out", "r2", cwd=tmp_path)
+    if expired:
+        one_line_exit_2(refused, "calibration due 2026-01-31")
+        assert not (tmp_path / "r2").exists()
+    scenario = parse_scenario(
+        load_toml(ROOT / "scenarios" / "paper-tf2.toml"), tmp_path / "s.toml", load_bench(bench_file)
+    )
+    (late,) = calibrations(scenario, today=datetime.date(2026, 2, 1))
+    assert late.outcome == MARGINAL and late.value == -1.0
+
+
+def test_a_calibration_date_that_is_no_date_is_refused(tmp_path):
+    bench_file = tmp_path / "bench.toml"
+    bench_file.write_text(STATION_WITH_PROBE.format(policy="", due='"soon"'))
+    one_line_exit_2(run_hil("run", "paper-tf2", "--bench", str(bench_file), cwd=tmp_path), "not a date")

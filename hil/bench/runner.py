@@ -54,7 +54,7 @@ from hil.control.controllers.friction_lqr import FrictionLQR
 from hil.control.feasibility import NominalLoop
 from hil.control.optimum import optimal_move
 from hil.data.assessments import RunView, evaluate_assessments
-from hil.data.criteria import evaluate_criteria
+from hil.data.criteria import evaluate_criteria, refuse_expired
 from hil.data.files import check_free_space, claim_file, write_json, write_text
 from hil.data.measurements import FAIL, verdict
 from hil.data.metrics import compute_metrics
@@ -450,6 +450,7 @@ def run_scenario(
     """
     bench = scenario.bench
     options = with_controller(options, scenario)
+    refuse_expired(scenario)
     if options.connect is not None:
         check_viewer_url(options.connect)
     if options.rrd is not None:

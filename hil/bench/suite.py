@@ -94,8 +94,12 @@ def run_properties(m: dict[str, Any], verdict: str, description: str) -> list[tu
     if station.get("name"):
         props.append(("station", station["name"]))
     for inst in station.get("instruments", []):
+        due = f"calibration due {inst['calibration_due']}" if inst.get("calibration_due") else ""
         props.append(
-            (f"instrument:{inst['name']}", " ".join(v for v in (inst.get("model"), inst.get("serial")) if v))
+            (
+                f"instrument:{inst['name']}",
+                " ".join(v for v in (inst.get("model"), inst.get("serial"), due) if v),
+            )
         )
     if (prov.get("operator") or {}).get("name"):
         props.append(("operator", prov["operator"]["name"]))

@@ -55,9 +55,11 @@ def load_checked(bench_file: Path | None, names: list[str]) -> tuple[Bench, list
     scenarios = [load_scenario(name, bench) for name in names]
     # (the files first: a bad one is refused before the design's imports, scipy's linalg)
     from hil.control import check_design
+    from hil.data.criteria import refuse_expired
 
     warnings = check_design(bench)
     for scen in scenarios:
+        refuse_expired(scen)
         if scen.bench is not bench:
             warnings = check_design(scen.bench)
     return bench, scenarios, warnings

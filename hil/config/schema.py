@@ -9,13 +9,14 @@ bench: the layers above receive these objects, never dicts.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, PlainValidator, ValidationInfo
+from pydantic import BeforeValidator, Field, PlainValidator, ValidationInfo
 
 from drivers.can_config import CanConfig
 from drivers.cia402_config import Cia402Config
@@ -299,6 +300,11 @@ class SafetyConfig:
 Text = Annotated[str, Field(strict=True, max_length=200)]
 
 
+def _iso_date(value: Any) -> Any:
+    """A TOML date as its ``YYYY-MM-DD`` text (a datetime is refused by the text type)."""
+    return value.isoformat() if type(value) is datetime.date else value
+
+
 @dataclass(frozen=True, slots=True)
 class DutConfig:
     """``[dut]``: the device under test, as every report and the JUnit properties name it.
@@ -324,14 +330,28 @@ class DutConfig:
 
 @dataclass(frozen=True, slots=True)
 class Instrument:
-    """One instrument of the station: what it is, its serial, when its calibration is due."""
+    """One instrument of the station: what it is, its serial, when its calibration is due
+    (a TOML date or ``"YYYY-MM-DD"``, kept as that text; ``""``: not stated)."""
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
     name: Annotated[str, Field(strict=True, min_length=1, max_length=200)]
     model: Text = ""
     serial: Text = ""
-    calibration_due: Text = ""
+    calibration_due: Annotated[str, BeforeValidator(_iso_date), Field(strict=True, max_length=200)] = ""
+
+    def __post_init__(self) -> None:
+        if self.calibration_due:
+            try:
+                datetime.date.fromisoformat(self.calibration_due)
+            except ValueError:
+                raise FieldError(
+                    "calibration_due", f"{self.calibration_due!r} is not a date (YYYY-MM-DD)"
+                ) from None
+
+    def expired_on(self, today: datetime.date) -> bool:
+        """Whether its calibration was due before ``today``."""
+        return bool(self.calibration_due) and datetime.date.fromisoformat(self.calibration_due) < today
 
 
 @dataclass(frozen=True, slots=True)
@@ -343,6 +363,8 @@ class StationConfig:
     name: Text = ""
     location: Text = ""
     instruments: tuple[Instrument, ...] = ()
+    #: An instrument past its calibration date: the run is MARGINAL, or refused before it starts.
+    expired_calibration: Literal["marginal", "refuse"] = "marginal"
 
 
 @dataclass(frozen=True, slots=True)

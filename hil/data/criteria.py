@@ -12,6 +12,7 @@ and a scenario that expects a fault is about the fault.
 
 from __future__ import annotations
 
+import datetime
 import math
 from typing import Any
 
@@ -138,6 +139,7 @@ def evaluate_criteria(
         if limit is not None:
             checks.append(_peak(name, values, unit, limit, key, rep.get(key, Reporting()), signal, t))
     checks += loop_health(scenario, result, len(t))
+    checks += calibrations(scenario)
     if c.no_overrun:
         checks.append(
             Measurement(
@@ -229,6 +231,52 @@ def evaluate_criteria(
             )
         )
     return checks
+
+
+def calibrations(scenario: Scenario, today: datetime.date | None = None) -> list[Measurement]:
+    """Each instrument of ``[station]`` with a calibration date, as the days left until it is
+    due (today, UTC): MARGINAL once past it (``[station] expired_calibration = "refuse"`` refuses
+    the run before it starts instead, :func:`refuse_expired`)."""
+    today = today or datetime.datetime.now(datetime.UTC).date()
+    out = []
+    for inst in scenario.bench.station.instruments:
+        if not inst.calibration_due:
+            continue
+        due = datetime.date.fromisoformat(inst.calibration_due)
+        out.append(
+            Measurement(
+                f"calibration of {inst.name}",
+                float((due - today).days),
+                "d",
+                reporting=Reporting(marginal_low=0.0),
+                source="[station] instruments",
+                detail=f"due {inst.calibration_due}" + (", expired" if due < today else ""),
+            )
+        )
+    return out
+
+
+def refuse_expired(scenario: Scenario, today: datetime.date | None = None) -> None:
+    """Refuse a run whose station keeps an instrument past its calibration date, where
+    ``[station] expired_calibration = "refuse"``.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the instrument and its date.
+    """
+    from hil.config import ConfigError
+
+    station = scenario.bench.station
+    today = today or datetime.datetime.now(datetime.UTC).date()
+    if station.expired_calibration != "refuse":
+        return
+    for inst in station.instruments:
+        if inst.expired_on(today):
+            raise ConfigError(
+                f"[station] instrument {inst.name!r}: calibration due {inst.calibration_due}, today is "
+                f'{today.isoformat()} (expired_calibration = "refuse")'
+            )
 
 
 def loop_health(scenario: Scenario, result: LoopResult, rows: int) -> list[Measurement]:
