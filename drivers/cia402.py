@@ -95,6 +95,7 @@ from drivers.can_protocol import (
 )
 from drivers.cia402_config import Cia402Config, eds_path
 from drivers.current_loop import DriveConfig
+from drivers.plant import Limits
 
 #: Modes of operation (6060): cyclic synchronous torque.
 CST = 10
@@ -106,6 +107,8 @@ EMCY_CLASSES = {0x2: Fault.OVERCURRENT, 0x3: Fault.UNDERVOLTAGE, 0x8: Fault.WATC
 RPDO_OBJECTS = (0x6040, 0x6071)
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6078)
 TPDO2_OBJECTS = (0x606C, 0x6077, 0x6061)
+#: The largest position 6064 (INTEGER32) holds, in counts.
+POSITION_COUNTS_MAX = 2**31 - 1
 #: The SDO answer a stop waits for at most (s): a drive that answers does so in milliseconds.
 STOP_SDO_TIMEOUT = 0.25
 #: Late TPDOs in a row after which a read takes the late answer waiting without waiting for its own.
@@ -958,11 +961,18 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
         yield DriveHandle(drive, plant)
 
 
-def _check(can_config: CanConfig, _limits: object, _drive: object, config: Cia402Config | None) -> None:
-    """Before a bus opens: the node ID, and the EDS read and checked (``ValueError``)."""
+def _check(can_config: CanConfig, limits: Limits, _drive: object, config: Cia402Config | None) -> None:
+    """Before a bus opens: the node ID, the stroke in 6064's 32 bits, and the EDS read and
+    checked (``ValueError``)."""
     config = config or Cia402Config()
     if can_config.node_id > 127:
         raise ValueError(f"[can] node_id {can_config.node_id}: a CANopen node ID is 1 to 127")
+    end = max(abs(limits.stroke_min), abs(limits.stroke_max))
+    if config.counts_per_metre * end > POSITION_COUNTS_MAX:
+        raise ValueError(
+            f"[cia402] counts_per_metre {config.counts_per_metre:g}: the stroke's end at {end:g} m is "
+            f"{config.counts_per_metre * end:.4g} counts, beyond 6064's 32 bits ({POSITION_COUNTS_MAX:,})"
+        )
     try:
         load_eds(eds_path(config.eds), can_config.node_id)
     except ValueError as exc:

@@ -20,6 +20,24 @@ from pydantic import Field
 FORBID_EXTRA: dict[str, Any] = {"extra": "forbid"}
 
 
+#: The longest text of a record (a serial, a name): what every file and report holds of it.
+TEXT_MAX = 200
+
+
+def text_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a record's text (a DUT serial, an operator, a station name), or
+    ``None``: longer than :data:`TEXT_MAX`, a control character (raw in a JUnit file, it no
+    longer parses), or bytes that were not UTF-8 (a lone surrogate from the command line)."""
+    if len(value) > TEXT_MAX:
+        return f"{len(value):,} characters, at most {TEXT_MAX}"
+    for c in value:
+        if 0xDC80 <= ord(c) <= 0xDCFF:
+            return "not UTF-8"
+        if ord(c) < 0x20 or 0x7F <= ord(c) < 0xA0:
+            return f"a control character ({ord(c):#04x})"
+    return None
+
+
 def quantity(
     unit: str,
     *,

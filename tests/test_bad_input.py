@@ -262,3 +262,67 @@ def test_a_signal_while_a_case_writes_its_outputs_stops_the_suite_at_once(tmp_pa
     names = [c.get("name") for c in ET.parse(out / "junit.xml").getroot().iter("testcase")]
     assert names and names[0] == "paper-tf2" and len(names) < 3, names
     assert not (out / "report.html").exists() and "hil report" in stderr
+
+
+TRIGGER_NO = """
+[[assessments]]
+kind = "trigger_response"
+trigger = { signal = "stale", above = 0.5 }
+response = { signal = "u", above = -0.01, below = 0.01 }
+within = 0.03
+require_trigger = "no"
+"""
+
+
+@pytest.mark.parametrize(
+    ("args", "files", "message"),
+    [
+        (["list", "bogus"], {}, "'bogus' is not one of"),
+        (["run", "move.toml", "--dut-serial", "SN\x1b[31m\x07"], {}, "a control character (0x1b)"),
+        (["run", "move.toml", "--dut-serial", "x" * 300], {}, "300 characters, at most 200"),
+        (["run", "move.toml", "--operator", b"op\xff"], {}, "not UTF-8"),
+        (
+            ["run", "move.toml", "--bench", "b.toml"],
+            {"b.toml": '[dut]\nserial = "SN\\u0007"\n'},
+            "control character",
+        ),
+        (
+            ["run", "move.toml", "--rrd", "/proc/x.rrd", "--out", "r"],
+            {},
+            "--rrd /proc/x.rrd: cannot write here",
+        ),
+        (
+            [
+                "run",
+                "move.toml",
+                "--drive",
+                "cia402",
+                "--bus",
+                "virtual:x",
+                "--bench",
+                "b.toml",
+                "--out",
+                "r",
+            ],
+            {"b.toml": "[cia402]\ncounts_per_metre = 2e10\n"},
+            "beyond 6064's 32 bits",
+        ),
+        (["run", "trig.toml"], {"trig.toml": "MOVE" + TRIGGER_NO}, "require_trigger: must be true or false"),
+        (["run", "q.toml"], {"q.toml": 'MOVE\n[controller]\nQ = [0, -1.0, "R"]\n'}, "Q is indefinite"),
+    ],
+    ids=["list", "control-chars", "long-serial", "non-utf8", "bench-serial", "rrd", "counts", "trigger", "Q"],
+)
+def test_more_bad_input_is_one_line_exit_2_and_nothing_left(tmp_path, args, files, message):
+    from helpers import MOVE_SCENARIO
+
+    (tmp_path / "move.toml").write_text(MOVE_SCENARIO)
+    for name, text in files.items():
+        (tmp_path / name).write_text(text.replace("MOVE", MOVE_SCENARIO))
+    argv = [a if isinstance(a, bytes) else a.encode() for a in args]
+    r = subprocess.run(
+        [*(a.encode() for a in HIL), *argv], cwd=tmp_path, env=HIL_ENV, capture_output=True, timeout=120
+    )
+    stderr = r.stderr.decode(errors="replace")
+    assert r.returncode == 2, stderr
+    assert len(stderr.strip().splitlines()) == 1 and message in stderr and "Traceback" not in stderr, stderr
+    assert not (tmp_path / "r").exists()

@@ -129,6 +129,24 @@ class LazyGroup(click.Group):
             getattr(importlib.import_module(module), name)(args[1:])
         return super().resolve_command(ctx, args)
 
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        """click's ``main``, with a usage error as one line (click shows three to six: the
+        usage, a hint and the error), exit status 2 as click's."""
+        kwargs["standalone_mode"] = False
+        try:
+            returned = super().main(*args, **kwargs)
+        except click.UsageError as exc:
+            path = exc.ctx.command_path if exc.ctx is not None else "hil"
+            click.echo(f"error: {path}: {exc.format_message()} (see {path} --help)", err=True)
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            exc.show()
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("Aborted!", err=True)
+            sys.exit(1)
+        sys.exit(returned if isinstance(returned, int) else 0)
+
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted({*self.commands, *self.modules})
 
@@ -270,16 +288,36 @@ controller_option = registry_option(
 estimator_option = registry_option("estimator", "estimators.base:ESTIMATORS", "kf", "The estimator")
 
 
+class RecordText(click.ParamType):
+    """A record's text from the command line (:func:`drivers.units.text_problem`)."""
+
+    name = "text"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
+        from drivers.units import text_problem
+
+        text = str(value)
+        problem = text_problem(text)
+        if problem is not None:
+            self.fail(problem, param, ctx)
+        return text
+
+
 def record_options(func: F) -> F:
     """``--dut-serial``, ``--dut-firmware`` and ``--operator``: the records of who tested what."""
     func = click.option(
         "--operator",
+        type=RecordText(),
         default=None,
         metavar="NAME",
         help="Who runs the test (default: $HIL_OPERATOR, else the login name).",
     )(func)
-    func = click.option("--dut-firmware", default=None, metavar="VERSION", help="Over [dut] firmware.")(func)
-    return click.option("--dut-serial", default=None, metavar="SERIAL", help="Over [dut] serial.")(func)
+    func = click.option(
+        "--dut-firmware", type=RecordText(), default=None, metavar="VERSION", help="Over [dut] firmware."
+    )(func)
+    return click.option(
+        "--dut-serial", type=RecordText(), default=None, metavar="SERIAL", help="Over [dut] serial."
+    )(func)
 
 
 def with_dut(scenario: Scenario, serial: str | None, firmware: str | None) -> Scenario:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BeforeValidator, Field, PlainValidator, ValidationInfo
+from pydantic import AfterValidator, BeforeValidator, Field, PlainValidator, ValidationInfo
 
 from drivers.can_config import CanConfig
 from drivers.cia402_config import Cia402Config
@@ -24,7 +24,7 @@ from drivers.current_loop import DriveConfig
 from drivers.map_files import inline_map_table
 from drivers.plant import Limits, PlantParams
 from drivers.simulated import SensorConfig
-from drivers.units import FORBID_EXTRA, FieldError, count, quantity
+from drivers.units import FORBID_EXTRA, FieldError, count, quantity, text_problem
 from hil.config.assessments import Assessment, Reporting, RequirementId
 
 Real = Annotated[float, quantity("")]
@@ -297,7 +297,15 @@ class SafetyConfig:
             raise FieldError("retreat_position", 'is required with on_sensor_loss = "retreat"')
 
 
-Text = Annotated[str, Field(strict=True, max_length=200)]
+def _record_text(value: str) -> str:
+    problem = text_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
+#: A record's text (a serial, a name): at most 200 characters, no control character.
+Text = Annotated[str, Field(strict=True), AfterValidator(_record_text)]
 
 
 def _iso_date(value: Any) -> Any:
@@ -335,10 +343,12 @@ class Instrument:
 
     __pydantic_config__: ClassVar = FORBID_EXTRA
 
-    name: Annotated[str, Field(strict=True, min_length=1, max_length=200)]
+    name: Annotated[str, Field(strict=True, min_length=1), AfterValidator(_record_text)]
     model: Text = ""
     serial: Text = ""
-    calibration_due: Annotated[str, BeforeValidator(_iso_date), Field(strict=True, max_length=200)] = ""
+    calibration_due: Annotated[
+        str, BeforeValidator(_iso_date), Field(strict=True), AfterValidator(_record_text)
+    ] = ""
 
     def __post_init__(self) -> None:
         if self.calibration_due:

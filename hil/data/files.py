@@ -71,6 +71,17 @@ _OURS = {
 RUN_OWNED = (".rrd", ".dbc")
 
 
+def _check_writable(path: Path, option: str) -> None:
+    """A new file can be made at ``path`` (made and removed again: /proc or a read-only mount
+    has the folder, and refuses the file only when it is written, after the run)."""
+    try:
+        with path.open("xb"):
+            pass
+        path.unlink()
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot write here: {exc.strerror or exc}") from None
+
+
 def claim_file(path: Path, force: bool, option: str) -> Path:
     """Check that ``path`` may be written: a new file, or (with ``force``) one hil wrote that no
     run folder holds. The same rule as :func:`claim_folder`, for single files.
@@ -95,6 +106,7 @@ def claim_file(path: Path, force: bool, option: str) -> Path:
     if not path.parent.is_dir():
         raise ConfigError(f"{option} {path}: no folder {path.parent}")
     if not path.exists():
+        _check_writable(path, option)
         return path
     if not force:
         raise ConfigError(f"{option} {path}: already exists; give another name, or --force to replace it")

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from drivers.units import FORBID_EXTRA, FieldError, quantity
 from hil.config.assessments import ASSESSMENT_KINDS, Assessment, Reporting, RunShape, Window
@@ -53,7 +54,7 @@ class TriggerResponseParams:
     response: Condition
     within: Annotated[float, quantity("s", ge=0, le=1e4)]
     hold: Annotated[float, quantity("s", ge=0, le=1e4)] = 0.0
-    require_trigger: bool = True
+    require_trigger: Annotated[bool, Field(strict=True)] = True
 
 
 @ASSESSMENT_KINDS.register(
