@@ -326,3 +326,62 @@ def test_more_bad_input_is_one_line_exit_2_and_nothing_left(tmp_path, args, file
     assert r.returncode == 2, stderr
     assert len(stderr.strip().splitlines()) == 1 and message in stderr and "Traceback" not in stderr, stderr
     assert not (tmp_path / "r").exists()
+
+
+@pytest.fixture(scope="module")
+def a_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from helpers import MOVE_SCENARIO
+
+    folder = tmp_path_factory.mktemp("damaged")
+    (folder / "move.toml").write_text(MOVE_SCENARIO)
+    r = subprocess.run([*HIL, "run", "move.toml", "--out", "run", "--no-record"], cwd=folder, env=HIL_ENV,
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    return folder / "run"
+
+
+DAMAGES = {
+    "empty": ("metrics.json", lambda m: {}, "scenario: field required"),
+    "measurements-5": ("metrics.json", lambda m: {**m, "measurements": 5}, "measurements: input should be"),
+    "at-soon": (
+        "metrics.json",
+        lambda m: {**m, "measurements": [{**m["measurements"][0], "at_s": "soon"}]},
+        "measurements.0.at_s",
+    ),
+    "surrogate": ("metrics.json", lambda m: {**m, "scenario": "\ud800"}, "not valid unicode"),
+    "no-controller": (
+        "metrics.json",
+        lambda m: {k: v for k, v in m.items() if k != "controller"},
+        "controller",
+    ),
+    "trace-without-x": ("trace.csv", "x\n1\n", "no column t, x_meas, u, target"),
+    "header-only": ("trace.csv", None, "trace.csv: no rows"),
+    "no-provenance": ("provenance.json", "", "no provenance.json"),
+}
+
+
+@pytest.mark.parametrize("command", ["report", "compare"])
+@pytest.mark.parametrize("damage", list(DAMAGES))
+def test_a_damaged_run_folder_is_one_line_naming_the_file(tmp_path, a_run, damage, command):
+    """report and compare of a run folder whose metrics.json, trace.csv or provenance.json is
+    damaged: one line and exit 2 (a KeyError, TypeError or matplotlib traceback, or a report of
+    a header-only trace, before)."""
+    import shutil
+
+    name, change, message = DAMAGES[damage]
+    if command == "compare" and name == "provenance.json":
+        pytest.skip("compare reads no provenance")
+    folder = tmp_path / "d"
+    shutil.copytree(a_run, folder)
+    path = folder / name
+    if name == "metrics.json":
+        path.write_text(json.dumps(change(json.loads(path.read_text()))))
+    elif name == "provenance.json":
+        path.unlink()
+    else:
+        path.write_text(change if change is not None else (a_run / name).read_text().splitlines()[0] + "\n")
+    args = ["report", str(folder)] if command == "report" else ["compare", str(folder), str(a_run)]
+    r = subprocess.run([*HIL, *args], cwd=tmp_path, env=HIL_ENV, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr, lines

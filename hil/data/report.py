@@ -54,6 +54,13 @@ class Run:
         return f"{self.folder.name} ({m['controller']} + {m['estimator']}, {m['drive']})"
 
 
+def check_run_metrics(metrics: Any, path: Path) -> dict[str, Any]:
+    """:func:`hil.data.run_metrics.check_run_metrics` (pydantic imported only here)."""
+    from hil.data.run_metrics import check_run_metrics as check
+
+    return check(metrics, path)
+
+
 def read_run(folder: Path) -> Run:
     """A run folder's ``trace.csv`` and ``metrics.json``.
 
@@ -73,7 +80,14 @@ def read_run(folder: Path) -> Run:
         metrics = json.loads((folder / "metrics.json").read_text())
     except ValueError as exc:
         raise ConfigError(f"{folder / 'metrics.json'}: not valid JSON: {exc}") from None
-    return Run(folder, read_trace_csv(folder / "trace.csv"), metrics)
+    metrics = check_run_metrics(metrics, folder / "metrics.json")
+    trace = read_trace_csv(folder / "trace.csv")
+    missing = [c for c in ("t", "x_meas", "u", "target") if c not in trace]
+    if missing:
+        raise ConfigError(f"{folder / 'trace.csv'}: no column {', '.join(missing)}: not a trace hil wrote")
+    if not len(trace["t"]):
+        raise ConfigError(f"{folder / 'trace.csv'}: no rows")
+    return Run(folder, trace, metrics)
 
 
 def value_of(metrics: dict[str, Any], path: tuple[str, ...]) -> Any:

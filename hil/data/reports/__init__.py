@@ -202,4 +202,8 @@ def read_json(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: not an object")
+    if path.name == "metrics.json" and (path.parent / "trace.csv").exists():  # (a run's)
+        from hil.data.run_metrics import check_run_metrics
+
+        return check_run_metrics(data, path)
     return data

@@ -119,7 +119,7 @@ class RunReport(ReportKind):
     @classmethod
     def render(cls, folder: Path) -> str:
         metrics = read_json(folder / "metrics.json")
-        prov = read_json(folder / "provenance.json") if (folder / "provenance.json").is_file() else {}
+        prov = read_json(folder / "provenance.json")  # (every run writes one: its absence is damage)
         inputs = "".join(
             f"<details><summary>{esc(n)}</summary><pre>{esc((folder / n).read_text())}</pre></details>"
             for n in ("scenario.resolved.toml", "bench.resolved.toml")
