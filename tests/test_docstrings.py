@@ -71,3 +71,21 @@ def test_parameters_sections_match_the_signature(name: str, obj: object) -> None
     # "name : description." is a description where the type should be.
     untyped = [n for n, kind in documented if not kind or kind.endswith(".")]
     assert untyped == [], f"{name}: no type slot for {untyped}"
+
+
+def test_no_table_cell_of_the_docs_splits_at_a_pipe_in_its_code():
+    """A ``|`` in a code span of a Markdown table row ends the cell (GFM): the baseline row of
+    signoff.md lost its end in the built HTML, and ``sphinx-build -W`` said nothing. Inside a
+    table a pipe in code is written ``\\|``."""
+    import re
+
+    from helpers import ROOT
+
+    bad = []
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        for n, line in enumerate(page.read_text().splitlines(), 1):
+            if line.startswith("|"):
+                for span in re.findall(r"`[^`]*`", line):
+                    if re.search(r"(?<!\\)\|", span):
+                        bad.append(f"{page.name}:{n}: {span}")
+    assert not bad, bad
