@@ -355,7 +355,7 @@ DAMAGES = {
         "controller",
     ),
     "trace-without-x": ("trace.csv", "x\n1\n", "no column t, x_meas, u, target"),
-    "header-only": ("trace.csv", None, "trace.csv: no rows"),
+    "header-only": ("trace.csv", None, "trace.csv has no rows"),
     "no-provenance": ("provenance.json", "", "no provenance.json"),
 }
 

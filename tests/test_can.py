@@ -199,6 +199,7 @@ def test_a_status_read_again_is_the_same_sample_with_the_same_time():
     with emulated_drive() as (drive, stop_emulator):
         fresh = drive.read()
         stop_emulator()  # the drive goes silent: every read from now on repeats its last status
+        time.sleep(0.02)  # (a status on its way as the drive stopped is taken in first)
         last = drive.read()
         repeats = []
         for _ in range(5):

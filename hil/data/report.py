@@ -86,7 +86,7 @@ def read_run(folder: Path) -> Run:
     if missing:
         raise ConfigError(f"{folder / 'trace.csv'}: no column {', '.join(missing)}: not a trace hil wrote")
     if not len(trace["t"]):
-        raise ConfigError(f"{folder / 'trace.csv'}: no rows")
+        raise ConfigError(f"{folder / 'trace.csv'} has no rows")
     return Run(folder, trace, metrics)
 
 
