@@ -398,12 +398,15 @@ class DriveKind:
         ``check(can, limits, drive, cia402)``: what the backend refuses of the bench's tables
         before a bus opens (a map too narrow for the limits, an EDS it cannot read); raises
         ``ValueError`` (one line).
+    knows_truth : bool
+        Its runs record the true state (``x``, ``v``, ``i``): a simulation.
     """
 
     start: Callable[[DriveSetup], AbstractContextManager[DriveHandle]]
     realtime: bool = False
     uses_bus: bool = False
     check: Callable[[CanConfig, Limits, DriveConfig | None, Cia402Config | None], None] | None = None
+    knows_truth: bool = False
 
 
 #: Drive backends by ``--drive`` name, found in the modules of ``drivers``; the built-in ones'

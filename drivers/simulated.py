@@ -262,5 +262,5 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
 
 
 DRIVES.register("sim", "the simulated actuator: the paper's model integrated between commands")(
-    DriveKind(_start)
+    DriveKind(_start, knows_truth=True)
 )

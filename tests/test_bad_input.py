@@ -309,8 +309,33 @@ require_trigger = "no"
         ),
         (["run", "trig.toml"], {"trig.toml": "MOVE" + TRIGGER_NO}, "require_trigger: must be true or false"),
         (["run", "q.toml"], {"q.toml": 'MOVE\n[controller]\nQ = [0, -1.0, "R"]\n'}, "Q is indefinite"),
+        (
+            ["run", "w.toml"],
+            {
+                "w.toml": 'MOVE\n[[assessments]]\nkind = "bounds"\nsignal = "position"\nhigh = 1.0\n'
+                "t_start = 1.0002\nt_end = 1.0007\n"
+            },
+            "holds no period",
+        ),
+        (
+            ["run", "x.toml", "--drive", "can", "--bus", "virtual:bx", "--out", "r"],
+            {"x.toml": 'MOVE\n[[assessments]]\nkind = "bounds"\nsignal = "x"\nhigh = 1.0\n'},
+            "x is the true state",
+        ),
     ],
-    ids=["list", "control-chars", "long-serial", "non-utf8", "bench-serial", "rrd", "counts", "trigger", "Q"],
+    ids=[
+        "list",
+        "control-chars",
+        "long-serial",
+        "non-utf8",
+        "bench-serial",
+        "rrd",
+        "counts",
+        "trigger",
+        "Q",
+        "window-between-rows",
+        "truth-over-can",
+    ],
 )
 def test_more_bad_input_is_one_line_exit_2_and_nothing_left(tmp_path, args, files, message):
     from helpers import MOVE_SCENARIO
@@ -385,3 +410,14 @@ def test_a_damaged_run_folder_is_one_line_naming_the_file(tmp_path, a_run, damag
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr, lines
+
+
+def test_settling_on_an_open_loop_run_needs_a_target(tmp_path):
+    text = (ROOT / "scenarios" / "paper-open-loop.toml").read_text()
+    (tmp_path / "s.toml").write_text(
+        text + '\n[[assessments]]\nkind = "settle"\ntolerance = 0.001\nt_start = 1.0\n'
+    )
+    r = subprocess.run([*HIL, "run", "s.toml", "--out", "r"], cwd=tmp_path, env=HIL_ENV, capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "an open-loop run has no move" in r.stderr.strip().splitlines()[-1], r.stderr
+    assert not (tmp_path / "r").exists()

@@ -451,11 +451,20 @@ def run_scenario(
     bench = scenario.bench
     options = with_controller(options, scenario)
     refuse_expired(scenario)
+    kind = drive_kind(options.drive)
+    if not kind.knows_truth:  # (judged, they failed: "no value in the window")
+        from hil.data.assessments import truth_signals
+
+        for a in scenario.assessments:
+            for signal in truth_signals(a):
+                raise ConfigError(
+                    f"{scenario.source}: assessment {a.name!r}: {signal} is the true state, which only a "
+                    f"simulated run knows (--drive {options.drive}: position, speed, current are measured)"
+                )
     if options.connect is not None:
         check_viewer_url(options.connect)
     if options.rrd is not None:
         claim_file(options.rrd, options.force, "--rrd")
-    kind = drive_kind(options.drive)
     out = options.out or new_run_dir(Path("runs"), scenario.name)
     rows = round(scenario.duration * bench.loop.rate_hz) + 1
     files = ["trace.csv", *(["run.rrd"] if options.record and options.rrd is None else [])]

@@ -165,11 +165,14 @@ class RunShape:
         The run's length (s).
     dt : float
         The control period (s).
+    has_moves : bool
+        The run has moves (a target to judge against); an open-loop run has none.
     """
 
     file: Path
     duration: float
     dt: float
+    has_moves: bool = True
 
 
 class AssessmentSpec(Protocol):
@@ -240,6 +243,12 @@ def parse_assessments(tables: Any, run: RunShape) -> tuple[Assessment, ...]:
         if window.t_start >= end:
             raise ConfigError(
                 f"{file}: {where}.t_start: {window.t_start:g} s is not before the window's end ({end:g} s)"
+            )
+        first = math.ceil(window.t_start / run.dt - 1e-9) * run.dt
+        if first > end + 1e-9:  # (it was run, and failed with "no value in the window")
+            raise ConfigError(
+                f"{file}: {where}: the window {window.t_start:g}-{end:g} s holds no period "
+                f"(one every {run.dt:g} s): nothing to judge"
             )
         try:
             params = spec.prepare(params, window, reporting, run)

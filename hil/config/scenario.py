@@ -140,7 +140,8 @@ def parse_scenario(document: dict[str, Any], file: Path, bench: Bench, name: str
             )
         check_target(file, f"criteria.positions[{n}].target", check.target, lim)
     assessments = parse_assessments(
-        document.get("assessments", []), RunShape(file, header.duration, scenario_bench.loop.dt)
+        document.get("assessments", []),
+        RunShape(file, header.duration, scenario_bench.loop.dt, has_moves=bool(plan.moves)),
     )
     return Scenario(
         name=name or file.stem,

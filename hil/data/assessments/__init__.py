@@ -35,6 +35,19 @@ SIGNALS = {
 }  # fmt: skip
 
 
+#: The signals only a simulated run has (the true state).
+TRUE_STATE = ("x", "v", "i")
+
+
+def truth_signals(assessment: Assessment) -> list[str]:
+    """The true-state signals ``assessment`` judges."""
+    p = assessment.params
+    named = [getattr(p, "signal", None)] + [
+        getattr(getattr(p, c, None), "signal", None) for c in ("trigger", "response")
+    ]
+    return [s for s in named if s in TRUE_STATE]
+
+
 def check_signal(key: str, name: str) -> None:
     """``name`` is a signal of :data:`SIGNALS`, else a :class:`FieldError` on ``key``."""
     if name not in SIGNALS:

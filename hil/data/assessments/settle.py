@@ -37,6 +37,8 @@ class Settle(AssessmentKind):
         params = super().prepare(params, window, reporting, run)
         if params.target is None and SIGNALS[params.signal] != "m":
             raise FieldError("target", f"is required: {params.signal} is not a position (the move's target)")
+        if params.target is None and not run.has_moves:
+            raise FieldError("target", "is required: an open-loop run has no move, so no target to settle at")
         reporting.check_band(0.0, params.tolerance)
         return params
 
