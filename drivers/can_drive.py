@@ -394,9 +394,13 @@ def _check(config: CanConfig, lim: Limits, drive: DriveConfig | None, _cia402: o
     """Before a bus opens: the map and its DBC, and a signal too narrow for the bench's limits
     (:class:`~drivers.map_files.MapError`)."""
     peak = (drive or DriveConfig()).max_current
-    signal_map_of(config).check_ranges(
-        (lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, peak
-    )
+    smap = signal_map_of(config)
+    smap.check_ranges((lim.stroke_min, lim.stroke_max), lim.supply_voltage, lim.clutch_current, peak)
+    if smap.ids == "j1939" and smap.bench_address == config.node_id:
+        raise ValueError(
+            f"the map's bench_address {smap.bench_address:#04x} is the drive's address ([can] node_id): "
+            "two nodes cannot share a J1939 source address"
+        )
 
 
 DRIVES.register(

@@ -25,8 +25,17 @@ BESIDE = "__beside__"
 
 
 def inline_map_name(table: dict[str, Any], beside: Path) -> str:
-    """The name of an inline ``[can.map]`` table whose ``dbc`` is relative to ``beside``."""
-    return INLINE + json.dumps({**table, BESIDE: str(beside.resolve())}, sort_keys=True)
+    """The name of an inline ``[can.map]`` table whose ``dbc`` is relative to ``beside``.
+
+    Raises
+    ------
+    MapError
+        A value a map cannot hold (a TOML date or time: no key of a map takes one).
+    """
+    try:
+        return INLINE + json.dumps({**table, BESIDE: str(beside.resolve())}, sort_keys=True)
+    except (TypeError, ValueError) as exc:  # (json names the type: "Object of type date ...")
+        raise MapError(f"a value no key of a map takes ({exc})") from None
 
 
 def inline_map_table(name: str) -> dict[str, Any] | None:

@@ -512,10 +512,11 @@ def parse_signal_map(doc: dict[str, Any], where: str, beside: Path, name: str) -
     units = doc.get("units", {})
     if not isinstance(units, dict):
         raise MapError(f"{where}: units: must be a table")
+    _known(units, tuple(UNITS), where, "units.")  # (a quantity of its own was taken and ignored)
     j1939 = doc.get("j1939", {})
     _known(j1939, ("bench_address",), where, "j1939.")
     bench_address = j1939.get("bench_address", 0xF9)
-    if not isinstance(bench_address, int) or not 0 <= bench_address <= 253:
+    if isinstance(bench_address, bool) or not isinstance(bench_address, int) or not 0 <= bench_address <= 253:
         raise MapError(f"{where}: j1939.bench_address: must be a J1939 address 0-253, got {bench_address!r}")
     command_doc = _table(doc, "command", where)
     status_doc = _table(doc, "status", where)
@@ -597,7 +598,8 @@ def _signal(message: cantools.database.can.Message, name: Any, where: str, key: 
 
 def _fault(name: Any, where: str, key: str) -> Fault:
     names = [f.name.lower() for f in Fault if f and f.name]
-    if not isinstance(name, str) or name.replace(" ", "_").upper() not in Fault.__members__ or name == "none":
+    canonical = name.replace(" ", "_").upper() if isinstance(name, str) else ""
+    if canonical not in Fault.__members__ or canonical == "NONE":  # ("NONE" mapped a fault to nothing)
         raise MapError(f"{where}: {key}: {name!r} is not a fault (one of {', '.join(names)})")
     return Fault[name.replace(" ", "_").upper()]
 
@@ -709,9 +711,14 @@ def _message_map(
     if not isinstance(constants, dict):
         raise MapError(f"{where}: {part}.constants: must be a table of signal = value")
     for sig_name, value in constants.items():
-        _signal(message, sig_name, where, f"{part}.constants.{sig_name}")
+        key = f"{part}.constants.{sig_name}"
+        _signal(message, sig_name, where, key)
         if isinstance(value, str):
-            constants[sig_name] = _value(message, sig_name, value, where, f"{part}.constants.{sig_name}")
-        elif isinstance(value, bool) or not isinstance(value, int | float):
-            raise MapError(f"{where}: {part}.constants.{sig_name}: must be a number or a value name")
+            constants[sig_name] = _value(message, sig_name, value, where, key)
+        elif isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise MapError(f"{where}: {key}: must be a finite number or a value name, got {value!r}")
+        else:  # (out of its bits, it was refused by cantools mid-run: an OverflowError, exit 1)
+            low, high = signal_range(message, sig_name)
+            if not low <= value <= high:
+                raise MapError(f"{where}: {key}: {value!r} is outside the signal's range [{low:g}, {high:g}]")
     return MessageMap(message, signals, factors, counter, checksum, dict(constants))

@@ -190,6 +190,22 @@ BAD_MAPS = [
         DBC.replace('"mm"', '"in"'),
         "unit 'in' of ACT_Pos",
     ),
+    # Each as found: it passed the map check, then died in the loop or was ignored.
+    (
+        'constants = { ACT_Mode = "VOLTAGE" }',
+        "constants = { ACT_Mode = 99 }",
+        None,
+        "99 is outside the signal's range",
+    ),
+    (
+        'constants = { ACT_Mode = "VOLTAGE" }',
+        "constants = { ACT_Mode = nan }",
+        None,
+        "must be a finite number",
+    ),
+    ('OVERCURRENT = "overcurrent"', 'OVERCURRENT = "NONE"', None, "'NONE' is not a fault"),
+    ("bench_address = 0xF9", "bench_address = true", None, "j1939.bench_address: must be a J1939 address"),
+    ('ids = "j1939"\n', 'ids = "j1939"\n[units]\nACT_Foo = "m"\n', None, "units.ACT_Foo: unknown key"),
     # Too narrow: a set-point of +-10 V cannot carry the 24 V supply.
     (
         'dbc = "spreader-ecu.dbc"',
@@ -368,3 +384,26 @@ def test_a_j1939_two_bit_enable_is_on_only_at_1(raw, on):
     values["ACT_ClrFlt"] = raw
     _setpoint, enable, clear = smap.command_of(values)
     assert enable is on and clear is on
+
+
+@pytest.mark.no_bus
+def test_a_bench_at_the_drives_own_address_is_refused_before_the_bus_opens(tmp_path):
+    path = _map_file(tmp_path, "bench_address = 0xF9", "bench_address = 0x80")
+    bench = bench_with(tmp_path / "bench.toml", node_id=0x80, map=path.name)
+    r = subprocess.run(
+        [*HIL, "run", "paper-tf2", "--drive", "can", "--bench", str(bench), "--bus", "remote:ws://127.0.0.1:1/"],
+        cwd=tmp_path, capture_output=True, text=True, env=HIL_ENV, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and "cannot share a J1939 source address" in r.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.no_bus
+def test_a_date_in_an_inline_map_is_one_line(tmp_path):
+    (tmp_path / "spreader-ecu.dbc").write_text(DBC)
+    (tmp_path / "bench.toml").write_text(
+        '[can]\nnode_id = 0x80\n[can.map]\ndbc = "spreader-ecu.dbc"\nids = "j1939"\n'
+        "description = 2026-01-01\n"
+    )
+    r = subprocess.run([*HIL, "run", "paper-tf2", "--drive", "can", "--bench", "bench.toml"], cwd=tmp_path,
+                       capture_output=True, text=True, env=HIL_ENV, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "date" in r.stderr, r.stderr
