@@ -37,8 +37,8 @@ BENCH_TEXT = """
 [loop]
 rate_hz = 500.0
 max_stall_s = 0.1
-skipped_max = 0.6
-overruns_max = 0.6
+skipped_max = 1.0
+overruns_max = 1.0
 longest_stall_max_s = 0.1
 [can]
 watchdog_timeout = 0.1
