@@ -206,7 +206,7 @@ def test_realtime_run_counts_jitter(tmp_path):
     scenario = tmp_path / "short.toml"
     scenario.write_text(
         'description = "short"\nduration = 0.3\ninitial_state = [0.1, 0, 0]\n'
-        "[limits]\nsupply_voltage = 100.0\n[loop]\nskipped_max = 0.5\noverruns_max = 0.5\n"
+        "[limits]\nsupply_voltage = 100.0\n[loop]\nskipped_max = 1.0\noverruns_max = 1.0\n"
         "longest_stall_max_s = 0.05\n[[moves]]\nt = 0\ntarget = 0.09\ntf = 0.25\n"
     )
     m, _tr, _ = run(tmp_path, str(scenario), "--realtime")

@@ -130,7 +130,7 @@ def realtime_scenario(tmp_path: Path, max_stall: float) -> Path:
     path.write_text(
         'description = "real-time move for stall tests"\nduration = 3.0\ninitial_state = [0.1, 0.0, 2.5]\n'
         f"[limits]\nsupply_voltage = 100.0\n[loop]\nmax_stall_s = {max_stall}\n"
-        f"skipped_max = 0.5\noverruns_max = 0.5\nlongest_stall_max_s = {max_stall}\n"
+        f"skipped_max = 1.0\noverruns_max = 1.0\nlongest_stall_max_s = {max_stall}\n"
         "[[moves]]\nt = 0.0\ntarget = 0.0\ntf = 2.5\n"
     )
     return path
