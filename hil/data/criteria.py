@@ -286,30 +286,22 @@ def loop_health(scenario: Scenario, result: LoopResult, rows: int) -> list[Measu
     third of its periods passed without a word about it."""
     loop = scenario.bench.loop
     periods = max(rows - 1, 1) + result.skipped_periods  # (the rows less the stop, and those skipped)
-    source = "[loop] {}"
+
+    def share(name: str, count: int, key: str, what: str) -> Measurement:
+        detail = f"{count} {what} {periods} periods"
+        return Measurement(
+            name, count / periods, "", high=getattr(loop, key), source=f"[loop] {key}", detail=detail
+        )
+
     return [
-        Measurement(
-            "skipped periods",
-            result.skipped_periods / periods,
-            "",
-            high=loop.skipped_max,
-            source=source.format("skipped_max"),
-            detail=f"{result.skipped_periods} of {periods} periods",
-        ),
-        Measurement(
-            "late periods",
-            result.overruns / periods,
-            "",
-            high=loop.overruns_max,
-            source=source.format("overruns_max"),
-            detail=f"{result.overruns} overruns in {periods} periods",
-        ),
+        share("skipped periods", result.skipped_periods, "skipped_max", "of"),
+        share("late periods", result.overruns, "overruns_max", "overruns in"),
         Measurement(
             "longest stall",
             result.longest_stall_s,
             "s",
             high=loop.longest_stall_max_s,
-            source=source.format("longest_stall_max_s"),
+            source="[loop] longest_stall_max_s",
         ),
     ]
 

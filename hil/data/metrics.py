@@ -247,6 +247,14 @@ def compute_metrics(
         if energy or not by_current or no_current
         else current_drive_energy(t, cur, v_est, motor.R, motor.ke, dt)
     )
+    # The simulated drive's ledger; a current drive's, from R i + ke v; else from u and i.
+    delivered, copper = (
+        (energy["delivered_j"], energy["copper_j"])
+        if energy
+        else (by_drive or (None, None))
+        if by_current
+        else (measured[0], measured[1])
+    )
     # The state J (7) is taken of: the true one where simulated; else the measured position
     # (the estimate where a period had none), the estimated speed and the measured current.
     if has_truth:
@@ -306,20 +314,8 @@ def compute_metrics(
         # Exact (the plant's own integrals over every period) where the drive is simulated;
         # from the measured current (:func:`measured_energy`) over CAN.
         # Without the simulated drive's ledger, from u and i; a current set-point is no voltage.
-        "energy_delivered_j": (
-            energy["delivered_j"]
-            if energy
-            else (by_drive[0] if by_drive else None)
-            if by_current
-            else measured[0]
-        ),
-        "copper_loss_j": (
-            energy["copper_j"]
-            if energy
-            else (by_drive[1] if by_drive else None)
-            if by_current
-            else measured[1]
-        ),
+        "energy_delivered_j": delivered,
+        "copper_loss_j": copper,
         # (the lag, in periods, of the current samples those two came from, when they did)
         "current_lag_periods": None if energy or by_current else measured[2],
         "energy": energy,
