@@ -231,7 +231,9 @@ class CanDrive(DriveBase):
             if latest is not None and time.monotonic() - latest[0] > self.config.status_timeout:
                 self._enabled = False
                 silent = (time.monotonic() - latest[0]) * 1e3
-                raise DriveLostError(lost_message(None, f"enable: no valid status for {silent:.1f} ms"))
+                refused = sum(self._receiver.rejected.values()) - self._rejected_at_last
+                why = f"; {refused:,} frames refused since ({self._refusals()})" if refused else ""
+                raise DriveLostError(lost_message(None, f"enable: no valid status for {silent:.1f} ms{why}"))
             if time.monotonic() > deadline:
                 break
             time.sleep(self.config.status_period)

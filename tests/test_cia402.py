@@ -540,6 +540,10 @@ def test_the_paper_move_across_processes(tmp_path: Path, remote_bus: str) -> Non
     m = passed_in_real_time(out, r.returncode, r.stdout + r.stderr, final_error_max=0.5e-3)
     assert m["can"]["tpdo_lost"] == 0
     assert m["can"]["sync_to_tpdo_us"]["p50"] is not None
+    # A real drive's figures (they were "-"): J (7) of the measured position, the estimated
+    # speed and the measured current; energy through R i + ke v (6078 is measured).
+    assert m["cost_j"] > 0 and m["cost_state"].startswith("measured")
+    assert m["copper_loss_j"] > 0 and m["energy_delivered_j"] > 0 and m["not_computed"] == {}
     tr = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1, usecols=(0, 4))
     assert tr[-1, 1] == 0.0  # the run ends without torque
 

@@ -206,6 +206,19 @@ def test_a_burst_of_crc_errors_is_refused_counted_and_a_long_one_named(tmp_path:
     assert "stopped answering" in metrics["end_reason"] and "checksum" in metrics["end_reason"]
 
 
+def test_a_start_up_whose_every_status_fails_its_crc_says_so(tmp_path: Path, remote_bus: str):
+    """From the first frame on, the ECU's CRC byte flipped: no valid status, and the line says
+    what the bus showed (it said only "no status ... within 2 s")."""
+    plan = plan_file(tmp_path, {"kind": "corrupt", "direction": "to-bench", "after_frame": 1, "byte": 7})
+    r, _, _, out = wired_run(tmp_path, remote_bus, "can", plan)
+    assert r.returncode == 2, r.stdout + r.stderr
+    line = r.stderr.strip().splitlines()[-1]
+    assert re.search(r"[0-9,]+ frames of ACT_STAT \(0x[0-9a-f]+\) were refused \([0-9,]+ checksum\)", line), (
+        line
+    )
+    assert not out.exists()
+
+
 def test_alive_counter_skips_are_refused_and_counted(tmp_path: Path, remote_bus: str):
     """One status frame in ten dropped: each next one skips the alive counter, is refused
     and counted, and the run completes."""

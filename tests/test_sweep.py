@@ -273,3 +273,24 @@ def test_a_chunks_table_is_pyarrows_own_table_of_its_rows(kinds, data, n):
     assert ours.schema == theirs.schema
     for name in theirs.column_names:
         assert _same_values(ours.column(name).to_pylist(), theirs.column(name).to_pylist()), name
+
+
+def test_a_sweeps_criteria_take_the_inline_tables_a_scenario_takes_and_huge_integers_are_refused(tmp_path):
+    """``[criteria]`` of a sweep in the form ``{limit, marginal_high, requirements}`` (it was
+    refused, though scenarios take it); ``{integers = [0, 2**64-1]}`` is one line (a numpy
+    ValueError, before)."""
+    from hil.config import ConfigError
+    from hil.config.sweep import load_sweep
+
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(
+        'scenario = "paper-tf2"\nsamples = 2\n[random]\n"sensor.seed" = {integers = [1, 1000]}\n'
+        '[criteria]\nfinal_error_max = {limit = 1e-3, marginal_high = 5e-4, requirements = ["SPR-101"]}\n'
+    )
+    points = load_sweep(str(sweep)).points
+    assert points[0].scenario.reporting["final_error_max"].requirements == ("SPR-101",)
+    assert points[0].scenario.criteria.final_error_max == 1e-3
+    huge = '"sensor.seed" = {integers = [0, 18446744073709551615]}'
+    sweep.write_text(f'scenario = "paper-tf2"\nsamples = 2\n[random]\n{huge}\n')
+    with pytest.raises(ConfigError, match="within int64"):
+        load_sweep(str(sweep))

@@ -43,6 +43,7 @@ import numpy as np
 from pydantic import Field
 
 from drivers.units import FORBID_EXTRA, FieldError, count
+from hil.config.assessments import split_criteria
 from hil.config.bench import load_bench, parse_bench
 from hil.config.packaged import sweep_dir
 from hil.config.scenario import DEFAULT_CONTROLLER, load_scenario, parse_scenario, scenario_document
@@ -91,6 +92,9 @@ class Draw:
             pair = getattr(self, key)
             if pair is not None and not pair[0] < pair[1]:
                 raise FieldError(key, "needs [low, high] with low < high")
+        if self.integers is not None and not -(2**63) <= self.integers[0] < self.integers[1] < 2**63 - 1:
+            # (numpy draws them as int64: beyond it, "high is out of bounds for int64")
+            raise FieldError("integers", f"low and high must lie within int64 ({-(2**63)} to {2**63 - 2})")
 
     def draw(self, rng: np.random.Generator, n: int) -> list[Any]:
         if self.normal is not None:
@@ -116,7 +120,8 @@ class _SweepFile:
     set: dict[str, Any] = field(default_factory=dict)
     grid: dict[str, list[Any] | Range] = field(default_factory=dict)
     random: dict[str, Draw] = field(default_factory=dict)
-    criteria: Criteria | None = None
+    # As a scenario's [criteria]: plain values or inline tables {limit, marginal_high, ...}.
+    criteria: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -157,6 +162,9 @@ def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
     """
     path = resolve_packaged(name_or_path, sweep_dir(), "sweep")
     spec = validate(_SweepFile, load_toml(path), path)
+    if spec.criteria is not None:  # (checked as a scenario's; each point's scenario takes the table)
+        plain, _ = split_criteria(spec.criteria, path)
+        validate(Criteria, plain, path, "criteria")
     n_samples = samples if samples is not None else spec.samples
     base_bench = load_bench(_beside(path, spec.bench) if spec.bench else None)
     name = str(_beside(path, spec.scenario)) if spec.scenario.endswith(".toml") else spec.scenario
@@ -187,7 +195,7 @@ def load_sweep(name_or_path: str, samples: int | None = None) -> Sweep:
     bench_doc = base.bench.document()
     scen_doc = scenario_document(base)
     if spec.criteria is not None:
-        scen_doc["criteria"] = _criteria_table(spec.criteria)
+        scen_doc["criteria"] = dict(spec.criteria)
     points = []
     combos = list(itertools.product(*grid_values.values())) if grid_values else [()]
     for g, combo in enumerate(combos):
@@ -229,14 +237,6 @@ def _check_key(path: Path, table: str, key: str) -> None:
         return  # the schema checks the key itself, on the first point
     known = ", ".join(("duration", *OPTION_KEYS, *MOVE_KEYS, *(f"{t}.KEY" for t in BENCH_TABLES)))
     raise ConfigError(f"{path}: {table}.{key}: not a sweep key (known: {known})")
-
-
-def _criteria_table(criteria: Criteria) -> dict[str, Any]:
-    return {
-        k: list(v) if isinstance(v, tuple) else v
-        for k, v in dataclasses.asdict(criteria).items()
-        if v is not None and v != () and v is not False
-    }
 
 
 def _point(
