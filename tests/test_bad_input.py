@@ -421,3 +421,47 @@ def test_settling_on_an_open_loop_run_needs_a_target(tmp_path):
                        text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "an open-loop run has no move" in r.stderr.strip().splitlines()[-1], r.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_a_garbage_mf4_baseline_is_one_line(tmp_path):
+    """A file that starts as MDF and breaks: one line (asammdf's half-made MDF4 printed an
+    "Exception ignored in __del__" traceback after it)."""
+    from helpers import MOVE_SCENARIO
+
+    (tmp_path / "ref.mf4").write_bytes(b"MDF     4.10    amdf4.10" + bytes(40) + b"garbage" * 100)
+    baseline = '[[assessments]]\nkind = "baseline"\nfile = "ref.mf4"\nsignal = "position"\nabs_tol = 1e-3\n'
+    (tmp_path / "s.toml").write_text(MOVE_SCENARIO + baseline)
+    r = subprocess.run(
+        [*HIL, "run", "s.toml"], cwd=tmp_path, env=HIL_ENV, capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "not an MF4 file asammdf reads" in r.stderr
+
+
+def test_compare_refuses_a_figure_it_cannot_write_before_its_table(tmp_path, a_run):
+    for figure, message in (
+        ("cmp.xyz", "a figure is .png, .pdf, .svg"),
+        ("/proc/x.png", "cannot write here"),
+    ):
+        r = subprocess.run([*HIL, "compare", str(a_run), str(a_run), "--plot", figure], cwd=tmp_path,
+                           env=HIL_ENV, capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert r.returncode == 2 and r.stdout == "" and message in r.stderr, (r.stdout, r.stderr)
+
+
+def test_force_onto_a_folder_it_cannot_remove_is_one_line(tmp_path, a_run):
+    import shutil
+
+    folder = tmp_path / "kept"
+    shutil.copytree(a_run, folder)
+    if subprocess.run(["chattr", "+i", str(folder / "trace.csv")], capture_output=True).returncode:
+        pytest.skip("chattr +i is not possible here (not root, or the file system has no such flag)")
+    try:
+        r = subprocess.run([*HIL, "run", str(ROOT / "scenarios" / "paper-tf2.toml"), "--out", str(folder),
+                            "--force", "--no-record"], cwd=tmp_path, env=HIL_ENV, capture_output=True,
+                           text=True, timeout=60)  # fmt: skip
+    finally:
+        subprocess.run(["chattr", "-i", str(folder / "trace.csv")], capture_output=True)
+    assert (
+        r.returncode == 2 and "--force cannot remove the earlier output" in r.stderr.strip().splitlines()[-1]
+    )
+    assert "Traceback" not in r.stderr

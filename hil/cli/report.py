@@ -26,9 +26,22 @@ def plot(run: Path, out: Path | None, force: bool) -> None:
     from hil.data.report import plot_run, read_run
 
     loaded = read_run(run)
-    figure = claim_file(out or run / "plot.png", force, "--out")
+    figure = claim_file(check_figure(out or run / "plot.png", "--out"), force, "--out")
     plot_run(loaded, figure)
     click.echo(f"  figure {figure}")
+
+
+#: The figure formats the plots are written in, by suffix.
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_figure(path: Path, option: str) -> Path:
+    """``path`` if its suffix is a figure format, else a one-line :class:`ConfigError`."""
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ConfigError(
+            f"{option} {path}: a figure is {', '.join(FIGURE_SUFFIXES)}, not {path.suffix or 'no suffix'!r}"
+        )
+    return path
 
 
 @main.command()
@@ -73,8 +86,8 @@ def compare(runs: tuple[Path, ...], fmt: str, figure: Path | None, force: bool) 
 
     if len(runs) < 2:
         raise ConfigError("compare: give two run folders or more")
-    if figure is not None:
-        claim_file(figure, force, "--plot")
+    if figure is not None:  # (before the table: a figure refused after it printed the table, then the error)
+        claim_file(check_figure(figure, "--plot"), force, "--plot")
     loaded = [read_run(r) for r in runs]
     click.echo(format_comparison(loaded, comparison(loaded), fmt), nl=False)
     if figure is not None:

@@ -33,7 +33,12 @@ def claim_folder(path: Path, force: bool) -> Path:
             raise ConfigError(
                 f"{path}: not an output folder of hil (no {PROVENANCE}); --force replaces only those"
             )
-        shutil.rmtree(path)
+        try:
+            shutil.rmtree(path)
+        except OSError as exc:  # (an immutable file, a read-only mount: a PermissionError traceback)
+            raise ConfigError(
+                f"{path}: --force cannot remove the earlier output: {exc.strerror or exc}"
+            ) from None
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -3,6 +3,8 @@ the time) or ASAM bus logging (``can.mf4``: decoded with the bench's signal map,
 
 from __future__ import annotations
 
+import gc
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +19,20 @@ from hil.data.readers.can_log import decode_can_log
 def _open(path: Path) -> Any:
     from asammdf import MDF
 
+    # A file that starts as MDF and breaks later leaves asammdf a half-made MDF4 whose __del__
+    # fails again ("Exception ignored in MDF4.__del__", a traceback after the one line): it is
+    # collected, quietly, before this returns.
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _unraisable: None
     try:
-        return MDF(str(path))
-    except Exception as exc:  # asammdf raises many kinds for a file that is not MDF
-        raise ConfigError(f"{path}: not an MF4 file asammdf reads: {' '.join(str(exc).split())}") from None
+        try:
+            return MDF(str(path))
+        except Exception as exc:  # asammdf raises many kinds for a file that is not MDF
+            why = " ".join(str(exc).split())
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    raise ConfigError(f"{path}: not an MF4 file asammdf reads: {why}")
 
 
 def is_bus_logging(path: Path) -> bool:
