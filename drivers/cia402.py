@@ -142,7 +142,24 @@ def load_eds(path: Path, node_id: int) -> canopen.ObjectDictionary:
         obj = od[index]
         if not isinstance(obj, ODVariable) or int(obj.data_type or 0) not in PDO_STRUCT:
             raise ValueError(f"{path}: {index:04X} is not a numeric variable")
+    for var in _variables(od):
+        # canopen keeps a DefaultValue it cannot read as a number as None (its text in
+        # default_raw): the emulator served it, the master wrote mappings from it.
+        raw = getattr(var, "default_raw", None)
+        if var.data_type in canopen.objectdictionary.INTEGER_TYPES and var.default is None and raw:
+            raise ValueError(
+                f"{path}: {var.index:04X}.{var.subindex} DefaultValue {raw!r} is not a number of its type"
+            )
     return od
+
+
+def _variables(od: canopen.ObjectDictionary) -> Iterator[ODVariable]:
+    """Every variable of ``od``, records' and arrays' sub-entries included."""
+    for obj in od.values():
+        if isinstance(obj, ODVariable):
+            yield obj
+        else:
+            yield from (sub for sub in obj.values() if isinstance(sub, ODVariable))
 
 
 class StartupError(DriveError):

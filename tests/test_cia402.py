@@ -653,3 +653,17 @@ def test_the_emulator_boots_with_its_boot_up_alone_and_canopen_waits_for_it(tmp_
                 assert [data for _, data in seen] == [b"\x00"], seen
         finally:
             network.disconnect()
+
+
+def test_an_eds_with_a_default_that_is_no_number_is_refused(tmp_path: Path) -> None:
+    """canopen keeps a DefaultValue it cannot read as None: the emulator served such an EDS."""
+    from drivers.cia402 import load_eds
+
+    bad = eds_variant(tmp_path, "lots", {"6072": {"DefaultValue": "lots"}})
+    with pytest.raises(ValueError, match=r"6072\.0 DefaultValue 'lots' is not a number of its type"):
+        load_eds(bad, 1)
+    with pytest.raises(ValueError, match="not a number of its type"):
+        Cia402Emulator(
+            BENCH.plant, BENCH.limits, BENCH.sensor, dataclasses.replace(BENCH.can, bus=unique_bus()),
+            CI_CIA402, BENCH.drive, bad, BENCH.loop.dt,
+        )  # fmt: skip
