@@ -133,8 +133,9 @@ def run_loop(
                 if use is REACQUIRE:
                     estimator.reset(m.position)
                 lag = t - m.t
-                # A sample that came a period or more late (a drive's TPDO after its deadline)
-                # is where the stroke was then: carried to t_k at the predicted speed.
+                # A sample half a period old or more (a drive's TPDO after its deadline, a
+                # sensor's latency) is where the stroke was then: carried to t_k at the
+                # predicted speed.
                 z = m.position + v_pred * lag if lag > LATE_SAMPLE * dt else m.position
                 estimator.update(z)
             x_hat = estimator.state
