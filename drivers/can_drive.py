@@ -289,9 +289,11 @@ class CanDrive(DriveBase):
         if age > self.config.status_timeout:
             refused = sum(self._receiver.rejected.values()) - self._rejected_at_last
             why = f"; {refused:,} frames refused since ({self._refusals()})" if refused else ""
+            # (before the enable, the loop's clock has not started: the start-up's)
+            when = t_sample if self._enabled else None
             raise DriveLostError(
                 lost_message(
-                    t_sample, f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms{why}"
+                    when, f"status timeout: no valid status from the drive for {age * 1e3:.1f} ms{why}"
                 )
             )
         # t is the sample's, fixed when it arrived: a sample read again is the same sample (the

@@ -458,10 +458,11 @@ class Cia402Drive(DriveBase):
 
     def _silent(self, what: str) -> DriveError:
         """The error for a drive that did not answer during ``what``: lost, if it had answered
-        before and its heartbeat has stopped too (a power cut: a failed run); else a start-up
-        step the drive will not do (one line, bad set-up)."""
+        before and sent no heartbeat during the wait either (a power cut: a failed run); else a
+        start-up step the drive will not do (one line, bad set-up)."""
         beat = self._heartbeat_at
-        beating = beat is not None and time.monotonic() - beat < self.config.heartbeat_timeout
+        # (a drive that is there beats while it keeps an SDO waiting: 1017 is shorter than it)
+        beating = beat is not None and time.monotonic() - beat < self.config.sdo_timeout
         if self._booted and not beating:
             return self._lose(what)
         return StartupError(what)

@@ -31,23 +31,23 @@ from hil.bench.rig import start_emulator, start_wire, stop_process
 from hil.bench.wire import Wire, WireFault
 
 #: The rig's tolerances for these runs: a shared 2-core machine with four processes of the rig
-#: (and two CPU hogs beside them, as checked: a third of the periods skipped), at 500 Hz;
-#: start-up exchanges kept short.
+#: beside the suite (in CI a drive's side starved 108 ms before a run began, past 0.1 s) or two
+#: CPU hogs (a third of the periods skipped), at 500 Hz; start-up exchanges kept short.
 BENCH_TEXT = """
 [loop]
 rate_hz = 500.0
-max_stall_s = 0.1
+max_stall_s = 0.3
 skipped_max = 1.0
 overruns_max = 1.0
-longest_stall_max_s = 0.1
+longest_stall_max_s = 0.3
 [can]
-watchdog_timeout = 0.1
-status_timeout = 0.1
+watchdog_timeout = 0.3
+status_timeout = 0.3
 {can}
 [safety]
-dropout_time = 0.1
+dropout_time = 0.3
 [cia402]
-heartbeat_timeout = 0.3
+heartbeat_timeout = 0.5
 state_timeout = 0.5
 sdo_timeout = 0.3
 boot_timeout = 2.0
