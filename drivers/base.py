@@ -396,8 +396,8 @@ class DriveKind:
         It talks over ``--bus``.
     check : callable or None
         ``check(can, limits, drive, cia402)``: what the backend refuses of the bench's tables
-        before a bus opens (a map too narrow for the limits, an EDS it cannot read); raises
-        ``ValueError`` (one line).
+        before a bus opens (a map too narrow for the limits, a stroke beyond a position's
+        bits); raises ``ValueError`` (one line).
     knows_truth : bool
         Its runs record the true state (``x``, ``v``, ``i``): a simulation.
     """

@@ -231,8 +231,7 @@ class CanDrive(DriveBase):
             if latest is not None and time.monotonic() - latest[0] > self.config.status_timeout:
                 self._enabled = False
                 silent = (time.monotonic() - latest[0]) * 1e3
-                refused = sum(self._receiver.rejected.values()) - self._rejected_at_last
-                why = f"; {refused:,} frames refused since ({self._refusals()})" if refused else ""
+                why = self._refused_since()
                 raise DriveLostError(lost_message(None, f"enable: no valid status for {silent:.1f} ms{why}"))
             if time.monotonic() > deadline:
                 break
@@ -287,8 +286,7 @@ class CanDrive(DriveBase):
         t_rx, t_sample, (position, current, faults, _enabled, _echo) = latest
         age = time.monotonic() - t_rx
         if age > self.config.status_timeout:
-            refused = sum(self._receiver.rejected.values()) - self._rejected_at_last
-            why = f"; {refused:,} frames refused since ({self._refusals()})" if refused else ""
+            why = self._refused_since()
             # (before the enable, the loop's clock has not started: the start-up's)
             when = t_sample if self._enabled else None
             raise DriveLostError(
@@ -301,8 +299,15 @@ class CanDrive(DriveBase):
         # microseconds between two clock reads.
         return Measurement(t_sample, position, current, faults, age, self._codes)
 
-    def _refusals(self) -> str:
-        return ", ".join(f"{why.replace('_', ' ')} {n:,}" for why, n in self._receiver.rejected.most_common())
+    def _refused_since(self) -> str:
+        """``"; N frames refused since (checksum N, ...)"``: the frames refused since the latest
+        valid status, by reason (all reasons so far), or ``""``."""
+        rejected = self._receiver.rejected
+        refused = sum(rejected.values()) - self._rejected_at_last
+        if not refused:
+            return ""
+        reasons = ", ".join(f"{why.replace('_', ' ')} {n:,}" for why, n in rejected.most_common())
+        return f"; {refused:,} frames refused since ({reasons})"
 
     # Notifier thread ---------------------------------------------------------------------
     def _on_message(self, msg: can.Message) -> None:

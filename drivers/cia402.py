@@ -980,8 +980,8 @@ def _start(setup: DriveSetup) -> Iterator[DriveHandle]:
 
 
 def _check(can_config: CanConfig, limits: Limits, _drive: object, config: Cia402Config | None) -> None:
-    """Before a bus opens: the node ID, the stroke in 6064's 32 bits, and the EDS read and
-    checked (``ValueError``)."""
+    """Before a bus opens: the node ID and the stroke in 6064's 32 bits (``ValueError``). (The
+    EDS was read and checked with the bench file.)"""
     config = config or Cia402Config()
     if can_config.node_id > 127:
         raise ValueError(f"[can] node_id {can_config.node_id}: a CANopen node ID is 1 to 127")
@@ -991,10 +991,6 @@ def _check(can_config: CanConfig, limits: Limits, _drive: object, config: Cia402
             f"[cia402] counts_per_metre {config.counts_per_metre:g}: the stroke's end at {end:g} m is "
             f"{config.counts_per_metre * end:.4g} counts, beyond 6064's 32 bits ({POSITION_COUNTS_MAX:,})"
         )
-    try:
-        load_eds(eds_path(config.eds), can_config.node_id)
-    except ValueError as exc:
-        raise ValueError(f"[cia402] eds: {exc}") from None
 
 
 DRIVES.register(

@@ -456,9 +456,9 @@ def run_scenario(
         from hil.data.assessments import truth_signals
 
         for a in scenario.assessments:
-            for signal in truth_signals(a):
+            if named := truth_signals(a):
                 raise ConfigError(
-                    f"{scenario.source}: assessment {a.name!r}: {signal} is the true state, which only a "
+                    f"{scenario.source}: assessment {a.name!r}: {named[0]} is the true state, which only a "
                     f"simulated run knows (--drive {options.drive}: position, speed, current are measured)"
                 )
     if options.connect is not None:

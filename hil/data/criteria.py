@@ -250,7 +250,7 @@ def calibrations(scenario: Scenario, today: datetime.date | None = None) -> list
                 "d",
                 reporting=Reporting(marginal_low=0.0),
                 source="[station] instruments",
-                detail=f"due {inst.calibration_due}" + (", expired" if due < today else ""),
+                detail=f"due {inst.calibration_due}" + (", expired" if inst.expired_on(today) else ""),
             )
         )
     return out

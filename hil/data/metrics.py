@@ -33,6 +33,12 @@ def _percentiles(values: np.ndarray) -> tuple[float, float, float]:
 MAX_CURRENT_LAG = 5
 
 
+def row_durations(t: np.ndarray, dt: float) -> np.ndarray:
+    """How long each row of a trace covers (s): to the next row, one period or more where the
+    loop skipped periods (the drive holds its command through them); the last row, ``dt``."""
+    return np.append(np.diff(t), dt)
+
+
 def measured_energy(
     t: np.ndarray, u: np.ndarray, i: np.ndarray, v: np.ndarray, R: float, ke: float, dt: float
 ) -> tuple[float, float, int]:
@@ -58,8 +64,7 @@ def measured_energy(
         residuals.append(float(np.mean((a[ok] - b[ok]) ** 2)) if ok.any() else math.inf)
     lag = int(np.argmin(residuals))
     held, during = u[: len(u) - lag], i[lag:]
-    # Each row lasts to the next (the drive holds its command through skipped periods).
-    lasts = np.append(np.diff(t), dt)[: len(held)]
+    lasts = row_durations(t, dt)[: len(held)]
     return float(np.nansum(held * during * lasts)), float(np.nansum(R * during * during * lasts)), lag
 
 
@@ -70,7 +75,7 @@ def current_drive_energy(
     its measured current ``i`` (A) and the estimated speed ``v`` (m/s): the terminal voltage is
     the quasi-static ``R i + ke v`` (the winding's L/R is shorter than a period), held from each
     row to the next."""
-    lasts = np.append(np.diff(t), dt)
+    lasts = row_durations(t, dt)
     copper = R * i * i * lasts
     return float(np.nansum(copper + ke * np.nan_to_num(v) * i * lasts)), float(np.nansum(copper))
 
@@ -92,7 +97,7 @@ def move_cost(
     through them; counted as one period, they dropped out of J, which fell below J*). The last
     row, the stop, is no period.
     """
-    lasts = np.append(np.diff(t), dt)
+    lasts = row_durations(t, dt)
     in_move = (t >= move.t_start - 1e-12) & (t < move.t_end - 1e-12) & (np.arange(len(t)) < len(t) - 1)
     e = x[in_move] - np.array([move.target, 0.0, 0.0])
     running = np.einsum("ki,ij,kj->k", e, Q, e) + R[0, 0] * u[in_move] ** 2
