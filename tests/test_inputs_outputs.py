@@ -232,8 +232,11 @@ def test_ctrl_c_during_start_up_is_one_line(tmp_path, delay):
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
         # On a loaded machine the signal can land before Python has started: killed by it
-        # (-2), or inside Python's own start-up, before hil's first line. Not the case asked.
-        if proc.returncode != -signal.SIGINT and "init_import_site" not in stderr:
+        # (-2), or inside Python's own start-up, before hil's first line (its site import, or
+        # the runpy that -m needs: "Could not import runpy module", seen once in CI). Not the
+        # case asked.
+        in_python = "init_import_site" in stderr or "Could not import runpy module" in stderr
+        if proc.returncode != -signal.SIGINT and not in_python:
             break
     else:
         pytest.skip(f"the signal at {delay} s came before Python had started hil, three times")
